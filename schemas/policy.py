@@ -35,6 +35,18 @@ class ModelConfig(BaseModel):
         "state", description="'state': object-pose + proprio tokens (CPU); 'image': adds camera patch tokens"
     )
     use_joint_pos: bool = True
+    position_bands: int = Field(
+        6, ge=0, le=12,
+        description="Fourier bands (2, 4, 8, ... cycles per metre) added to each object token's absolute and "
+        "hand-relative position: centimetre-level placing needs more resolution than a linear map of "
+        "positions normalised by their spread gives; 0 = the raw features only",
+    )
+    gripper: Literal["classify", "regress"] = Field(
+        "classify",
+        description="'classify': the gripper channel is an open/close logit trained with cross-entropy and "
+        "executed as -1/+1 (a rare release step is otherwise averaged away under L1/L2); 'regress': like "
+        "the other channels",
+    )
     image_size: int = Field(128, gt=0)
     image_patch_grid: int = Field(4, ge=1, description="image tokens per camera = grid²")
     chunk_len: int = Field(10, ge=1, description="actions predicted per policy query")
@@ -66,6 +78,7 @@ class TrainPreset(BaseModel):
     grad_clip: float = Field(1.0, gt=0)
     loss: Literal["l1", "l2"] = "l1"
     obs_noise_std: float = Field(0.01, ge=0, description="Gaussian noise on normalised observations (robustness)")
+    gripper_loss_weight: float = Field(1.0, ge=0, description="weight of the gripper cross-entropy (gripper='classify')")
     model: ModelConfig = ModelConfig()
 
 

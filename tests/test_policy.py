@@ -22,10 +22,11 @@ from schemas.policy import ModelConfig, TrainPreset, get_preset
 
 SCENE_A = ("akita_black_bowl_1", "plate_1", "wooden_cabinet_1")
 SCENE_B = ("akita_black_bowl_1", "akita_black_bowl_2", "plate_1", "cookies_1")
-# enough steps for the tiny model to learn the reach task (a few seconds on one core)
+# enough steps for the tiny model to learn the reach task (a few seconds on one core); no Fourier
+# bands: on 32 random-scene episodes they let it memorise scenes instead of learning "reach the named object"
 LEARN = TrainPreset(
     name="learn", steps=400, batch_size=64, lr=3e-3, warmup_steps=20,
-    model=ModelConfig(d_model=32, n_layers=2, n_heads=2, chunk_len=4, n_execute=2),
+    model=ModelConfig(d_model=32, n_layers=2, n_heads=2, chunk_len=4, n_execute=2, position_bands=0),
 )
 
 
@@ -243,3 +244,41 @@ def test_learned_identity_and_image_options_run_and_a_bad_batch_is_named():
     assert images.capture_text_latents({**batch, **cams}).shape == (1, 3, 6, 32)
     with pytest.raises(ValueError, match="lacks.*observation.objects"):
         learned.predict_chunk({k: v for k, v in batch.items() if k != "observation.objects"})
+
+
+def test_fourier_position_features_resolve_centimetres_and_are_zero_for_absent_objects():
+    from actvla.policy.featurize import fourier_features, object_feature_count
+
+    x = np.array([[0.100], [0.108]], np.float32)  # 8 mm apart
+    f = fourier_features(x, 6)
+    assert f.shape == (2, 12) and np.allclose(np.square(f[:, :6]) + np.square(f[:, 6:]), 1.0, atol=1e-5)
+    assert np.abs(f[0, 5] - f[1, 5]) > 0.5  # the finest band (64 cycles/m) separates them clearly
+    assert fourier_features(x, 0).shape == (2, 0)
+    base = untrained("text").config
+    policy = ActVlaPolicy(base.model_copy(update={"model": base.model.model_copy(update={"position_bands": 4})}))
+    eef, poses = random_scene(np.random.default_rng(1), SCENE_B)
+    poses[1] = 0.0  # an instance absent from the scene is recorded as zeros
+    obs = policy.featurizer.observation(frame(eef, poses, SCENE_B, "reach the plate"))
+    assert obs["objects"].shape == (1, len(SCENE_B), object_feature_count(4))
+    assert not obs["object_mask"][0, 1] and float(obs["objects"][0, 1].abs().sum()) == 0.0
+
+
+def test_gripper_is_a_logit_trained_by_cross_entropy_and_executed_as_open_or_close():
+    from actvla.policy.train import chunk_loss
+
+    base = untrained("text").config
+    policy = ActVlaPolicy(base)
+    assert base.model.gripper == "classify"
+    actions = np.array([[0.2, 0, 0, 0, 0, 0, 1.0], [0.2, 0, 0, 0, 0, 0, -1.0]], np.float32)
+    target = policy.featurizer.normalize_actions(actions)
+    assert target[:, -1].tolist() == [1.0, 0.0]
+    logits = np.array([[0.0] * 6 + [3.0], [0.0] * 6 + [-0.1]], np.float32)
+    executed = policy.featurizer.unnormalize_actions(logits)
+    assert executed[:, -1].tolist() == [1.0, -1.0]
+    np.testing.assert_allclose(executed[:, :6], policy.featurizer.unnormalize_actions(np.zeros((2, 7), np.float32))[:, :6])
+    preset = TrainPreset(name="t", steps=1, batch_size=1, lr=1e-3, model=base.model)
+    t = torch.from_numpy(target)[None]
+    right, wrong = torch.from_numpy(target)[None].clone(), torch.from_numpy(target)[None].clone()
+    right[..., -1], wrong[..., -1] = torch.tensor([8.0, -8.0]), torch.tensor([-8.0, 8.0])
+    valid = torch.ones(1, 2, dtype=torch.bool)
+    assert float(chunk_loss(right, t, valid, preset)) < 0.01 < 5 < float(chunk_loss(wrong, t, valid, preset))

@@ -21,6 +21,21 @@ POSE_DIM = 7  # x, y, z, qx, qy, qz, qw
 IDENTITY_WIDTH = 4  # category words kept per instance
 CAMERA_KEYS = ("observation.images.image", "observation.images.wrist_image")
 _STD_FLOOR = 1e-3
+BASE_OBJECT_FEATURES = 10  # normalised position 3 + quaternion 4 + position relative to the hand 3
+
+
+def object_feature_count(bands: int) -> int:
+    """Width of an object token's features: the base ones plus sin/cos of 6 positions per band."""
+    return BASE_OBJECT_FEATURES + 12 * bands
+
+
+def fourier_features(positions: np.ndarray, bands: int) -> np.ndarray:
+    """sin/cos of 2π·f·x for f = 2, 4, ... 2^bands cycles per metre; (..., P) metres -> (..., 2·P·bands)."""
+    if bands == 0:
+        return positions[..., :0]
+    freqs = 2.0 ** np.arange(1, bands + 1, dtype=np.float32)
+    angles = 2 * np.pi * positions[..., :, None] * freqs
+    return np.concatenate([np.sin(angles), np.cos(angles)], axis=-1).reshape(*positions.shape[:-1], -1)
 
 
 def proprio_array(batch: Mapping, use_joint_pos: bool) -> np.ndarray:
@@ -96,7 +111,8 @@ class Featurizer:
         eef = np.asarray(batch["observation.state"], dtype=np.float32).reshape(poses.shape[0], -1)[:, None, :3]
         pos_n = (poses[..., :3] - self._pos[0]) / self._pos[1]
         rel = (poses[..., :3] - eef) / self._pos[1]
-        objects = np.concatenate([pos_n, poses[..., 3:7], rel], axis=-1)
+        metres = np.concatenate([poses[..., :3], poses[..., :3] - eef], axis=-1)
+        objects = np.concatenate([pos_n, poses[..., 3:7], rel, fourier_features(metres, m.position_bands)], axis=-1)
         objects = np.where(present[..., None], np.nan_to_num(objects), 0.0)
         ident_words, ident_names = self.instance_tensors(instances)
         b = poses.shape[0]
@@ -124,8 +140,16 @@ class Featurizer:
         return out
 
     def normalize_actions(self, actions: np.ndarray) -> np.ndarray:
-        return (actions - self._action[0]) / self._action[1]
+        """Training targets; with gripper='classify' the gripper channel becomes 1 (close) / 0 (open)."""
+        out = (actions - self._action[0]) / self._action[1]
+        if self.config.model.gripper == "classify":
+            out[..., -1] = (actions[..., -1] > 0).astype(out.dtype)
+        return out
 
-    def unnormalize_actions(self, actions: np.ndarray) -> np.ndarray:
-        return actions * self._action[1] + self._action[0]
+    def unnormalize_actions(self, outputs: np.ndarray) -> np.ndarray:
+        """Model outputs -> env actions; a gripper logit becomes the command +1 (close) / -1 (open)."""
+        actions = outputs * self._action[1] + self._action[0]
+        if self.config.model.gripper == "classify":
+            actions[..., -1] = np.where(outputs[..., -1] > 0, 1.0, -1.0)
+        return actions
 

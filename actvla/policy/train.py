@@ -17,6 +17,7 @@ from typing import Sequence
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from tqdm import tqdm
 
 from actvla.manifest.checkpoints import record_checkpoint
@@ -172,6 +173,20 @@ def _lr_at(step: int, preset: TrainPreset) -> float:
     return preset.lr * 0.5 * (1 + math.cos(math.pi * progress))
 
 
+def chunk_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, preset: TrainPreset) -> torch.Tensor:
+    """Mean L1/L2 over the valid chunk steps; the gripper channel by cross-entropy when it is a logit."""
+    mask = valid.unsqueeze(-1).float()
+    classify = preset.model.gripper == "classify"
+    arm_pred, arm_target = (pred[..., :-1], target[..., :-1]) if classify else (pred, target)
+    err = arm_pred - arm_target
+    err = err.abs() if preset.loss == "l1" else err.square()
+    loss = (err * mask).sum() / (mask.sum() * err.shape[-1])
+    if classify:
+        bce = F.binary_cross_entropy_with_logits(pred[..., -1], target[..., -1], reduction="none")
+        loss = loss + preset.gripper_loss_weight * (bce * valid).sum() / valid.sum()
+    return loss
+
+
 def fit(
     model: ActVlaModel, data: TrainingTensors, preset: TrainPreset, seed: int, progress: bool = True
 ) -> list[float]:
@@ -187,10 +202,7 @@ def fit(
         if preset.obs_noise_std > 0:
             for key in ("proprio", "objects"):
                 inputs[key] = inputs[key] + preset.obs_noise_std * torch.randn(inputs[key].shape, generator=gen)
-        err = model(inputs) - target
-        err = err.abs() if preset.loss == "l1" else err.square()
-        mask = valid.unsqueeze(-1).float()
-        loss = (err * mask).sum() / (mask.sum() * err.shape[-1])
+        loss = chunk_loss(model(inputs), target, valid, preset)
         for group in opt.param_groups:
             group["lr"] = _lr_at(step, preset)
         opt.zero_grad(set_to_none=True)
