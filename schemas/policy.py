@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from datetime import datetime, timezone
-from typing import Literal
+from typing import Sequence, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -102,6 +102,27 @@ def get_preset(name: str) -> TrainPreset:
     if name not in PRESETS:
         raise ValueError(f"unknown training preset {name!r}; choose one of {', '.join(PRESETS)}")
     return PRESETS[name]
+
+
+def with_overrides(preset: TrainPreset, overrides: Sequence[str]) -> TrainPreset:
+    """`preset` with KEY=VALUE overrides (`steps=5000`, `model.position_bands=0`), validated like a preset.
+
+    A variant gets its own checkpoint id (ids hash the whole preset); set `name=...` to tell it apart.
+    """
+    data = preset.model_dump()
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        path = key.strip().split(".")
+        section = data
+        for part in path[:-1]:
+            section = section.get(part) if isinstance(section, dict) else None
+        if not sep or not isinstance(section, dict) or path[-1] not in section:
+            raise ValueError(
+                f"override {item!r} is not KEY=VALUE with a known key; keys: "
+                f"{', '.join(k for k in data if k != 'model')}, model.{', model.'.join(data['model'])}"
+            )
+        section[path[-1]] = value.strip()
+    return TrainPreset.model_validate(data)
 
 
 class DatasetSlice(BaseModel):

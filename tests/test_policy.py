@@ -282,3 +282,15 @@ def test_gripper_is_a_logit_trained_by_cross_entropy_and_executed_as_open_or_clo
     right[..., -1], wrong[..., -1] = torch.tensor([8.0, -8.0]), torch.tensor([-8.0, 8.0])
     valid = torch.ones(1, 2, dtype=torch.bool)
     assert float(chunk_loss(right, t, valid, preset)) < 0.01 < 5 < float(chunk_loss(wrong, t, valid, preset))
+
+
+def test_preset_overrides_are_validated_and_name_the_bad_key():
+    from schemas.policy import with_overrides
+
+    wide = with_overrides(get_preset("default"), ["steps=5000", "model.position_bands=0", "name=wide"])
+    assert (wide.steps, wide.model.position_bands, wide.name) == (5000, 0, "wide")
+    assert wide.model.d_model == get_preset("default").model.d_model
+    with pytest.raises(ValueError, match="known key.*model.position_bands"):
+        with_overrides(get_preset("default"), ["model.bands=3"])
+    with pytest.raises(ValueError, match="steps"):
+        with_overrides(get_preset("default"), ["steps=-1"])
