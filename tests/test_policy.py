@@ -294,3 +294,27 @@ def test_preset_overrides_are_validated_and_name_the_bad_key():
         with_overrides(get_preset("default"), ["model.bands=3"])
     with pytest.raises(ValueError, match="steps"):
         with_overrides(get_preset("default"), ["steps=-1"])
+
+
+def test_training_refuses_synthetic_data_above_parity_or_without_its_originals(tmp_path):
+    from actvla.manifest.episodes import insert_attempts
+    from actvla.policy.train import check_parity
+    from schemas.episode import EpisodeAttempt, Origin, Verdict
+
+    ws = tmp_path / "ws"
+    original, synthetic = ws / "datasets/libero_goal/scripted", ws / "datasets/libero_goal_ood/synthetic"
+
+    def rows(suite, origin, n):
+        return [EpisodeAttempt(episode_uid=f"{suite}-{origin.value}-{k}", suite=suite, task="t", origin=origin, seed=k,
+                               init_state_id=k, success=True, steps=5, step_budget=10, verdict=Verdict.ACCEPTED,
+                               dataset_root=f"datasets/{suite}/{origin.value}", dataset_episode_index=k,
+                               code_version="test", run_id="r") for k in range(n)]
+
+    with open_manifest(ws) as m:
+        insert_attempts(m, rows("libero_goal", Origin.SCRIPTED, 4) + rows("libero_goal_ood", Origin.SYNTHETIC, 4))
+    check_parity(ws, [original.resolve(), synthetic.resolve()], allow_imbalance=False)  # 4 per 4: at parity
+    with pytest.raises(ValueError, match="lacks its base suite's originals.*allow_imbalance"):
+        check_parity(ws, [synthetic.resolve()], allow_imbalance=False)
+    with pytest.raises(ValueError, match="1.00 synthetic episodes per original.*above parity"):
+        check_parity(ws, [original.resolve(), synthetic.resolve()], allow_imbalance=False, limit=0.5)
+    check_parity(ws, [synthetic.resolve()], allow_imbalance=True)

@@ -22,13 +22,15 @@ from tqdm import tqdm
 
 from actvla.manifest.checkpoints import record_checkpoint
 from actvla.manifest.db import open_manifest
-from actvla.manifest.episodes import code_version
+from actvla.manifest.episodes import ORIGINAL_ORIGINS, code_version
 from actvla.policy.actvla_vla.modeling_actvla_vla import ActVlaModel, ActVlaPolicy
 from actvla.policy.checkpoint import read_record, write_checkpoint
 from actvla.policy.data import DatasetFrames, load_frames
 from actvla.policy.featurize import Featurizer, compute_stats, object_poses, proprio_array
 from actvla.policy.tokenizer import WordTokenizer
-from actvla.workspace import checkpoints_dir
+from actvla.manifest.synthesis import synthetic_share
+from actvla.synthesis.plan import base_suite_of
+from actvla.workspace import checkpoints_dir, dataset_root
 from schemas.policy import CheckpointRecord, PolicyConfig, TrainPreset, get_preset
 
 
@@ -40,8 +42,12 @@ def train(
     *,
     progress: bool = True,
     num_threads: int = 1,
+    allow_imbalance: bool = False,
 ) -> CheckpointRecord:
     """Train (or find the already trained) checkpoint of `preset` + `seed` on these datasets.
+
+    A synthetic dataset is only mixed in at parity with its base suite's originals (see
+    `check_parity`) unless `allow_imbalance`.
 
     `num_threads`: torch intra-op threads while training. One thread measured ~6x faster than
     two on this 2-core machine when other work shares the cores (bench/bench_train.py).
@@ -57,6 +63,7 @@ def train(
         raise ValueError("no datasets to train on: pass at least one LeRobot dataset root")
     if len(set(roots)) != len(roots):
         raise ValueError(f"a dataset root is listed twice: {[str(r) for r in roots]}")
+    check_parity(workspace, roots, allow_imbalance)
     datasets = [load_frames(r, preset.model) for r in roots]  # validates features before any work
     for d in datasets:
         if len(d) == 0:
@@ -171,6 +178,34 @@ def _lr_at(step: int, preset: TrainPreset) -> float:
         return preset.lr * (step + 1) / preset.warmup_steps
     progress = (step - preset.warmup_steps) / max(1, preset.steps - preset.warmup_steps)
     return preset.lr * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+PARITY_LIMIT = 1.25  # synthetic episodes per original episode of the base suite a mix may hold
+
+
+def check_parity(workspace: Path, roots: Sequence[Path], allow_imbalance: bool, limit: float = PARITY_LIMIT) -> None:
+    """Refuse original + synthetic mixes the method did not validate: synthetic volume above parity
+    with its base suite's originals, or synthetic data without those originals in the mix."""
+    synthetic = [r for r in roots if r.name == "synthetic"]
+    if not synthetic or allow_imbalance:
+        return
+    with open_manifest(workspace) as manifest:
+        for root in synthetic:
+            ood = root.parent.name
+            base = base_suite_of(manifest, ood)
+            originals = [dataset_root(workspace, base, o.value).resolve() for o in ORIGINAL_ORIGINS] if base else []
+            if not any(o in roots for o in originals):
+                raise ValueError(
+                    f"{root} is synthetic data of {ood} but the mix lacks its base suite's originals "
+                    f"({base or 'unknown base suite'}): add {originals[0] if originals else 'them'} or pass "
+                    "allow_imbalance=True (--allow-imbalance)"
+                )
+            share = synthetic_share(manifest, ood, base)
+            if share is not None and share > limit:
+                raise ValueError(
+                    f"{ood} holds {share:.2f} synthetic episodes per original episode of {base}, above parity "
+                    f"(≤ {limit}): lower the synthesis target or pass allow_imbalance=True (--allow-imbalance)"
+                )
 
 
 def chunk_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, preset: TrainPreset) -> torch.Tensor:

@@ -1,0 +1,127 @@
+"""The headline comparison (the paper's Table 2 on our policy): three arms on one backbone.
+
+    .venv/bin/python bench/headline.py WORKSPACE [--train-preset default] [--episodes 5]
+        [--max-attempts 24] [--workers 2] [--out docs]
+
+WORKSPACE must hold scripted originals of libero_goal and libero_spatial and the reference
+compositions (`actvla compose --suite libero_goal --suite libero_spatial --from-table
+../shared/reference/libero_ood/pairs.csv`). Arms, evaluated on libero_goal (the tasks the
+demonstrator covers), libero_spatial and the two reference OOD suites:
+(a) `original`: trained on the originals; (b) `inference_tli`: the same checkpoint with
+text-latent steering at inference on the OOD suites (in distribution there is nothing to
+steer, so (b) = (a) there); (c) `synthetic`: retrained with the unchanged recipe on
+originals + the accepted steered rollouts of (a). Writes OUT/results.json (the format of the
+synthesis issue) and OUT/headline.md; every stage is the library's own, so a rerun reuses
+every checkpoint, latent, synthetic episode and evaluation already recorded.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from datetime import date
+from pathlib import Path
+
+from actvla.evaluation import evaluate
+from actvla.latents import composition_base_tasks, extract_latents, latents_dir
+from actvla.policy.train import train
+from actvla.sim.suites import load_suite
+from actvla.synthesis import synthesize
+from actvla.workspace import dataset_root
+from schemas.evaluation import EvalPreset, SteeringSpec
+from schemas.synthesis import SynthesisConfig
+
+REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference" / "libero_ood"
+BASE_SUITES = ("libero_goal", "libero_spatial")
+OOD_SUITES = ("libero_goal_ood", "libero_spatial_ood")
+
+
+def covered_tasks(workspace: Path, suite: str) -> list[str]:
+    """The suite's tasks that have originals (the demonstrator covers them)."""
+    import pyarrow.parquet as pq
+
+    tasks = pq.read_table(dataset_root(workspace, suite, "scripted") / "meta" / "tasks.parquet").to_pandas()
+    return sorted(str(t) for t in tasks.index)
+
+
+def success(report) -> dict[str, float]:
+    return {s.suite: s.success_rate for s in report.suites}
+
+
+def main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="bench/headline.py", description=__doc__.split("\n")[0])
+    p.add_argument("workspace", type=Path)
+    p.add_argument("--train-preset", default="default")
+    p.add_argument("--episodes", type=int, default=5, help="evaluation episodes per task (one seed)")
+    p.add_argument("--max-attempts", type=int, default=24, help="synthesis attempt budget per composition")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--out", type=Path, default=Path("docs"))
+    args = p.parse_args(argv)
+    ws = args.workspace
+    eval_preset = EvalPreset(name=f"headline-{args.episodes}", seeds=1, episodes=args.episodes, videos_per_suite=1)
+    originals = [dataset_root(ws, s, "scripted") for s in BASE_SUITES]
+    ood_dirs = [str(REFERENCE / s) for s in OOD_SUITES]
+    ood_tasks = [t.instruction for d in ood_dirs for t in load_suite(d).tasks]
+    in_dist = [t for s in BASE_SUITES for t in covered_tasks(ws, s)]
+
+    def run_eval(checkpoint, suites, tasks, steering=None):
+        return evaluate(ws, checkpoint, suites, tasks, eval_preset, steering, workers=args.workers)
+
+    print("== arm (a): original only", flush=True)
+    ckpt_a = Path(train(ws, originals, args.train_preset).path)
+    arm_a = {**success(run_eval(ckpt_a, list(BASE_SUITES), in_dist)), **success(run_eval(ckpt_a, ood_dirs, ood_tasks))}
+
+    print("== latents + synthesis with (a)", flush=True)
+    extract_latents(ws, ckpt_a, composition_base_tasks(ws, list(OOD_SUITES), ood_tasks))
+    synth_cfg = SynthesisConfig(max_attempts=args.max_attempts, workers=args.workers)
+    synthesis = synthesize(ws, ckpt_a, list(OOD_SUITES), synth_cfg, tasks=ood_tasks)
+    print(synthesis.as_table(), flush=True)
+
+    print("== arm (b): original + steering at inference", flush=True)
+    steering = SteeringSpec(method="latents", latents_file=latents_dir(ws, ckpt_a.name))
+    arm_b = {**{s: arm_a[s] for s in BASE_SUITES}, **success(run_eval(ckpt_a, ood_dirs, ood_tasks, steering))}
+
+    print("== arm (c): original + synthetic, same recipe", flush=True)
+    synthetic = [r for r in (dataset_root(ws, s, "synthetic") for s in OOD_SUITES) if (r / "meta" / "info.json").exists()]
+    if synthetic:
+        ckpt_c = Path(train(ws, originals + synthetic, args.train_preset).path)
+        arm_c = {**success(run_eval(ckpt_c, list(BASE_SUITES), in_dist)), **success(run_eval(ckpt_c, ood_dirs, ood_tasks))}
+    else:
+        print("no synthetic episode was accepted: arm (c) would be arm (a) retrained on the same data; not run")
+        arm_c = {}
+
+    command = "python bench/headline.py " + " ".join(argv)
+    results = {
+        "command": command,
+        "preset": {"train": args.train_preset, "evaluate": eval_preset.model_dump(), "synthesis": synth_cfg.model_dump(
+            include={"mode", "scale", "max_attempts", "workers", "envs_per_worker"})},
+        "date": date.today().isoformat(),
+        "checkpoints": {"original": ckpt_a.name, **({"synthetic": ckpt_c.name} if synthetic else {})},
+        "arms": {"original": arm_a, "inference_tli": arm_b, "synthetic": arm_c},
+        "yield": {c.instruction: c.accepted / c.attempts if c.attempts else 0.0 for c in synthesis.compositions},
+        "yield_counts": {c.instruction: [c.accepted, c.attempts] for c in synthesis.compositions},
+    }
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    (args.out / "headline.md").write_text(headline_markdown(results))
+    print(headline_markdown(results))
+    return 0
+
+
+def headline_markdown(results: dict) -> str:
+    arms = results["arms"]
+    suites = [*BASE_SUITES, *OOD_SUITES]
+    lines = ["| arm | " + " | ".join(suites) + " | average |", "|---" * (len(suites) + 2) + "|"]
+    for arm, scores in arms.items():
+        if not scores:
+            lines.append(f"| {arm} | " + " | ".join("—" for _ in suites) + " | — |")
+            continue
+        cells = [f"{scores[s]:.0%}" for s in suites]
+        lines.append(f"| {arm} | " + " | ".join(cells) + f" | {sum(scores[s] for s in suites) / len(suites):.0%} |")
+    lines += ["", "| composition | accepted / attempts |", "|---|---:|"]
+    lines += [f"| {k} | {a}/{n} |" for k, (a, n) in results["yield_counts"].items()]
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
