@@ -78,8 +78,10 @@ deploy: setup
 run: setup
 	$(PREFECT_ENV) deployments/run.sh '$(DEPLOYMENT)' $(RUN_ARGS)
 
+## RUNNER=threads|processes|dask (and DASK_ADDRESS=tcp://host:8786) picks the steered shards' task runner.
 pipeline: setup
-	$(BIN)/python -m flows.pipeline --preset $(PRESET) --workspace $(WORKSPACE)
+	$(BIN)/python -m flows.pipeline --preset $(PRESET) --workspace $(WORKSPACE) \
+	  $(if $(RUNNER),--runner $(RUNNER)) $(if $(DASK_ADDRESS),--dask-address $(DASK_ADDRESS))
 
 clean-workspace:
 	rm -rf $(WORKSPACE)

@@ -28,6 +28,8 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--dataset", action="append", type=Path, default=[],
                    help="LeRobot dataset root (repeatable); default: every dataset under <workspace>/datasets")
     t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a preset field (repeatable), e.g. steps=5000, model.position_bands=0, name=wide")
 
     e = sub.add_parser("evaluate", help="LIBERO-protocol evaluation of a checkpoint")
     e.add_argument("--suite", action="append", required=True, help="suite name or BDDL directory (repeatable)")
@@ -38,10 +40,12 @@ def _parser() -> argparse.ArgumentParser:
 
     lt = sub.add_parser("latents", help="mean text latents of the base tasks the compositions use")
     lt.add_argument("--ood-suite", action="append", default=None, help="composed suite (repeatable); default: all")
+    lt.add_argument("--task", action="append", default=None, help="composed instruction (repeatable); default: all")
     lt.add_argument("--checkpoint", type=Path, help="checkpoint directory; default: the newest in the manifest")
 
     sy = sub.add_parser("synthesize", help="steered rollouts on composed tasks, filtered and recorded at parity")
     sy.add_argument("--ood-suite", action="append", required=True, help="composed suite, e.g. libero_goal_ood")
+    sy.add_argument("--task", action="append", default=None, help="composed instruction (repeatable); default: all")
     sy.add_argument("--checkpoint", type=Path, help="checkpoint directory; default: the newest in the manifest")
     sy.add_argument("--mode", choices=("add", "replace"), default="add")
     sy.add_argument("--lam", type=int, help="λ in policy queries for every composition; default: declared or searched")
@@ -90,7 +94,10 @@ def _dispatch(args: argparse.Namespace) -> int:
         from actvla.policy.train import train
         from actvla.workspace import dataset_roots
 
-        record = train(args.workspace, args.dataset or dataset_roots(args.workspace), args.preset, args.seed)
+        from schemas.policy import get_preset, with_overrides
+
+        preset = with_overrides(get_preset(args.preset), args.set) if args.set else args.preset
+        record = train(args.workspace, args.dataset or dataset_roots(args.workspace), preset, args.seed)
         print(f"checkpoint {record.checkpoint_id} at {record.path} (sha256 {record.sha256[:12]}, loss {record.final_loss:.4f})")
         return 0
     if args.command == "evaluate":
@@ -106,7 +113,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         from actvla.manifest.checkpoints import newest_checkpoint
 
         checkpoint = args.checkpoint or newest_checkpoint(args.workspace)
-        for r in extract_latents(args.workspace, checkpoint, composition_base_tasks(args.workspace, args.ood_suite)):
+        bases = composition_base_tasks(args.workspace, args.ood_suite, args.task)
+        for r in extract_latents(args.workspace, checkpoint, bases):
             print(f"{r.latent_id}  {r.suite}: {r.instruction}  ({len(r.episodes)} episodes, {r.frames} frames) → {r.path}")
         return 0
     if args.command == "synthesize":
@@ -115,7 +123,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         from schemas.synthesis import SynthesisConfig
 
         cfg = SynthesisConfig(mode=args.mode, lam=args.lam, max_attempts=args.max_attempts, workers=args.workers)
-        report = synthesize(args.workspace, args.checkpoint or newest_checkpoint(args.workspace), args.ood_suite, cfg)
+        checkpoint = args.checkpoint or newest_checkpoint(args.workspace)
+        report = synthesize(args.workspace, checkpoint, args.ood_suite, cfg, tasks=args.task)
         print(report.as_table())
         return 0
     if args.command == "audit":

@@ -75,14 +75,30 @@ def extract_latents(
     return out
 
 
-def composition_base_tasks(workspace: Path, ood_suites: Sequence[str] | None = None) -> list[TaskRef]:
-    """Base tasks (A and B) of the valid compositions of `ood_suites` (None: all): what needs latents."""
+def composition_base_tasks(
+    workspace: Path, ood_suites: Sequence[str] | None = None, tasks: Sequence[str] | None = None
+) -> list[TaskRef]:
+    """Base tasks (A and B) of the valid compositions of `ood_suites` (None: all): what needs latents.
+
+    `tasks` (composed instructions) keeps only those compositions, as `synthesize(tasks=...)` does."""
     with open_manifest(workspace) as manifest:
         comps = [c for s in (ood_suites or [None]) for c in read_compositions(manifest, ood_suite=s, valid_only=True)]
     if not comps:
         wanted = list(ood_suites or ["any suite"])
         raise ValueError(f"no valid compositions of {wanted} in the manifest: run `actvla compose` first")
+    if tasks is not None:
+        comps = select_compositions(comps, tasks)
     return list(dict.fromkeys(ref for c in comps for ref in (c.base_a, c.base_b)))
+
+
+def select_compositions(comps: list, tasks: Sequence[str]) -> list:
+    """The compositions whose instruction is one of `tasks`; a task matching none is an error naming the valid ones."""
+    wanted = list(dict.fromkeys(tasks))
+    missing = [t for t in wanted if t not in {c.instruction for c in comps}]
+    if missing or not wanted:
+        known = sorted({c.instruction for c in comps})
+        raise ValueError(f"no valid composition has the instruction(s) {missing or wanted}; valid ones: {known}")
+    return [c for c in comps if c.instruction in wanted]
 
 
 def _demonstrations(workspace, ref: TaskRef, cfg: LatentConfig, model, cache) -> tuple[DatasetFrames, tuple[int, ...]]:

@@ -65,3 +65,19 @@ deployments:
       workspace: workspace
       cfg: {suites: [libero_goal, libero_spatial, libero_goal_ood, libero_spatial_ood]}
     work_pool: *process_pool
+  - name: default
+    description: "latents stage: mean text latents of the newest checkpoint for the base tasks of every valid composition"
+    entrypoint: flows/latents.py:latents_flow
+    tags: [actvla, stage]
+    parameters:
+      workspace: workspace
+    work_pool: *process_pool
+  - name: default
+    description: "synthesize stage: steered rollouts of libero_goal_ood's compositions up to parity, newest checkpoint; shards on local processes (runner: {kind: dask, address: tcp://...} for a Dask cluster)"
+    entrypoint: flows/synthesize.py:synthesize_flow
+    tags: [actvla, stage]
+    parameters:
+      workspace: workspace
+      stage: {ood_suites: [libero_goal_ood]}
+      runner: {kind: processes}
+    work_pool: *process_pool

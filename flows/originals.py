@@ -24,7 +24,8 @@ def originals(cfg: OriginalsConfig) -> OriginalsReport:
     rollouts = scripted_rollouts.map(unmapped(cfg), tasks, known)
     paths = leftover_staged(cfg, suite) + [p for f in rollouts for p in f.result()]
     run_id = (flow_run.get_id() or "local")[:12]
-    recorded_originals(cfg, suite, paths, run_id)
+    if paths:  # nothing staged (a rerun of a finished stage): leave the dataset untouched
+        recorded_originals(cfg, suite, paths, run_id)
     report = originals_report(cfg, suite, tasks, skipped, run_id)
     create_markdown_artifact(report.as_table(), key=f"originals-{suite.name}".replace("_", "-"))
     return report

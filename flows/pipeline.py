@@ -1,7 +1,12 @@
 """Flow `act-pipeline`: the stages of the method in order, each a subflow.
 
-    originals -> compose -> train -> evaluate   (latents -> synthesize -> retrain: issue 5)
+    originals -> compose -> train -> evaluate
+                                  -> latents -> synthesize -> retrain -> evaluate (retrained)
 
+train/evaluate give the original-only arm; latents of that checkpoint steer the synthesis of
+the composed tasks; retrain is the same recipe on originals + synthetic, evaluated with the
+same protocol. Every stage is idempotent through the manifest (uids, checkpoint ids, cached
+verdicts, reused evaluations and latents, attempt tallies), so a rerun repeats no work.
 Adding a stage is adding its line below (and its section to `schemas.pipeline.PipelineConfig`).
 Without a server: `python -m flows.pipeline --preset smoke` (what `make pipeline` runs).
 """
@@ -17,9 +22,14 @@ from prefect.artifacts import create_markdown_artifact
 from actvla.originals import OriginalsReport
 from flows._runtime import ephemeral_settings
 from flows.compose import compose_flow
+from flows.latents import latents_flow
 from flows.originals import originals
+from flows.synthesize import synthesis_summary, synthesize_flow
 from flows.train import evaluate_flow, train_flow
+from schemas.evaluation import EvaluationReport
 from schemas.pipeline import PRESETS, PipelineConfig, PipelineReport
+from schemas.policy import CheckpointRecord
+from schemas.synthesis import LatentsStage
 
 
 @flow(name="act-pipeline")
@@ -31,15 +41,40 @@ def act_pipeline(config: PipelineConfig = PipelineConfig()) -> PipelineReport:
         recorded = originals(stage.model_copy(update={"workspace": workspace}))
         stages[f"originals {recorded.suite}"] = originals_summary(recorded)
     stages["compose"] = compose_flow(workspace, config.compose).summary()
-    if config.train is not None:
-        checkpoint = train_flow(workspace, config.train)
-        stages["train"] = f"checkpoint {checkpoint.checkpoint_id} (loss {checkpoint.final_loss:.4f})"
+    if config.train is None:  # the later stages need a checkpoint (PipelineConfig refuses them without train)
+        return _report(config, workspace, stages)
+    checkpoint = train_flow(workspace, config.train)
+    stages["train"] = checkpoint_summary(checkpoint)
+    if config.evaluate is not None:
+        stages["evaluate"] = evaluation_summary(evaluate_flow(workspace, config.evaluate, Path(checkpoint.path)))
+    if config.latents is not None:
+        records = latents_flow(workspace, latents_stage(config), Path(checkpoint.path))
+        stages["latents"] = f"{len(records)} base tasks of checkpoint {checkpoint.checkpoint_id}"
+    if config.synthesize is not None:
+        synthesized = synthesize_flow(workspace, config.synthesize, Path(checkpoint.path), config.runner)
+        stages["synthesize"] = synthesis_summary(synthesized)
+    if config.retrain is not None:
+        retrained = train_flow(workspace, config.retrain)
+        same = " (= train: no synthetic episodes to add)" if retrained.checkpoint_id == checkpoint.checkpoint_id else ""
+        stages["retrain"] = checkpoint_summary(retrained) + same
         if config.evaluate is not None:
-            evaluated = evaluate_flow(workspace, config.evaluate, Path(checkpoint.path))
-            stages["evaluate"] = ", ".join(f"{s.suite} {s.success_rate:.0%}" for s in evaluated.suites)
+            evaluated = evaluate_flow(workspace, config.evaluate, Path(retrained.path))
+            stages["evaluate retrained"] = evaluation_summary(evaluated)
+    return _report(config, workspace, stages)
+
+
+def _report(config: PipelineConfig, workspace: Path, stages: dict[str, str]) -> PipelineReport:
     report = PipelineReport(preset=config.preset, workspace=workspace, stages=stages)
     create_markdown_artifact(key="act-pipeline", markdown=report.as_markdown(), description=f"preset {config.preset}")
     return report
+
+
+def latents_stage(config: PipelineConfig) -> LatentsStage:
+    """Latents for the compositions synthesize will steer (every valid one when there is no synthesize)."""
+    synth = config.synthesize
+    if synth is None:
+        return LatentsStage(config=config.latents)
+    return LatentsStage(ood_suites=synth.ood_suites, tasks=synth.tasks, config=config.latents)
 
 
 def originals_summary(report: OriginalsReport) -> str:
@@ -47,12 +82,26 @@ def originals_summary(report: OriginalsReport) -> str:
     return f"{accepted} accepted of {attempts} attempts over {len(report.tasks)} tasks into {report.dataset_root}"
 
 
+def checkpoint_summary(record: CheckpointRecord) -> str:
+    origins = sorted({Path(d.root).name for d in record.datasets})
+    data = f"{record.episodes} episodes of {', '.join(origins)}"
+    return f"checkpoint {record.checkpoint_id} (loss {record.final_loss:.4f}, {data})"
+
+
+def evaluation_summary(report: EvaluationReport) -> str:
+    return ", ".join(f"{s.suite} {s.success_rate:.0%}" for s in report.suites)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m flows.pipeline", description="run act-pipeline without a server")
     p.add_argument("--preset", choices=list(PRESETS), default="default")
     p.add_argument("--workspace", type=Path, default=Path("workspace"))
+    p.add_argument("--runner", choices=["threads", "processes", "dask"], help="task runner of the steered shards")
+    p.add_argument("--dask-address", help="scheduler of an existing Dask cluster (with --runner dask)")
     args = p.parse_args(argv)
-    config = PipelineConfig(preset=args.preset, workspace=args.workspace)
+    runner = {"kind": args.runner or ("dask" if args.dask_address else None), "address": args.dask_address}
+    runner = {k: v for k, v in runner.items() if v is not None}  # the rest comes from the preset
+    config = PipelineConfig(preset=args.preset, workspace=args.workspace, **({"runner": runner} if runner else {}))
     with ephemeral_settings():
         report = act_pipeline(config)
     print(report.as_markdown())

@@ -13,6 +13,8 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from schemas.config import EvaluateConfig, OriginalsConfig, TrainConfig
+from schemas.runner import RunnerConfig
+from schemas.synthesis import LatentConfig, SynthesizeStage
 
 PresetName = Literal["smoke", "default", "paper"]
 
@@ -40,31 +42,66 @@ class ComposeConfig(BaseModel):
 
 
 DEMO_TASKS = ["put the cream cheese in the bowl", "put the bowl on the plate"]  # base tasks A and B of the first composition
+DEMO_COMPOSITION = "put the cream cheese on the plate"
+ORIGINAL_ORIGINS = ["scripted", "ingested"]
+WITH_SYNTHETIC = [*ORIGINAL_ORIGINS, "synthetic"]  # the ACT-VLA arm: the same recipe on originals + synthetic
+STATE_ONLY = {"cameras": []}
 
 # Values each preset puts under the caller's (compose's field defaults are the `default` preset's).
 # `originals` entries name no workspace: they get the pipeline's.
 PRESETS: dict[str, dict[str, Any]] = {
-    # CI, minutes: no new demonstrations, enumerate one suite (6 env validations, ~20 s on 2 cores).
-    "smoke": {"originals": [], "compose": {"suites": ["libero_goal"], "from_table": None}},
-    # the embedded default behind `make demo`: 2 demonstrations of 2 libero_goal tasks, both cameras.
-    "default": {
-        "originals": [{"suite": "libero_goal", "tasks": DEMO_TASKS, "episodes": 2}],
-        "train": {"preset": "smoke"},
+    # CI, minutes: every stage on the first composition, state-only, 1 demonstration per base task,
+    # 1 ten-step evaluation episode per task, synthesis by the scripted driver (the accept path) with
+    # λ fixed (no search) and a 4-attempt budget, shards in the flow's process.
+    "smoke": {
+        "originals": [{"suite": "libero_goal", "tasks": DEMO_TASKS, "episodes": 1, "recording": STATE_ONLY}],
+        "compose": {"suites": ["libero_goal"], "from_table": None},
+        "train": {"preset": "smoke", "origins": ORIGINAL_ORIGINS},
         "evaluate": {
             "suites": ["libero_goal", "libero_goal_ood"],
-            "tasks": [*DEMO_TASKS, "put the cream cheese on the plate"],
+            "tasks": [*DEMO_TASKS, DEMO_COMPOSITION],
+            "preset": {"name": "pipeline-smoke", "seeds": 1, "episodes": 1, "videos_per_suite": 0, "step_budget": 10},
+            "workers": 1,
+        },
+        "latents": {},
+        "synthesize": {
+            "ood_suites": ["libero_goal_ood"],
+            "tasks": [DEMO_COMPOSITION],
+            "config": {"driver": "scripted", "lam": 24, "workers": 1, "envs_per_worker": 2, "max_attempts": 4,
+                       "recording": STATE_ONLY},
+        },
+        "retrain": {"preset": "smoke", "origins": WITH_SYNTHETIC},
+        "runner": {"kind": "threads"},
+    },
+    # the embedded default behind `make demo`: 2 demonstrations of 2 libero_goal tasks, both cameras;
+    # the policy's steered rollouts of the first composition (its declared λ), 16 attempts at most.
+    "default": {
+        "originals": [{"suite": "libero_goal", "tasks": DEMO_TASKS, "episodes": 2}],
+        "train": {"preset": "smoke", "origins": ORIGINAL_ORIGINS},
+        "evaluate": {
+            "suites": ["libero_goal", "libero_goal_ood"],
+            "tasks": [*DEMO_TASKS, DEMO_COMPOSITION],
             "preset": "smoke",
         },
+        "latents": {},
+        "synthesize": {"ood_suites": ["libero_goal_ood"], "tasks": [DEMO_COMPOSITION], "config": {"max_attempts": 16}},
+        "retrain": {"preset": "smoke", "origins": WITH_SYNTHETIC},
+        "runner": {"kind": "processes", "max_workers": 2},
     },
     # the paper's scale and protocol: 50 demonstrations of every supported task of both suites
-    # (as LIBERO ships); the later stages (training, evaluation episodes) will differ here too.
+    # (as LIBERO ships), latents over 20 episodes x 120 frames, synthesis of every composition of
+    # both OOD suites up to parity (400 attempts each at most), retraining with the unchanged recipe.
     "paper": {
         "originals": [{"suite": "libero_goal", "episodes": 50}, {"suite": "libero_spatial", "episodes": 50}],
-        "train": {"preset": "paper"},
+        "train": {"preset": "paper", "origins": ORIGINAL_ORIGINS},
         "evaluate": {
             "suites": ["libero_goal", "libero_spatial", "libero_goal_ood", "libero_spatial_ood"],
             "preset": "paper",
         },
+        "latents": {},
+        "synthesize": {"ood_suites": ["libero_goal_ood", "libero_spatial_ood"]},
+        "retrain": {"preset": "paper", "origins": WITH_SYNTHETIC},
+        "runner": {"kind": "processes"},
     },
 }
 
@@ -87,7 +124,25 @@ class PipelineConfig(BaseModel):
     compose: ComposeConfig = Field(default_factory=ComposeConfig)
     train: TrainConfig | None = Field(default=None, description="behaviour cloning on the originals; null = skip")
     evaluate: EvaluateConfig | None = Field(
-        default=None, description="evaluation of the trained checkpoint; null = skip (needs train)"
+        default=None,
+        description="evaluation of the trained checkpoint, and with the same protocol of the retrained one; "
+        "null = skip (needs train)",
+    )
+    latents: LatentConfig | None = Field(
+        default=None,
+        description="mean text latents of the trained checkpoint for the base tasks of the compositions synthesize "
+        "uses (all valid ones without synthesize); null = skip (needs train)",
+    )
+    synthesize: SynthesizeStage | None = Field(
+        default=None, description="steered rollouts of composed tasks up to parity; null = skip (needs latents)"
+    )
+    retrain: TrainConfig | None = Field(
+        default=None,
+        description="the same recipe on originals + synthetic (origins must name 'synthetic'); null = skip "
+        "(needs synthesize)",
+    )
+    runner: RunnerConfig = Field(
+        default_factory=RunnerConfig, description="task runner of the mapped stages (the steered shards)"
     )
 
     @model_validator(mode="before")
@@ -116,6 +171,18 @@ class PipelineConfig(BaseModel):
                     f"originals[{i}].workspace is {stage.workspace}, the pipeline's is {self.workspace}: "
                     "leave the stage's workspace out (it takes the pipeline's)"
                 )
+        return self
+
+    @model_validator(mode="after")
+    def _each_stage_has_its_input(self) -> PipelineConfig:
+        needs = [("evaluate", "train"), ("latents", "train"), ("synthesize", "latents"), ("retrain", "synthesize")]
+        for stage, before in needs:
+            if getattr(self, stage) is not None and getattr(self, before) is None:
+                raise ValueError(f"{stage} needs {before}: set {before}, or set {stage} to null")
+        if self.retrain is not None and "synthetic" not in self.retrain.origins:
+            raise ValueError(
+                f"retrain.origins is {list(self.retrain.origins)}: it must name 'synthetic' (else it is train again)"
+            )
         return self
 
 

@@ -203,3 +203,23 @@ class SynthesisReport(BaseModel):
             for c in self.compositions
         ]
         return "\n".join(lines)
+
+
+class LatentsStage(BaseModel):
+    """Parameters of the `latents` flow: which compositions' base tasks, and how to average."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    ood_suites: tuple[str, ...] | None = Field(None, description="composed suites; null = every suite composed")
+    tasks: tuple[str, ...] | None = Field(None, description="composed instructions; null = every valid composition")
+    config: LatentConfig = LatentConfig()
+
+
+class SynthesizeStage(BaseModel):
+    """Parameters of the `synthesize` flow: which compositions, and how their rollouts are made."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    ood_suites: tuple[str, ...] = Field(("libero_goal_ood",), min_length=1, description="composed suites")
+    tasks: tuple[str, ...] | None = Field(None, description="composed instructions; null = every valid composition")
+    config: SynthesisConfig = SynthesisConfig()

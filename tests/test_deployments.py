@@ -1,4 +1,4 @@
-"""deployments/: a real Prefect server and process worker run `act-pipeline/smoke` end to end.
+"""deployments/: a real Prefect server and process worker run `act-pipeline/smoke` (every stage) end to end.
 
 The module starts the server (own PREFECT_HOME, a free port on 127.0.0.1) and the worker
 through the same scripts `make server` / `make worker` / `make deploy` / `make run` use, and
@@ -26,7 +26,7 @@ from schemas.pipeline import PRESETS, PipelineConfig
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOYMENTS = ROOT / "deployments"
 SERVER_READY_S = 180  # measured 11-35 s on 2 busy cores
-RUN_TIMEOUT_S = 300  # the smoke run took ~40 s from submission to Completed
+RUN_TIMEOUT_S = 600  # the smoke run (every stage) took ~2 min from submission to Completed on 2 busy cores
 
 
 def _deployments() -> list[dict]:
@@ -41,7 +41,8 @@ def test_prefect_yaml_has_a_deployment_per_preset_and_per_stage_on_the_process_p
         assert d["work_pool"]["name"] == "actvla-process"
         if flow.name == "act-pipeline":
             assert PipelineConfig.model_validate(d["parameters"]["config"]).preset == d["name"]
-    stages = {"originals/default", "compose/default", "train/default", "evaluate/default"}
+    stages = {"originals/default", "compose/default", "train/default", "evaluate/default", "latents/default",
+              "synthesize/default"}
     assert names == {*(f"act-pipeline/{p}" for p in PRESETS), *stages}
 
 
@@ -114,7 +115,7 @@ def prefect_stack(tmp_path_factory):
             _stop(proc)
 
 
-def test_smoke_deployment_runs_on_the_worker_and_records_compositions(prefect_stack, tmp_path):
+def test_smoke_deployment_runs_every_stage_on_the_worker(prefect_stack, tmp_path):
     env, base = prefect_stack
     workspace = tmp_path / "ws"
     config = json.dumps({"preset": "smoke", "workspace": str(workspace)})
@@ -126,9 +127,18 @@ def test_smoke_deployment_runs_on_the_worker_and_records_compositions(prefect_st
 
     with open_manifest(workspace, read_only=True) as m:
         rows = read_compositions(m)
+        count = lambda sql: m.con.execute(sql).fetchone()[0]  # noqa: E731
+        scripted = count("SELECT count(*) FROM episodes WHERE origin = 'scripted' AND verdict = 'accepted'")
+        synthetic = count("SELECT count(*) FROM episodes WHERE origin = 'synthetic' AND verdict = 'accepted'")
+        provenance = count("SELECT count(*) FROM synthetic_episodes")
+        checkpoints, latents = count("SELECT count(*) FROM checkpoints"), count("SELECT count(*) FROM latents")
+        evaluated = count("SELECT count(DISTINCT checkpoint_sha256) FROM evaluations")
     valid = [r for r in rows if r.verdict.value == "valid"]
     assert valid and {(r.base_a.suite, r.base_b.suite) for r in rows} == {("libero_goal", "libero_goal")}
     assert all(r.bddl_path.is_file() for r in valid)
+    # originals of both base tasks, their latents, accepted synthetic episodes, two checkpoints, both evaluated
+    assert (scripted, latents, checkpoints, evaluated) == (2, 2, 2, 2)
+    assert 1 <= synthetic <= provenance <= 4
     assert f"compose: {len(rows)} compositions: {len(valid)} valid" in worker_log  # the stage logged through Prefect
 
 

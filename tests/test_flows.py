@@ -1,34 +1,30 @@
-"""act-pipeline, its presets and the compose flow, on Prefect's test harness (a temporary server, no worker)."""
+"""act-pipeline, its presets and its stage flows, on Prefect's test harness (a temporary server, no worker).
+
+The smoke preset runs every stage for real (scripted demonstrations, compose, a smoke policy,
+evaluation, latents, synthesis by the scripted driver, retraining); a second run in the same
+workspace must repeat no work.
+"""
 from __future__ import annotations
 
+import hashlib
+import json
 from pathlib import Path
 
 import pytest
 from prefect.client.orchestration import get_client
 from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey
 from prefect.exceptions import ParameterTypeError
-from prefect.settings import PREFECT_HOME, PREFECT_SERVER_ANALYTICS_ENABLED, temporary_settings
-from prefect.testing.utilities import prefect_test_harness
 from pydantic import ValidationError
 
 from actvla.manifest import open_manifest
 from actvla.manifest.compositions import read_compositions
-from actvla.manifest.episodes import accepted_count
-from flows.compose import compose_flow
 from flows.pipeline import act_pipeline
-from schemas.episode import Origin
-from schemas.pipeline import ComposeConfig, PipelineConfig
+from schemas.pipeline import DEMO_COMPOSITION, DEMO_TASKS, ComposeConfig, PipelineConfig
+from schemas.runner import RunnerConfig
 
-CHEESE = "put the cream cheese in the bowl"
-
-
-@pytest.fixture(scope="module")
-def prefect_harness(tmp_path_factory):
-    """One temporary Prefect server for this module (~20-30 s to start on 2 cores)."""
-    home = tmp_path_factory.mktemp("prefect-home")
-    with temporary_settings({PREFECT_HOME: home, PREFECT_SERVER_ANALYTICS_ENABLED: False}):
-        with prefect_test_harness(server_startup_timeout=180):
-            yield
+CHEESE, BOWL = DEMO_TASKS
+STAGES = ["originals libero_goal", "compose", "train", "evaluate", "latents", "synthesize", "retrain",
+          "evaluate retrained"]
 
 
 # -- presets (no server) -----------------------------------------------------------------
@@ -37,8 +33,20 @@ def test_presets_fill_what_the_caller_leaves_out():
     assert PipelineConfig().compose == ComposeConfig(suites=("libero_goal", "libero_spatial"), from_table="reference")
     assert [(o.suite, o.episodes, o.workspace) for o in PipelineConfig().originals] == [("libero_goal", 2, Path("workspace"))]
     smoke = PipelineConfig(preset="smoke", workspace="/tmp/ws")
-    assert smoke.compose == ComposeConfig(suites=("libero_goal",), from_table=None) and smoke.originals == ()
-    assert smoke.workspace == Path("/tmp/ws")
+    assert smoke.compose == ComposeConfig(suites=("libero_goal",), from_table=None) and smoke.workspace == Path("/tmp/ws")
+    assert [(o.suite, o.tasks, o.episodes, o.recording.cameras) for o in smoke.originals] == [
+        ("libero_goal", (CHEESE, BOWL), 1, ())
+    ]
+    # smoke synthesizes with the scripted driver (the accept path), λ fixed, the originals' state-only features
+    synth = smoke.synthesize.config
+    assert (synth.driver, synth.lam, synth.recording) == ("scripted", 24, smoke.originals[0].recording)
+    assert smoke.synthesize.tasks == (DEMO_COMPOSITION,) and smoke.runner == RunnerConfig(kind="threads")
+    for name in ("smoke", "default", "paper"):  # retraining: the same recipe, originals + synthetic
+        config = PipelineConfig(preset=name)
+        assert config.retrain.preset == config.train.preset and "synthetic" in config.retrain.origins
+        assert "synthetic" not in config.train.origins and config.latents is not None
+        assert name == "smoke" or config.synthesize.config.driver == "policy"
+    assert PipelineConfig(preset="paper").synthesize.ood_suites == ("libero_goal_ood", "libero_spatial_ood")
     paper = PipelineConfig(preset="paper", workspace="/tmp/ws")
     assert [(o.suite, o.episodes, o.workspace) for o in paper.originals] == [
         ("libero_goal", 50, Path("/tmp/ws")),
@@ -64,6 +72,10 @@ def test_presets_fill_what_the_caller_leaves_out():
             {"workspace": "/a", "originals": [{"suite": "libero_goal", "workspace": "/b"}]},
             r"originals\[0\].workspace is /b, the pipeline's is /a: leave the stage's workspace out",
         ),
+        ({"preset": "smoke", "latents": None}, "synthesize needs latents: set latents, or set synthesize to null"),
+        ({"preset": "smoke", "retrain": {"origins": ["scripted"]}}, "retrain.origins .* must name 'synthetic'"),
+        ({"preset": "smoke", "runner": {"kind": "threads", "address": "tcp://h:8786"}}, "it needs kind 'dask'"),
+        ({"preset": "smoke", "synthesize": {"config": {"driver": "magic"}}}, "driver\n  Input should be 'policy'"),
     ],
 )
 def test_bad_pipeline_config_names_the_problem(data, message):
@@ -72,41 +84,92 @@ def test_bad_pipeline_config_names_the_problem(data, message):
 
 
 # -- flows on a temporary server -----------------------------------------------------------
-def test_pipeline_records_originals_then_compositions_and_a_rerun_repeats_no_validation(prefect_harness, tmp_path):
-    workspace = tmp_path / "ws"
-    one_demo = {"suite": "libero_goal", "tasks": [CHEESE], "episodes": 1, "recording": {"cameras": []}}
-    one_short_episode = {"name": "test", "seeds": 1, "episodes": 1, "videos_per_suite": 0, "step_budget": 10}
-    report = act_pipeline(config={
-        "preset": "smoke", "workspace": str(workspace), "originals": [one_demo], "train": {"preset": "smoke"},
-        "evaluate": {"suites": ["libero_goal"], "tasks": [CHEESE], "preset": one_short_episode, "workers": 1},
-    })
+TABLES = ("episodes", "synthetic_episodes", "lambda_probes", "checkpoints", "latents", "evaluations",
+          "evaluation_episodes", "compositions")
 
-    assert report.preset == "smoke" and report.workspace == workspace
-    assert list(report.stages) == ["originals libero_goal", "compose", "train", "evaluate"]
-    assert report.stages["evaluate"] == "libero_goal 0%"  # a 30-step smoke policy in 10 steps: trained, not competent
-    with open_manifest(workspace, read_only=True) as m:
-        (checkpoint_sha,) = m.con.execute("SELECT sha256 FROM checkpoints").fetchone()
-        evaluated = m.con.execute("SELECT checkpoint_sha256, task, episodes FROM evaluations").fetchall()
-    assert evaluated == [(checkpoint_sha, CHEESE, 1)]
-    assert report.stages["originals libero_goal"].startswith("1 accepted of 1 attempts over 1 tasks")
-    with open_manifest(workspace, read_only=True) as m:
-        assert accepted_count(m, "libero_goal", CHEESE, Origin.SCRIPTED) == 1
-        rows = read_compositions(m)
-    valid = [r for r in rows if r.verdict.value == "valid"]
-    assert rows and valid and len(valid) < len(rows)
-    assert {(r.base_a.suite, r.base_b.suite, r.source.value) for r in rows} == {("libero_goal", "libero_goal", "enumerated")}
-    assert all(r.bddl_path.is_file() and r.bddl_path.parent == workspace / "compositions" / r.ood_suite for r in valid)
-    assert report.stages["compose"].startswith(f"{len(rows)} compositions: {len(valid)} valid")
 
+def _counts(workspace: Path) -> dict[str, int]:
+    with open_manifest(workspace, read_only=True) as m:
+        return {t: m.con.execute(f"SELECT count(*) FROM {t}").fetchone()[0] for t in TABLES}
+
+
+def _files(root: Path) -> dict[str, tuple[str, int]]:
+    """Every file under root with its sha256 and mtime (a rewrite of the same bytes still moves the mtime)."""
+    return {str(p.relative_to(root)): (hashlib.sha256(p.read_bytes()).hexdigest(), p.stat().st_mtime_ns)
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _artifacts(*keys: str) -> dict[str, list]:
+    """The artifacts of these keys, oldest first, by key."""
     with get_client(sync_client=True) as client:
-        (artifact,) = client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=["compose"])))
-    assert all(f"| {r.instruction} |" in artifact.data for r in valid)
+        found = client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=list(keys))))
+    by_key: dict[str, list] = {k: [] for k in keys}
+    for a in sorted(found, key=lambda a: a.created):
+        by_key[a.key].append(a)
+    return by_key
 
-    again = compose_flow(workspace, PipelineConfig(preset="smoke").compose)
-    assert again.validated == 0
-    assert {c.composition_id: c for c in again.compositions} == {r.composition_id: r for r in rows}
+
+def test_smoke_pipeline_runs_every_stage_and_a_rerun_repeats_no_work(prefect_harness, tmp_path):
+    workspace = tmp_path / "ws"
+    config = {"preset": "smoke", "workspace": str(workspace)}
+    report = act_pipeline(config=config)
+
+    assert report.preset == "smoke" and report.workspace == workspace and list(report.stages) == STAGES
     with open_manifest(workspace, read_only=True) as m:
-        assert len(read_compositions(m)) == len(rows)
+        q = lambda sql: m.con.execute(sql).fetchall()  # noqa: E731
+        originals = q("SELECT task, verdict FROM episodes WHERE origin = 'scripted' ORDER BY task")
+        synthetic = q("""SELECT e.suite, e.task, e.verdict, e.dataset_root, s.lam, s.checkpoint_sha256
+                         FROM episodes e JOIN synthetic_episodes s USING (episode_uid)""")
+        checkpoints = q("SELECT sha256, datasets FROM checkpoints ORDER BY created_at")
+        latents = q("SELECT instruction, checkpoint_sha256 FROM latents ORDER BY instruction")
+        evaluated = q("SELECT checkpoint_sha256, suite, task, episodes FROM evaluations ORDER BY ALL")
+        compositions = read_compositions(m)
+    assert originals == [(BOWL, "accepted"), (CHEESE, "accepted")]
+    (original, original_data), (retrained, retrained_data) = checkpoints
+    datasets = lambda data: [Path(d["root"]).relative_to(workspace).as_posix() for d in json.loads(data)]  # noqa: E731
+    assert datasets(original_data) == ["datasets/libero_goal/scripted"]
+    assert datasets(retrained_data) == ["datasets/libero_goal/scripted", "datasets/libero_goal_ood/synthetic"]
+    assert latents == [(BOWL, original), (CHEESE, original)]  # the base tasks of the composition, original arm
+    # the scripted driver's attempts on the composed task, steered with the original checkpoint's latents
+    accepted = [r for r in synthetic if r[2] == "accepted"]
+    assert 1 <= len(accepted) <= len(synthetic) <= 4  # parity target: 1 original per base task; budget 4
+    assert {r[:2] for r in synthetic} == {("libero_goal_ood", DEMO_COMPOSITION)}
+    assert {r[4:] for r in synthetic} == {(24, original)}
+    assert {r[3] for r in accepted} == {"datasets/libero_goal_ood/synthetic"}
+    # both arms evaluated with the same protocol: 1 episode of each of the 3 tasks
+    tasks = {("libero_goal", CHEESE), ("libero_goal", BOWL), ("libero_goal_ood", DEMO_COMPOSITION)}
+    assert sorted(evaluated) == sorted((sha, s, t, 1) for sha in (original, retrained) for s, t in tasks)
+
+    arts = _artifacts("compose", "latents", "evaluation", "evaluation-tasks", "evaluation-progress", "synthesis-yield",
+                      "synthesis-progress", "parity", "act-pipeline")
+    assert all(f"| {c.instruction} |" in arts["compose"][0].data for c in compositions if c.verdict.value == "valid")
+    assert {r["base task"] for r in json.loads(arts["latents"][0].data)} == {BOWL, CHEESE}
+    (yields,) = [json.loads(a.data) for a in arts["synthesis-yield"]]
+    assert [(y["composition"], y["accepted"], y["attempts"], y["stopped"]) for y in yields] == [
+        (DEMO_COMPOSITION, len(accepted), len(synthetic), "target")
+    ]
+    (parity,) = [json.loads(a.data) for a in arts["parity"]]
+    assert parity == [{"suite": "libero_goal", "original accepted": 2, "synthetic accepted": len(accepted),
+                       "ratio": round(len(accepted) / 2, 3)}]
+    assert [a.data for a in arts["synthesis-progress"]] == [100.0]  # target reached
+    assert [a.data for a in arts["evaluation-progress"]] == [100.0, 100.0]  # one per arm
+    for markdown, table in zip(arts["evaluation"], arts["evaluation-tasks"]):
+        plot = markdown.data.split("Bar plot: `")[1].split("`")[0]
+        assert Path(plot).is_file() and Path(plot).name == "success.png" and "## Per task" in markdown.data
+        assert {(r["suite"], r["task"]) for r in json.loads(table.data)} == tasks
+    assert "| synthesize |" in arts["act-pipeline"][0].data
+
+    counts = _counts(workspace)
+    files = {d: _files(workspace / d) for d in ("datasets", "checkpoints", "latents")}
+    again = act_pipeline(config=config)
+
+    assert list(again.stages) == STAGES and "0 BDDL files validated" in again.stages["compose"]
+    assert again.stages["synthesize"] == report.stages["synthesize"]
+    assert _counts(workspace) == counts  # no episode, attempt, checkpoint, latents or evaluation row added
+    assert {d: _files(workspace / d) for d in files} == files  # no dataset, checkpoint or latents file rewritten
+    progress = _artifacts("evaluation-progress", "synthesis-progress")
+    assert [a.description for a in progress["evaluation-progress"][2:]] == ["done: 0 episodes run, the rest reused"] * 2
+    assert progress["synthesis-progress"][1].description.endswith("(finished after 0 rounds)")
 
 
 def test_flow_refuses_parameters_that_do_not_validate(prefect_harness):

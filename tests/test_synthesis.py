@@ -122,6 +122,7 @@ def test_lockstep_batch_acts_like_one_env_rollouts_and_replays(base):
 def test_scripted_driver_accepts_and_records_at_parity(ws):
     checkpoint = checkpoint_of(ws)
     assert composition_base_tasks(ws, ["libero_goal_ood"]) == [TaskRef(suite="libero_goal", instruction=t) for t in (TASK_A, TASK_B)]
+    assert composition_base_tasks(ws, ["libero_goal_ood"], [OOD_TASK]) == composition_base_tasks(ws, ["libero_goal_ood"])
     report = synthesize(ws, checkpoint, ["libero_goal_ood"], SynthesisConfig(max_attempts=6, **SCRIPTED), progress=False)
     (outcome,) = report.compositions
     # parity target = the base suite's accepted originals per task (1); the first round (2 envs) may overshoot it
@@ -197,6 +198,8 @@ def test_bad_input_is_refused_before_any_rollout(ws, tmp_path):
     with pytest.raises(ValueError, match="λ search needs 8 × 4 attempts"):
         synthesize(ws, checkpoint, ["search_ood"], SynthesisConfig(target_per_composition=1, max_attempts=10,
                                                                    **SCRIPTED), progress=False)
+    with pytest.raises(ValueError, match=r"no valid composition has the instruction\(s\) \['juggle'\]; valid ones: \["):
+        synthesize(ws, checkpoint, ["libero_goal_ood"], cfg, tasks=["juggle"], progress=False)
     with pytest.raises(ValueError, match="no composed suite 'nowhere_ood'.*actvla compose"):
         synthesize(ws, checkpoint, ["nowhere_ood"], SynthesisConfig(**SCRIPTED), progress=False)
     other = train(ws, [ws / "datasets" / "libero_goal" / "scripted"], "smoke", seed=1, progress=False)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import uuid
 from collections import defaultdict
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 from tqdm import tqdm
 
@@ -89,8 +89,12 @@ def evaluate(
     *,
     workers: int = 2,
     progress: bool = True,
+    on_episode: Callable[[int, int], None] | None = None,
 ) -> EvaluationReport:
     """Evaluate a checkpoint on suites (LIBERO names, composed suite names or BDDL dirs).
+
+    `on_episode(done, total)` is called after every episode run (not for reused evaluations),
+    e.g. to report progress to an orchestrator.
 
     `workers` > 1 starts spawned processes: a calling script needs the usual
     `if __name__ == "__main__":` guard, and daemonic callers (Dask workers) must pass 1.
@@ -117,7 +121,7 @@ def evaluate(
     reused, units = _plan(workspace, record, selection, preset, steering, task_steering)
     run_dir = evaluations_dir(workspace) / run_id
     run_dir.mkdir(parents=True)
-    done = _run_units(workspace, units, setup, workers, run_id, run_dir, record, preset, progress)
+    done = _run_units(workspace, units, setup, workers, run_id, run_dir, record, preset, progress, on_episode)
 
     rows = [*reused, *(row for row, _ in done.values())]
     videos, mismatches = _videos(selection, done, preset, run_dir)
@@ -175,13 +179,13 @@ def _plan(workspace, record: CheckpointRecord, selection, preset: EvalPreset, sp
     return reused, units
 
 
-def _run_units(workspace, units, setup, workers, run_id, run_dir, record, preset, progress):
+def _run_units(workspace, units, setup, workers, run_id, run_dir, record, preset, progress, on_episode=None):
     """Run every job; each (task, seed) goes to the manifest as soon as its episodes are in."""
     by_job = {(u.jobs[0].task.suite, u.jobs[0].task.instruction, u.jobs[0].seed): u for u in units}
     done: dict[str, tuple[TaskEvaluation, _Unit]] = {}
     jobs = [j for u in units for j in u.jobs]
     bar = tqdm(total=len(jobs), desc="evaluate episodes", unit="ep", disable=not progress)
-    successes = 0
+    successes = finished = 0  # finished: tqdm's own count stays 0 while it is disabled
     try:
         for job, traj in run_episodes(jobs, setup, workers):
             unit = by_job[(job.task.suite, job.task.instruction, job.seed)]
@@ -190,6 +194,9 @@ def _run_units(workspace, units, setup, workers, run_id, run_dir, record, preset
             successes += traj.success
             bar.update(1)
             bar.set_postfix(success=f"{successes}/{bar.n}")
+            finished += 1
+            if on_episode is not None:
+                on_episode(finished, len(jobs))
             if len(unit.trajectories) == len(unit.jobs):
                 row = _row(unit, run_id, record, preset)
                 with open_manifest(workspace) as manifest:

@@ -14,7 +14,7 @@ import math
 from pathlib import Path
 from typing import Sequence
 
-from actvla.latents import latents_for
+from actvla.latents import latents_for, select_compositions
 from actvla.manifest.compositions import read_compositions
 from actvla.manifest.db import Manifest, open_manifest
 from actvla.manifest.episodes import ORIGINAL_ORIGINS, default_base_suite
@@ -28,21 +28,29 @@ _ORIGINALS = [o.value for o in ORIGINAL_ORIGINS]
 
 def plan_compositions(
     workspace: Path, checkpoint_sha256: str, ood_suites: Sequence[str], cfg: SynthesisConfig,
-    policy_shape: tuple[int, int, int] | None,
+    policy_shape: tuple[int, int, int] | None, tasks: Sequence[str] | None = None,
 ) -> list[CompositionPlan]:
-    """One plan per valid composition of each OOD suite; `policy_shape` = (n_layers, text_len, d) to check T against."""
+    """One plan per valid composition of each OOD suite (of those named in `tasks`, composed instructions,
+    when given); `policy_shape` = (n_layers, text_len, d) to check T against."""
     if not ood_suites:
         raise ValueError("no OOD suites to synthesize: name at least one composed suite (e.g. libero_goal_ood)")
     drafts = []
     with open_manifest(workspace) as m:
+        by_suite = {}
         for suite in dict.fromkeys(ood_suites):
             if not compositions_dir(workspace, suite).is_dir():
                 raise ValueError(
                     f"no composed suite {suite!r} at {compositions_dir(workspace, suite)}: run `actvla compose` first"
                 )
-            comps = [c for c in read_compositions(m, ood_suite=suite, valid_only=True) if c.instruction]
-            if not comps:
+            by_suite[suite] = [c for c in read_compositions(m, ood_suite=suite, valid_only=True) if c.instruction]
+            if not by_suite[suite]:
                 raise ValueError(f"the manifest has no valid compositions of {suite!r}: run `actvla compose` for it first")
+        if tasks is not None:
+            chosen = {c.composition_id for c in select_compositions([c for cs in by_suite.values() for c in cs], tasks)}
+            by_suite = {s: [c for c in cs if c.composition_id in chosen] for s, cs in by_suite.items()}
+        for suite, comps in by_suite.items():
+            if not comps:
+                continue
             target = cfg.target_per_composition or originals_per_task(m, suite)
             for c in comps:
                 if c.lambda_policy_queries is not None and c.lambda_policy_queries <= 0:

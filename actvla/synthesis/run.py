@@ -44,9 +44,10 @@ ShardMapper = Callable[[list[ShardJob]], Iterable[ShardResult]]
 
 def synthesize(
     workspace: Path, checkpoint_dir: Path, ood_suites: Sequence[str], cfg: SynthesisConfig = SynthesisConfig(),
-    *, progress: bool = True, map_shards: ShardMapper | None = None,
+    *, progress: bool = True, map_shards: ShardMapper | None = None, tasks: Sequence[str] | None = None,
 ) -> SynthesisReport:
-    """Generate, filter and record synthetic demonstrations for every valid composition of `ood_suites`.
+    """Generate, filter and record synthetic demonstrations for every valid composition of `ood_suites`
+    (only those whose instruction is in `tasks`, when given).
 
     Shards run through `map_shards(jobs) -> results` when given (e.g. a Prefect flow mapping a task
     over `run_shard` on its process or Dask task runner); by default over `cfg.workers` spawned
@@ -57,7 +58,7 @@ def synthesize(
     checkpoint_dir = Path(checkpoint_dir).resolve()
     record = read_record(checkpoint_dir)
     policy = load_policy(checkpoint_dir)  # refuses altered weights or a config the code does not know
-    plans = plan_compositions(workspace, record.sha256, ood_suites, cfg, _shape(policy))
+    plans = plan_compositions(workspace, record.sha256, ood_suites, cfg, _shape(policy), tasks)
     _check_policy_fits(policy, plans, cfg)
     lams = {p.composition_id: fixed_lambda(p, cfg) for p in plans}
     if None in lams.values() and cfg.probe_attempts * len(cfg.lam_candidates) > cfg.max_attempts:
