@@ -30,6 +30,8 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a preset field (repeatable), e.g. steps=5000, model.position_bands=0, name=wide")
+    t.add_argument("--allow-imbalance", action="store_true",
+                   help="mix in synthetic data above parity with (or without) its base suite's originals")
 
     e = sub.add_parser("evaluate", help="LIBERO-protocol evaluation of a checkpoint")
     e.add_argument("--suite", action="append", required=True, help="suite name or BDDL directory (repeatable)")
@@ -97,7 +99,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         from schemas.policy import get_preset, with_overrides
 
         preset = with_overrides(get_preset(args.preset), args.set) if args.set else args.preset
-        record = train(args.workspace, args.dataset or dataset_roots(args.workspace), preset, args.seed)
+        record = train(args.workspace, args.dataset or dataset_roots(args.workspace), preset, args.seed,
+                       allow_imbalance=args.allow_imbalance)
         print(f"checkpoint {record.checkpoint_id} at {record.path} (sha256 {record.sha256[:12]}, loss {record.final_loss:.4f})")
         return 0
     if args.command == "evaluate":

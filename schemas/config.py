@@ -49,6 +49,10 @@ class TrainConfig(BaseModel):
         default=("scripted", "ingested"),
         description="which of the workspace's datasets to train on (add 'synthetic' for the ACT-VLA arm)",
     )
+    allow_imbalance: bool = Field(
+        default=False,
+        description="train on synthetic data above parity with (or without) its base suite's originals",
+    )
 
 
 class EvaluateConfig(BaseModel):

@@ -15,4 +15,4 @@ from schemas.policy import CheckpointRecord
 def trained_checkpoint(workspace: Path, cfg: TrainConfig) -> CheckpointRecord:
     """Train on the workspace's datasets of the configured origins (or find the identical checkpoint)."""
     roots = dataset_roots(workspace, cfg.origins)
-    return train(workspace, roots, cfg.preset, cfg.seed, progress=False)
+    return train(workspace, roots, cfg.preset, cfg.seed, progress=False, allow_imbalance=cfg.allow_imbalance)
