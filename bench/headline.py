@@ -29,6 +29,7 @@ from actvla.sim.suites import load_suite
 from actvla.synthesis import synthesize
 from actvla.workspace import dataset_root
 from schemas.evaluation import EvalPreset, SteeringSpec
+from schemas.recording import RecordingConfig
 from schemas.synthesis import SynthesisConfig
 
 REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference" / "libero_ood"
@@ -42,6 +43,12 @@ def covered_tasks(workspace: Path, suite: str) -> list[str]:
 
     tasks = pq.read_table(dataset_root(workspace, suite, "scripted") / "meta" / "tasks.parquet").to_pandas()
     return sorted(str(t) for t in tasks.index)
+
+
+def recording_of(root: Path) -> RecordingConfig:
+    """Synthetic episodes are recorded like the originals: state-only originals, state-only synthetic."""
+    features = json.loads((root / "meta" / "info.json").read_text())["features"]
+    return RecordingConfig() if any(k.startswith("observation.images.") for k in features) else RecordingConfig(cameras=())
 
 
 def success(report) -> dict[str, float]:
@@ -73,7 +80,7 @@ def main(argv: list[str]) -> int:
 
     print("== latents + synthesis with (a)", flush=True)
     extract_latents(ws, ckpt_a, composition_base_tasks(ws, list(OOD_SUITES), ood_tasks))
-    synth_cfg = SynthesisConfig(max_attempts=args.max_attempts, workers=args.workers)
+    synth_cfg = SynthesisConfig(max_attempts=args.max_attempts, workers=args.workers, recording=recording_of(originals[0]))
     synthesis = synthesize(ws, ckpt_a, list(OOD_SUITES), synth_cfg, tasks=ood_tasks)
     print(synthesis.as_table(), flush=True)
 
