@@ -53,6 +53,7 @@ def _parser() -> argparse.ArgumentParser:
     sy.add_argument("--lam", type=int, help="λ in policy queries for every composition; default: declared or searched")
     sy.add_argument("--max-attempts", type=int, default=400, help="attempt budget per composition")
     sy.add_argument("--workers", type=int, default=2)
+    sy.add_argument("--no-cameras", action="store_true", help="record state-only episodes (for state-only originals)")
 
     a = sub.add_parser("audit", help="parity and per-task episode counts from the manifest")
     a.add_argument("--json", action="store_true", help="machine-readable output")
@@ -123,9 +124,12 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "synthesize":
         from actvla.manifest.checkpoints import newest_checkpoint
         from actvla.synthesis import synthesize
+        from schemas.recording import RecordingConfig
         from schemas.synthesis import SynthesisConfig
 
-        cfg = SynthesisConfig(mode=args.mode, lam=args.lam, max_attempts=args.max_attempts, workers=args.workers)
+        recording = RecordingConfig(cameras=()) if args.no_cameras else RecordingConfig()
+        cfg = SynthesisConfig(mode=args.mode, lam=args.lam, max_attempts=args.max_attempts, workers=args.workers,
+                              recording=recording)
         checkpoint = args.checkpoint or newest_checkpoint(args.workspace)
         report = synthesize(args.workspace, checkpoint, args.ood_suite, cfg, tasks=args.task)
         print(report.as_table())

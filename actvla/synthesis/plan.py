@@ -100,7 +100,8 @@ def check_same_recording(workspace: Path, suite: str, recording: RecordingConfig
             raise ValueError(
                 f"the originals at {info.parent.parent} have camera features {sorted(have) or 'none'} "
                 f"({_describe(have)}) but this synthesis would record {sorted(want) or 'none'} ({_describe(want)}): "
-                "pass SynthesisConfig(recording=...) equal to the originals' recording config"
+                "pass SynthesisConfig(recording=...) equal to the originals' recording config "
+                "(`actvla synthesize --no-cameras` for state-only originals)"
             )
 
 
