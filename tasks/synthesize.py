@@ -1,9 +1,10 @@
 """Prefect side of the synthesis stage: the `steered-shard` task and the glue around actvla.synthesis.
 
-`synthesize` (actvla) owns the rounds, the manifest and the recording; it runs in the flow's
-process. Each round's ShardJobs go through `ShardFanOut`, which maps `steered-shard` over
-them with `.map`, so the shards run wherever the flow's task runner puts them (threads,
-local processes, a Dask cluster), and moves a progress artifact as shards finish. The
+`synthesize` (actvla) owns the rounds and the manifest; it runs in the flow's process. Each
+round's ShardJobs go through `ShardFanOut`, which maps `steered-shard` over them with `.map`,
+so the shards (rollout + the predicate-within-budget filter) run wherever the flow's task
+runner puts them (threads, local processes, a Dask cluster), and moves a progress artifact as
+shards finish; then the `synthetic-episodes` task records the round to Parquet. The
 staging directory and the manifest are the cache: a rerun skips every staged or recorded
 attempt, so no Prefect result cache is used.
 """
@@ -21,9 +22,10 @@ from prefect.futures import as_completed
 from actvla.manifest.db import open_manifest
 from actvla.manifest.synthesis import attempt_tallies
 from actvla.policy.checkpoint import read_record
-from actvla.synthesis import run_shard, synthesize
+from actvla.synthesis import record_synthetic, run_shard, synthesize
 from actvla.synthesis.plan import plan_compositions
 from actvla.synthesis.worker import ShardResult
+from schemas.recording import RecordingConfig
 from schemas.synthesis import CompositionPlan, ShardJob, SynthesisReport, SynthesizeStage
 
 _ONE_SHARD_AT_A_TIME = threading.Lock()
@@ -42,6 +44,13 @@ def steered_shard(job: ShardJob) -> ShardResult:
     Task runners pickle this function by value (cloudpickle), so it refers to the lock only through
     a module-level function, which pickles by reference."""
     return run_one_shard_at_a_time(job)
+
+
+@task(name="synthetic-episodes", task_run_name="record {ood_suite}", cache_policy=NO_CACHE)
+def synthetic_episodes(workspace: Path, ood_suite: str, recording: RecordingConfig, run_id: str, progress: bool) -> None:
+    """The round's staged rollouts to Parquet: provenance rows, replay with cameras, the accepted ones
+    into `<workspace>/datasets/<ood-suite>/synthetic` (the filter's verdicts come from the shards)."""
+    record_synthetic(workspace, ood_suite, recording, run_id, progress)
 
 
 class SynthesisProgress:
@@ -109,7 +118,7 @@ def synthesize_with_shards(workspace: Path, checkpoint_dir: Path, stage: Synthes
     plans = plan_compositions(workspace, sha, stage.ood_suites, stage.config, None, stage.tasks)
     progress = SynthesisProgress(workspace, plans, sha, stage.config.steering_key())
     report = synthesize(workspace, checkpoint_dir, stage.ood_suites, stage.config, tasks=stage.tasks, progress=False,
-                        map_shards=ShardFanOut(progress))
+                        map_shards=ShardFanOut(progress), recorder=synthetic_episodes)
     progress.finished()
     publish_synthesis(workspace, report)
     return report

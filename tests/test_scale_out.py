@@ -121,6 +121,13 @@ def test_steered_shards_fan_out_over_a_local_two_worker_dask_cluster(prefect_har
     assert len(first_round) == 2 and first_round <= dask_pids and os.getpid() not in first_round
     info = json.loads((ws / "datasets" / "libero_goal_ood" / "synthetic" / "meta" / "info.json").read_text())
     assert info["total_episodes"] == len(accepted)
+    # the pipeline's steps are Prefect task runs: shards (rollout + filter), then recording to Parquet
+    from prefect.client.orchestration import get_client
+
+    with get_client(sync_client=True) as client:
+        names = [t.name for t in client.read_task_runs()]
+    assert sum(n.startswith("steered shard ") for n in names) == len(rows)  # one attempt per shard here
+    assert "record libero_goal_ood" in names
 
 
 KILLED_FLOW = textwrap.dedent("""

@@ -35,16 +35,19 @@ from actvla.synthesis.plan import base_suite_of, plan_compositions
 from actvla.synthesis.worker import ORIGIN, ShardResult, close_worker, run_shard, staging_root
 from actvla.trajectories import load_trajectory, staged
 from actvla.workspace import compositions_dir
+from schemas.recording import RecordingConfig
 from schemas.synthesis import (
     CompositionOutcome, CompositionPlan, LambdaProbe, ShardJob, SynthesisConfig, SynthesisReport, SyntheticAttempt,
 )
 
 ShardMapper = Callable[[list[ShardJob]], Iterable[ShardResult]]
+Recorder = Callable[[Path, str, RecordingConfig, str, bool], None]
 
 
 def synthesize(
     workspace: Path, checkpoint_dir: Path, ood_suites: Sequence[str], cfg: SynthesisConfig = SynthesisConfig(),
     *, progress: bool = True, map_shards: ShardMapper | None = None, tasks: Sequence[str] | None = None,
+    recorder: Recorder | None = None,
 ) -> SynthesisReport:
     """Generate, filter and record synthetic demonstrations for every valid composition of `ood_suites`
     (only those whose instruction is in `tasks`, when given).
@@ -67,7 +70,8 @@ def synthesize(
             f"max_attempts is {cfg.max_attempts}: raise max_attempts, lower probe_attempts, or fix λ with lam=..."
         )
     del policy
-    run = _Run(workspace, checkpoint_dir, record.sha256, cfg, uuid.uuid4().hex[:12], progress, map_shards)
+    run = _Run(workspace, checkpoint_dir, record.sha256, cfg, uuid.uuid4().hex[:12], progress, map_shards,
+               recorder or record_synthetic)
     try:
         for suite in {p.ood_suite for p in plans}:
             run.record(suite)  # what a killed run staged but never recorded
@@ -103,11 +107,12 @@ class _Run:
     """One synthesize call: its workers, rounds and recording."""
 
     def __init__(self, workspace, checkpoint_dir, sha, cfg: SynthesisConfig, run_id: str, progress: bool,
-                 map_shards: ShardMapper | None):
+                 map_shards: ShardMapper | None, recorder: Recorder):
         self.workspace, self.checkpoint_dir, self.sha, self.cfg = workspace, checkpoint_dir, sha, cfg
         self.run_id, self.progress = run_id, progress
         self.steering = cfg.steering_key()
         self._mapper = map_shards
+        self._recorder = recorder
         self._pool = None
         if map_shards is None and cfg.workers > 1:
             self._pool = ProcessPoolExecutor(max_workers=cfg.workers, mp_context=multiprocessing.get_context("spawn"))
@@ -199,23 +204,28 @@ class _Run:
             return map(run_shard, jobs)
         return self._pool.map(run_shard, jobs)
 
-    # -- recording ------------------------------------------------------------------------
     def record(self, ood_suite: str) -> None:
-        """Provenance rows first, then `record_staged` (which deletes each file once it is in the manifest)."""
-        root = staging_root(self.workspace, ood_suite)
-        paths = [p for shard in sorted(root.glob("*")) if shard.is_dir() for p in staged(shard)]
-        if not paths:
-            return
-        rows = [SyntheticAttempt.model_validate(load_trajectory(p)[2]) for p in paths]
-        with open_manifest(self.workspace) as m:
-            insert_synthetic_attempts(m, rows)
-        suite = load_suite(str(compositions_dir(self.workspace, ood_suite).resolve()))
-        record_staged(self.workspace, suite, ORIGIN, paths, self.cfg.recording, self.run_id, progress=self.progress)
+        self._recorder(self.workspace, ood_suite, self.cfg.recording, self.run_id, self.progress)
 
     def close(self) -> None:
         if self._pool is not None:
             self._pool.shutdown(cancel_futures=True)
         close_worker()
+
+
+def record_synthetic(workspace: Path, ood_suite: str, recording: RecordingConfig, run_id: str, progress: bool) -> None:
+    """Record what the shards staged for `ood_suite`: provenance rows first, then `record_staged`
+    (replayed with cameras, accepted ones into the synthetic dataset, each staged file deleted once
+    it is in the manifest). Idempotent, so it also recovers what a killed run staged."""
+    root = staging_root(workspace, ood_suite)
+    paths = [p for shard in sorted(root.glob("*")) if shard.is_dir() for p in staged(shard)]
+    if not paths:
+        return
+    rows = [SyntheticAttempt.model_validate(load_trajectory(p)[2]) for p in paths]
+    with open_manifest(workspace) as m:
+        insert_synthetic_attempts(m, rows)
+    suite = load_suite(str(compositions_dir(workspace, ood_suite).resolve()))
+    record_staged(workspace, suite, ORIGIN, paths, recording, run_id, progress=progress)
 
 
 def next_round_size(need: int, attempts: int, accepted: int, left: int, per_round: int) -> int:
