@@ -22,18 +22,13 @@ from prefect.settings import PREFECT_API_URL, PREFECT_HOME, temporary_settings
 from prefect.task_runners import ProcessPoolTaskRunner, ThreadPoolTaskRunner
 from prefect_dask import DaskTaskRunner
 
-from actvla.latents import extract_latents
 from actvla.manifest.db import open_manifest
-from actvla.originals import run_originals
-from actvla.policy.train import train
 from flows._runtime import ephemeral_settings
 from flows.runners import task_runner, with_runner
 from flows.synthesize import synthesize_flow
-from schemas.compose import TaskRef
-from schemas.config import OriginalsConfig
 from schemas.runner import RunnerConfig
-from schemas.synthesis import LatentConfig, SynthesisConfig, SynthesizeStage
-from test_synthesis import OOD_TASK, STATE_ONLY, TASK_A, TASK_B, add_composition
+from schemas.synthesis import SynthesisConfig, SynthesizeStage
+from test_synthesis import OOD_TASK, STATE_ONLY, checkpoint_of, synthesis_workspace
 
 REPO = Path(__file__).resolve().parent.parent
 SCRIPTED = dict(driver="scripted", envs_per_worker=1, recording=STATE_ONLY)
@@ -73,25 +68,12 @@ def test_serverless_runs_share_one_temporary_server_with_their_task_processes(tm
 
 @pytest.fixture(scope="module")
 def base(tmp_path_factory) -> Path:
-    ws = tmp_path_factory.mktemp("scale_out_ws") / "ws"
-    os.environ.setdefault("HF_DATASETS_CACHE", str(ws.parent / ".hf-cache"))
-    run_originals(OriginalsConfig(workspace=ws, suite="libero_goal", tasks=(TASK_A, TASK_B), episodes=1,
-                                  recording=STATE_ONLY), progress=False)
-    record = train(ws, [ws / "datasets" / "libero_goal" / "scripted"], "smoke", seed=0, progress=False)
-    extract_latents(ws, Path(record.path), [TaskRef(suite="libero_goal", instruction=t) for t in (TASK_A, TASK_B)],
-                    LatentConfig(frames_per_episode=20))
-    add_composition(ws, "libero_goal_ood", lam=24)
-    return ws
+    return synthesis_workspace(tmp_path_factory.mktemp("scale_out_ws") / "ws")
 
 
 @pytest.fixture()
 def ws(base, tmp_path) -> Path:
     return Path(shutil.copytree(base, tmp_path / "ws"))
-
-
-def checkpoint_of(ws: Path) -> Path:
-    (path,) = (ws / "checkpoints").iterdir()
-    return path
 
 
 def attempts(ws: Path) -> list[tuple]:

@@ -64,10 +64,8 @@ def add_composition(ws: Path, ood_suite: str, lam: int | None, base_b: str = TAS
         )])
 
 
-@pytest.fixture(scope="module")
-def base(tmp_path_factory) -> Path:
+def synthesis_workspace(ws: Path) -> Path:
     """A workspace with 1 scripted original per base task, a smoke checkpoint, its latents and one composition."""
-    ws = tmp_path_factory.mktemp("synthesis_ws") / "ws"
     os.environ.setdefault("HF_DATASETS_CACHE", str(ws.parent / ".hf-cache"))
     run_originals(OriginalsConfig(workspace=ws, suite="libero_goal", tasks=(TASK_A, TASK_B), episodes=1,
                                   recording=STATE_ONLY), progress=False)
@@ -76,6 +74,11 @@ def base(tmp_path_factory) -> Path:
                     LatentConfig(frames_per_episode=20))
     add_composition(ws, "libero_goal_ood", lam=24)
     return ws
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory) -> Path:
+    return synthesis_workspace(tmp_path_factory.mktemp("synthesis_ws") / "ws")
 
 
 @pytest.fixture()
