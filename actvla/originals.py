@@ -5,7 +5,8 @@ Two steps, so that rollouts can run in parallel while one process owns the datas
    trajectory (parallel-safe: touches no dataset and no manifest);
 2. `actvla.recording.staged.record_staged` — re-simulates every staged trajectory with
    cameras on, verifies the replay bitwise, writes accepted episodes to the dataset and
-   every attempt to the manifest.
+   every attempt to the manifest. State-only recordings stage each rollout's frames with it
+   (`FrameCapture`) and are written from those, without a replay.
 Attempt k of a task always uses seed `cfg.seed + k` and init state `k mod N`, so a rerun
 re-derives the same uids and repeats nothing that reached the manifest.
 """
@@ -19,7 +20,7 @@ from tqdm import tqdm
 
 from actvla.demonstrator import ScriptedDemonstrator, UnsupportedTaskError, parse_goal
 from actvla.manifest import open_manifest
-from actvla.recording.staged import record_staged
+from actvla.recording.staged import FrameCapture, record_staged
 from actvla.sim.env import LiberoEnv
 from actvla.sim.rollout import rollout
 from actvla.sim.suites import load_init_states, load_suite
@@ -126,12 +127,16 @@ def stage_demonstrations(
                 traj = load_trajectory(path)[1]
             else:
                 env = env or LiberoEnv(task)
+                controller = ScriptedDemonstrator()
+                if not cfg.recording.cameras:  # state-only: keep the frames, so recording need not replay
+                    controller = FrameCapture(controller, env)
                 traj = rollout(
-                    env, ScriptedDemonstrator(), seed=seed,
+                    env, controller, seed=seed,
                     init_state=None if init is None else init[init_id], init_state_id=init_id,
                     step_budget=task.step_budget,
                 )
-                save_trajectory(directory, uid, traj)
+                frames = controller.frames() if isinstance(controller, FrameCapture) else None
+                save_trajectory(directory, uid, traj, frames=frames)
             paths.append(path)
             accepted += traj.verdict == Verdict.ACCEPTED
             bar.update(int(traj.verdict == Verdict.ACCEPTED))

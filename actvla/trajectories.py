@@ -17,6 +17,7 @@ import numpy as np
 from schemas.episode import Trajectory
 
 _META = "__meta__"
+_FRAME = "frame:"
 
 
 def episode_uid(origin: str, suite: str, task: str, seed: int, init_state_id: int, salt: str = "") -> str:
@@ -25,7 +26,10 @@ def episode_uid(origin: str, suite: str, task: str, seed: int, init_state_id: in
     return hashlib.sha1(key.encode()).hexdigest()[:16]
 
 
-def save_trajectory(directory: Path, uid: str, traj: Trajectory, extra: dict | None = None) -> Path:
+def save_trajectory(
+    directory: Path, uid: str, traj: Trajectory, extra: dict | None = None, frames: dict[str, np.ndarray] | None = None
+) -> Path:
+    """Stage one rollout; `frames` are optional per-step arrays captured during it (see load_frames)."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     meta = traj.model_dump(exclude={"init_state", "actions", "final_state"}, mode="json")
@@ -38,6 +42,7 @@ def save_trajectory(directory: Path, uid: str, traj: Trajectory, extra: dict | N
         init_state=traj.init_state,
         actions=traj.actions,
         final_state=traj.final_state,
+        **{_FRAME + k: v for k, v in (frames or {}).items()},
         **{_META: np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)},
     )
     os.replace(tmp, path)
@@ -55,6 +60,13 @@ def load_trajectory(path: Path) -> tuple[str, Trajectory, dict]:
             final_state=z["final_state"],
         )
     return meta["uid"], traj, meta["extra"]
+
+
+def load_frames(path: Path) -> dict[str, np.ndarray] | None:
+    """The per-step arrays staged with a trajectory, or None when it was staged without them."""
+    with np.load(path) as z:
+        frames = {k[len(_FRAME):]: z[k] for k in z.files if k.startswith(_FRAME)}
+    return frames or None
 
 
 def staged(directory: Path) -> Iterator[Path]:

@@ -345,3 +345,41 @@ def test_sigkill_leaves_no_half_episode_and_the_next_run_continues(tmp_path, kil
     assert dataset_matches_manifest(tmp_path, root) == kept + 3
     with open_manifest(tmp_path) as m:
         assert [get_attempt(m, f"ep{k}").dataset_episode_index for k in range(kept + 3)] == list(range(kept + 3))
+
+
+# -- state-only recording from the rollout's own frames -------------------------------
+def test_state_only_originals_record_their_rollout_frames_without_replay(tmp_path, monkeypatch):
+    """Frames staged by FrameCapture during the rollout = the frames a replay records, bitwise;
+    recording them builds no env, and a staged file without frames is still replayed."""
+    import actvla.recording.staged as staged_mod
+    from actvla.originals import ORIGIN, stage_demonstrations, staging_dir
+    from actvla.recording.staged import record_staged
+    from actvla.trajectories import load_frames, load_trajectory, save_trajectory
+    from schemas.config import OriginalsConfig
+
+    suite = load_suite("libero_goal")
+    task = suite.task("put the bowl on the plate")
+    cfg = OriginalsConfig(workspace=tmp_path / "a", suite="libero_goal", tasks=(task.instruction,), episodes=1,
+                          recording=STATE_ONLY)
+    paths = stage_demonstrations(cfg, task, [], progress=False)
+    uid, traj, _ = load_trajectory(paths[-1])
+    assert traj.verdict == Verdict.ACCEPTED and len(load_frames(paths[-1])["observation.state"]) == traj.steps
+
+    replayed = tmp_path / "b"  # the same trajectory staged without frames: recorded by replaying it
+    save_trajectory(staging_dir(replayed, suite.name), uid, traj)
+    rows_b = record_staged(replayed, suite, ORIGIN, list((staging_dir(replayed, suite.name)).glob("*.npz")),
+                           STATE_ONLY, "test", progress=False)
+
+    def no_env(*a, **k):
+        raise AssertionError("a state-only recording with staged frames must not build an env")
+
+    monkeypatch.setattr(staged_mod, "LiberoEnv", no_env)
+    rows_a = record_staged(cfg.workspace, suite, ORIGIN, paths, STATE_ONLY, "test", progress=False)
+    assert [r.episode_uid for r in rows_a if r.verdict == Verdict.ACCEPTED] == [uid] == [r.episode_uid for r in rows_b]
+    assert not any(p.exists() for p in paths)
+    a, b = (read_dataset(ws / "datasets/libero_goal/scripted") for ws in (cfg.workspace, replayed))
+    assert len(a) == len(b) == traj.steps
+    for key in ("observation.state", "observation.joint_pos", "observation.objects", "action"):
+        np.testing.assert_array_equal(np.stack([a[i][key].numpy() for i in range(len(a))]),
+                                      np.stack([b[i][key].numpy() for i in range(len(b))]), err_msg=key)
+    assert dataset_matches_manifest(cfg.workspace, cfg.workspace / "datasets/libero_goal/scripted") == 1

@@ -4,12 +4,23 @@ Shared by every origin (scripted originals, steered synthetic rollouts): a rollo
 stages blind trajectories (actvla.trajectories), and this single writer per dataset turns
 them into LeRobot episodes. A replay that does not reproduce its rollout is rejected as
 `replay_mismatch` and rolled back, so no dataset holds frames of an episode that did not happen.
+
+State-only datasets skip the replay when the rollout staged its own frames (`FrameCapture`,
+used by the scripted originals, whose rollouts run the stock `env.step`): the frames are then
+the rollout's observations themselves (a test checks them bitwise against a replay's).
+Profiled on state-only libero_spatial demos (~86 steps): the replay's `env.step`s were
+~2.3 s of the ~2.5 s an episode cost, lerobot's `save_episode` ~0.25 s, our journal and
+manifest row ~0.02 s; bench_recording.py measures 2.2–3.1 s per episode by replay vs ~0.2 s
+from staged frames. Rollouts that step blind (the synthesis workers) hold no stock
+observations (`observe()` after blind steps differs from `env.step`'s obs), so they are still
+replayed.
 """
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Iterable, Iterator
 
+import numpy as np
 from tqdm import tqdm
 
 from actvla.manifest import open_manifest
@@ -18,7 +29,7 @@ from actvla.recording.features import frame_from_obs, suite_instances
 from actvla.recording.writer import EpisodeWriter
 from actvla.sim.env import LiberoEnv
 from actvla.sim.rollout import Replay
-from actvla.trajectories import load_trajectory
+from actvla.trajectories import load_frames, load_trajectory
 from schemas.episode import EpisodeAttempt, Origin, Trajectory, Verdict
 from schemas.recording import RecordingConfig
 from schemas.suite import SuiteSpec
@@ -30,6 +41,7 @@ def record_staged(
 ) -> list[EpisodeAttempt]:
     """Replay staged trajectories with cameras, record accepted ones, enter every attempt.
 
+    State-only recordings take the frames staged with a trajectory instead of replaying it.
     A staged file is deleted once its attempt is in the manifest."""
     paths = sorted(paths)
     rows: list[EpisodeAttempt] = []
@@ -45,6 +57,8 @@ def record_staged(
                 if traj.verdict != Verdict.ACCEPTED:
                     insert_attempts(manifest, [attempt])
                     rows.append(attempt)
+                elif not recording.cameras and (frames := _staged_frames(path, traj, objects)) is not None:
+                    rows.append(writer.write_episode(attempt, frames))
                 else:
                     task = suite.task(traj.task)
                     if task.instruction not in envs:
@@ -58,6 +72,67 @@ def record_staged(
             for env in envs.values():
                 env.close()
     return rows
+
+
+STATE_ONLY = RecordingConfig(cameras=())
+
+
+class FrameCapture:
+    """Wraps a rollout controller to keep each step's state-only frame as the rollout saw it.
+
+    `act(obs)` is called with the observation before each action, when the simulator holds the
+    same state a replay would yield with it, so these are the frames a replay would record.
+    Object poses are kept for every body of the scene; the recorder maps them onto its dataset's
+    object list (absent ones zero, as `object_poses` writes them).
+    """
+
+    def __init__(self, controller, env: LiberoEnv):
+        self._controller, self._env = controller, env
+        self._names = tuple(sorted(env.inner.obj_body_id))
+        self._rows: list[dict] = []
+
+    def reset(self, env: LiberoEnv, obs: dict) -> None:
+        self._rows = []
+        self._controller.reset(env, obs)
+
+    def act(self, obs: dict):
+        self._rows.append(frame_from_obs(self._env, obs, np.zeros(7), "", self._names, STATE_ONLY))
+        return self._controller.act(obs)
+
+    @property
+    def gave_up(self) -> str:
+        return getattr(self._controller, "gave_up", "")
+
+    def frames(self) -> dict[str, np.ndarray]:
+        """Arrays to stage with the trajectory (`save_trajectory(..., frames=...)`)."""
+        def column(key: str, width: int) -> np.ndarray:
+            return np.asarray([r[key] for r in self._rows], np.float32).reshape(len(self._rows), width)
+
+        return {
+            "observation.state": column("observation.state", 8),
+            "observation.joint_pos": column("observation.joint_pos", 7),
+            "objects": column("observation.objects", 7 * len(self._names)).reshape(len(self._rows), len(self._names), 7),
+            "object_names": np.array(self._names, dtype=str),
+        }
+
+
+def _staged_frames(path: Path, traj: Trajectory, objects: tuple[str, ...]) -> Iterator[dict] | None:
+    """The frames staged with `traj`, in the dataset's layout; None (replay instead) if there are none."""
+    staged = load_frames(path)
+    if staged is None or len(staged["observation.state"]) != traj.steps:
+        return None
+    column = {name: i for i, name in enumerate(staged["object_names"].tolist())}
+    poses = np.zeros((traj.steps, len(objects), 7), np.float32)
+    for j, name in enumerate(objects):
+        if name in column:
+            poses[:, j] = staged["objects"][:, column[name]]
+    poses = poses.reshape(traj.steps, -1)
+    actions = np.asarray(traj.actions, dtype=np.float32)
+    return (
+        {"observation.state": staged["observation.state"][k], "observation.joint_pos": staged["observation.joint_pos"][k],
+         "observation.objects": poses[k], "action": actions[k], "task": traj.task}
+        for k in range(traj.steps)
+    )
 
 
 class ReplayMismatch(RuntimeError):

@@ -13,6 +13,13 @@ consistent on disk) and lerobot's writer is pointed at fresh files, the state
 (measured: that reload grows with the episode count, ~1.6 s at 60 episodes). So every
 episode owns one data, one metadata and one video file per camera, and no file of a
 committed episode is ever written again.
+
+Cost (cProfile, state-only, 10 episodes of 100 frames, ~0.2–0.3 s each): lerobot's
+``save_episode`` is ~90% of it, and ~75% is its ``embed_images``, a per-row ``datasets.map``
+that runs even without image features; the journal, fsyncs, closing and reopening the
+parquet files and the DuckDB row together are ~8% (~0.02 s). So batching several episodes
+into one transaction would save little and is not done; the state-only recording stage's
+real cost was replaying each trajectory (see staged.py).
 """
 from __future__ import annotations
 
