@@ -60,18 +60,31 @@ def staging_dir(workspace: Path, suite: str) -> Path:
 
 
 def select_tasks(cfg: OriginalsConfig) -> tuple[SuiteSpec, list[TaskSpec], dict[str, str]]:
-    """The tasks to demonstrate; with none named, every task the demonstrator supports."""
+    """The tasks to demonstrate; with none named, every task the demonstrator supports.
+
+    Episodes are keyed by instruction, so a task whose instruction another scene of the suite
+    shares (libero_90 has such pairs) is skipped, and refused when named.
+    """
     suite = load_suite(str(cfg.suite))
+    shared = suite.shared_instructions()
+
+    def reason_against(task: TaskSpec) -> str:
+        if task.instruction in shared:
+            return (f"suite {suite.name!r} has several tasks with this instruction ({', '.join(shared[task.instruction])}) "
+                    "and episodes are keyed by instruction: record it from a directory holding only its BDDL "
+                    "file (`--suite DIR`)")
+        return unsupported_reason(task)
+
     if cfg.tasks:
         tasks = [suite.task(t) for t in cfg.tasks]
         for task in tasks:
-            reason = unsupported_reason(task)
+            reason = reason_against(task)
             if reason:
-                raise ValueError(f"the scripted demonstrator cannot do {task.instruction!r}: {reason}")
+                raise ValueError(f"cannot record {task.instruction!r}: {reason}")
         return suite, tasks, {}
     tasks, skipped = [], {}
     for task in suite.tasks:
-        reason = unsupported_reason(task)
+        reason = reason_against(task)
         if reason:
             skipped[task.instruction] = reason
         else:

@@ -34,12 +34,30 @@ class SuiteSpec(BaseModel):
     tasks: tuple[TaskSpec, ...]
 
     def task(self, instruction_or_name: str) -> TaskSpec:
-        """The task whose instruction or BDDL stem matches, else a ValueError listing the choices."""
+        """The task whose instruction or BDDL stem matches, else a ValueError listing the choices.
+
+        An instruction that several scenes share (libero_90 repeats some) is refused, not
+        resolved to the first scene: name the task by its BDDL stem instead.
+        """
         key = instruction_or_name.strip().lower()
-        for t in self.tasks:
-            if key in (t.instruction, t.name):
-                return t
+        named = [t for t in self.tasks if t.name.lower() == key]
+        matches = named or [t for t in self.tasks if t.instruction == key]
+        if len(matches) == 1:
+            return matches[0]
+        if matches:
+            stems = ", ".join(t.name for t in matches)
+            raise ValueError(
+                f"instruction {instruction_or_name!r} names {len(matches)} tasks of suite {self.name!r} "
+                f"({stems}); give one of these BDDL names instead"
+            )
         choices = "\n  ".join(t.instruction for t in self.tasks)
         raise ValueError(
             f"unknown task {instruction_or_name!r} in suite {self.name!r}; choose one of:\n  {choices}"
         )
+
+    def shared_instructions(self) -> dict[str, list[str]]:
+        """Instructions that several of the suite's tasks carry, with the BDDL names that carry them."""
+        names: dict[str, list[str]] = {}
+        for t in self.tasks:
+            names.setdefault(t.instruction, []).append(t.name)
+        return {i: n for i, n in names.items() if len(n) > 1}
