@@ -66,8 +66,13 @@ def main() -> None:
         "scripted_success_rate_overall": (round(accepted / max(episodes, 1), 3), f"fraction of {episodes} episodes"),
         "scripted_demos_per_min": (round(accepted / (rollout_s / 60), 1), "accepted blind rollouts per minute, 1 process"),
         "scripted_slow_step_fraction": (round(slow, 3), "share of accepted-episode steps with |translation action| < 0.1"),
-        "env_steps_per_s_norender": (round(env_rate, 1), "LiberoEnv.step/s, no cameras, libero_goal"),
-        "physics_limit_env_steps_per_s": (round(physics_rate, 1), f"raw mujoco.mj_step loop / {SUBSTEPS} substeps"),
+        # issue-6 stepping keys (env_steps_per_s_norender, physics_limit_...) belong to bench/bench_render.py
+        "demonstrator_env_steps_per_s": (
+            round(env_rate, 1), "LiberoEnv.step/s (stock step, no cameras), no-op actions, libero_goal, this bench's run"
+        ),
+        "demonstrator_physics_env_steps_per_s": (
+            round(physics_rate, 1), f"raw free-running mujoco.mj_step loop / {SUBSTEPS} substeps, this bench's run"
+        ),
     }
     for name, (value, unit) in metrics.items():
         print(f"{name}: {value} ({unit})")

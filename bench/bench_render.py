@@ -3,10 +3,13 @@
 Rendering: both profiles replay the same actions from the same reset; the time spent in the
 two camera observables is timed per step, and the images are compared pixel by pixel
 (the states are checked bitwise equal first). Stepping: stock ``env.step`` without cameras,
-``LiberoEnv.step_blind`` and the raw ``mj_step`` loop (25 substeps per env step) on the
-same model, interleaved. Medians over repeats; the machine is shared, so compare ratios.
+``LiberoEnv.step_blind``, and the raw ``mj_step`` loop (25 substeps per env step) replaying
+the blind episode's controls — the same states, so the physics limit of that very episode —
+plus a free-running ``mj_step`` loop for reference, interleaved. Medians over repeats (the
+fractions are per-repeat ratios); the machine is shared, so compare ratios. This script owns
+the issue-6 keys in docs/benchmarks.json.
 
-    .venv/bin/python bench/bench_render.py [--steps 20] [--repeats 2]
+    .venv/bin/python bench/bench_render.py [--steps 20] [--repeats 3]
 """
 from __future__ import annotations
 
@@ -75,7 +78,13 @@ def render_episode(task, init, actions, profile: str) -> dict:
 
 
 def stepping_rates(task, init, actions) -> dict[str, float]:
+    """Env steps/s on the same episode: stock env.step (no cameras), step_blind, and the raw
+    mj_step loop replaying the blind run's per-substep controls (the same trajectory, checked
+    bitwise) — the physics limit of this episode. Also a free-running mj_step loop from the same
+    reset (the controller never acts), a cheaper trajectory: fewer solver iterations per step."""
     with LiberoEnv(task) as env:
+        model, data = env.inner.sim.model._model, env.inner.sim.data._data
+        substeps = int(env.inner.control_timestep / env.inner.model_timestep)
         env.reset(0, init)
         t0 = time.perf_counter()
         for a in actions:
@@ -86,14 +95,50 @@ def stepping_rates(task, init, actions) -> dict[str, float]:
         for a in actions:
             env.step_blind(a)
         blind = len(actions) / (time.perf_counter() - t0)
+        blind_end = env.sim_state()
+        ctrls, physics_share = recorded_controls(env, init, actions)
         env.reset(0, init)
-        model, data = env.inner.sim.model._model, env.inner.sim.data._data
-        substeps = int(env.inner.control_timestep / env.inner.model_timestep)
+        t0 = time.perf_counter()
+        for ctrl in ctrls:
+            data.ctrl[:] = ctrl
+            mujoco.mj_step(model, data)
+        physics = len(actions) / (time.perf_counter() - t0)
+        if not np.array_equal(np.asarray(env._env.get_sim_state()), blind_end):
+            raise SystemExit("replaying the controls did not reproduce the blind episode; the physics limit is void")
+        env.reset(0, init)
         t0 = time.perf_counter()
         for _ in range(len(actions) * substeps):
             mujoco.mj_step(model, data)
-        physics = len(actions) / (time.perf_counter() - t0)
-    return {"stock": stock, "blind": blind, "physics": physics}
+        free = len(actions) / (time.perf_counter() - t0)
+    return {"stock": stock, "blind": blind, "physics": physics, "free": free, "physics_share": physics_share}
+
+
+def recorded_controls(env: LiberoEnv, init, actions) -> tuple[np.ndarray, float]:
+    """The actuator controls in force at every physics substep of a blind episode, and the
+    share of that episode's time spent inside mj_step1/mj_step2 (the physics proper)."""
+    ctrls, step1, step2, inside = [], mujoco.mj_step1, mujoco.mj_step2, [0.0]
+
+    def timed_step1(model, data):
+        t0 = time.perf_counter()
+        step1(model, data)
+        inside[0] += time.perf_counter() - t0
+
+    def recording_step2(model, data):
+        ctrls.append(data.ctrl.copy())
+        t0 = time.perf_counter()
+        step2(model, data)
+        inside[0] += time.perf_counter() - t0
+
+    env.reset(0, init)
+    mujoco.mj_step1, mujoco.mj_step2 = timed_step1, recording_step2
+    try:
+        t0 = time.perf_counter()
+        for a in actions:
+            env.step_blind(a)
+        total = time.perf_counter() - t0
+    finally:
+        mujoco.mj_step1, mujoco.mj_step2 = step1, step2
+    return np.array(ctrls), inside[0] / total
 
 
 def side_by_side(stock_frames, fast_frames, path: Path) -> None:
@@ -122,7 +167,7 @@ def main() -> None:
     parser.add_argument("--suite", default="libero_goal")
     parser.add_argument("--task", default="put the bowl on the plate")
     parser.add_argument("--steps", type=int, default=20, help="steps per rendered episode")
-    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--png", type=Path, default=DOCS / "img" / "render_fast_vs_stock.png")
     args = parser.parse_args()
 
@@ -156,26 +201,29 @@ def main() -> None:
 
     render_fast, render_stock = median_of("fast", "render_ms"), median_of("stock", "render_ms")
     step_fast, step_stock = median_of("fast", "step_ms"), median_of("stock", "step_ms")
-    blind = float(np.median([r["blind"] for r in rates]))
-    stock_rate = float(np.median([r["stock"] for r in rates]))
-    physics = float(np.median([r["physics"] for r in rates]))
+    rate = {k: float(np.median([r[k] for r in rates])) for k in rates[0]}
+    fraction = float(np.median([r["blind"] / r["physics"] for r in rates]))  # ratio per repeat, then median
+    fraction_free = float(np.median([r["blind"] / r["free"] for r in rates]))
     demo_steps = SETTLE_STEPS + DEMO_STEPS
-    setting = f"{args.suite} '{args.task}', 2 cameras at 128x128, {args.steps} steps x {args.repeats} repeats"
     build = {p: np.median([r["build_s"] for r in runs[p]]) for p in runs}
-    record_metrics(
-        {"render_ms_per_step": (round(render_fast, 2), "ms per env step, both cameras, fast profile (default)")},
-        notes=f"{setting}; env build s: stock {build['stock']:.1f}, fast {build['fast']:.1f}; "
-        f"side-by-side image docs/img/{args.png.name}",
+    notes = (
+        f"{args.suite} '{args.task}', 2 cameras at 128x128, {args.steps} rendered steps x {args.repeats} repeats; "
+        f"env build s: stock {build['stock']:.1f}, fast {build['fast']:.1f}; side-by-side image docs/img/{args.png.name}. "
+        "Fast frame: ~80% llvmpipe vertex/setup work on the calling thread; defaults 5 mm cells / 600 faces per mesh, "
+        "no skybox, 12x6 primitives, per-camera frustum culling (see actvla/sim/render.py)"
+    )
+    step_notes = (
+        f"{args.suite} '{args.task}', 200 unrendered wandering steps x {args.repeats} repeats; inside a blind step "
+        f"{rate['physics_share']:.0%} of the time is mj_step1/mj_step2; the rest is robosuite's OSC per substep "
+        "(numba kernels ~19 us, numpy ~8 us, Python ~15 us per substep) and its set_goal (~0.1 ms per step); "
+        "see actvla/sim/fast_step.py"
     )
     record_metrics(
         {
+            "render_ms_per_step": (round(render_fast, 2), "ms per env step, both cameras, fast profile (default)"),
             "render_ms_per_step_stock": (round(render_stock, 2), "ms per env step, both cameras, stock robosuite renderer"),
             "render_speedup": (round(render_stock / render_fast, 2), "x (stock / fast render time, same run)"),
             "render_image_mae": (round(mae, 2), "mean |fast - stock| per pixel and channel, 0-255 scale"),
-            "env_steps_per_s_norender": (round(blind, 1), "env steps/s, step_blind (no cameras, no observables)"),
-            "env_steps_per_s_norender_stock": (round(stock_rate, 1), "env steps/s, stock env.step without cameras"),
-            "physics_limit_env_steps_per_s": (round(physics, 1), "env steps/s, raw mj_step loop (25 substeps each)"),
-            "norender_fraction_of_physics_limit": (round(blind / physics, 3), "step_blind rate / raw physics rate"),
             "demos_per_min_sim_render_stock": (
                 round(60e3 / (demo_steps * step_stock), 2),
                 f"demos/min, simulation + 2 cameras only, {demo_steps}-step demo, stock",
@@ -185,11 +233,29 @@ def main() -> None:
                 f"demos/min, simulation + 2 cameras only, {demo_steps}-step demo, fast",
             ),
         },
+        notes=notes,
+    )
+    record_metrics(
+        {
+            "env_steps_per_s_norender": (round(rate["blind"], 1), "env steps/s, step_blind (no cameras, no observables)"),
+            "env_steps_per_s_norender_stock": (round(rate["stock"], 1), "env steps/s, stock env.step without cameras"),
+            "physics_limit_env_steps_per_s": (
+                round(rate["physics"], 1),
+                "env steps/s, raw mj_step loop (25 substeps each) replaying the blind episode's controls (same states)",
+            ),
+            "physics_free_run_env_steps_per_s": (
+                round(rate["free"], 1),
+                "env steps/s, raw mj_step loop from the same reset without control (a cheaper trajectory)",
+            ),
+            "norender_fraction_of_physics_limit": (round(fraction, 3), "step_blind rate / same-episode raw physics rate"),
+            "norender_fraction_of_free_run_physics": (round(fraction_free, 3), "step_blind rate / free-running raw physics rate"),
+        },
+        notes=step_notes,
     )
     print(
         f"render ms/step: fast {render_fast:.1f}  stock {render_stock:.1f}  ({render_stock / render_fast:.1f}x), MAE {mae:.2f}\n"
-        f"steps/s without cameras: blind {blind:.0f}  stock {stock_rate:.0f}  physics limit {physics:.0f} "
-        f"({blind / physics:.2f} of the limit)\n"
+        f"steps/s without cameras: blind {rate['blind']:.0f}  stock {rate['stock']:.0f}  physics limit {rate['physics']:.0f} "
+        f"({fraction:.2f} of it; free-running physics {rate['free']:.0f}, {fraction_free:.2f} of it)\n"
         f"step ms with cameras: fast {step_fast:.1f}  stock {step_stock:.1f}"
     )
 

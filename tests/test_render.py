@@ -41,25 +41,32 @@ def wandering_actions(n: int, seed: int) -> np.ndarray:
     return np.concatenate([arm, gripper], axis=1)
 
 
-def stepped_states(env: LiberoEnv, seed: int, init, actions, *, blind: bool):
+def stepped_states(env: LiberoEnv, seed: int, init, actions, *, blind: bool, extras: list | None = None):
+    """States after each step; `extras` collects what robosuite keeps outside the sim state."""
     _, start = env.reset(seed, init)
     states, successes = [start], []
+    robot = env.inner.robots[0]
     for a in actions:
         successes.append(env.step_blind(a) if blind else env.step(a).success)
         states.append(env.sim_state())
+        if extras is not None:
+            extras.append(np.concatenate([robot.gripper.current_action, robot.torques, robot.controller.torques]))
     return np.array(states), successes
 
 
 def test_blind_steps_are_bitwise_the_stock_steps_over_whole_episodes(task, init_states):
     actions = wandering_actions(task.step_budget, seed=0)
+    stock_extras, blind_extras = [], []
     with LiberoEnv(task) as env:
-        stock, stock_success = stepped_states(env, 7, init_states[0], actions, blind=False)
-        blind, blind_success = stepped_states(env, 7, init_states[0], actions, blind=True)
+        stock, stock_success = stepped_states(env, 7, init_states[0], actions, blind=False, extras=stock_extras)
+        blind, blind_success = stepped_states(env, 7, init_states[0], actions, blind=True, extras=blind_extras)
         # a second blind episode in the same env: nothing may carry over (robosuite rebuilds controllers on reset)
         again, _ = stepped_states(env, 7, init_states[0], actions[:60], blind=True)
     assert np.abs(stock[-1] - stock[0]).max() > 0.05, "the episode should move the scene"
     assert np.array_equal(stock, blind)
     assert blind_success == stock_success
+    # the scalar gripper update and the trimmed OSC path leave robosuite's own bookkeeping as stock does
+    assert np.array_equal(np.array(stock_extras), np.array(blind_extras))
     assert np.array_equal(again, stock[:61])
 
 
@@ -110,6 +117,31 @@ def test_fast_images_look_like_stock_images_and_follow_the_state(task, init_stat
         assert moved > 1.0, f"{cam}: image did not change while the robot moved"
 
 
+def test_frustum_culling_changes_no_pixel(task, init_states):
+    from dataclasses import replace
+
+    from actvla.sim.env import CAMERAS
+    from actvla.sim.render import FastRenderer, FastRenderSettings
+
+    with LiberoEnv(task) as env:
+        env.reset(4, init_states[4])
+        sim, xml = env.inner.sim, env.inner.model.get_xml()
+        culled = FastRenderer(sim, xml, CAMERAS, image_size=64)
+        full = FastRenderer(sim, xml, CAMERAS, image_size=64, settings=replace(FastRenderSettings(), frustum_cull=False))
+        try:
+            hidden = 0
+            for a in wandering_actions(6, seed=4):
+                env.step(a)
+                a_frames, b_frames = culled.render_all(), full.render_all()
+                hidden += int((culled.model.geom_group == 5).sum())
+                for cam in CAMERAS:
+                    assert np.array_equal(a_frames[cam], b_frames[cam]), cam
+            assert hidden > 0, "the wrist camera should not see the whole scene"
+        finally:
+            culled.close()
+            full.close()
+
+
 def test_unknown_render_profile_is_a_clear_error(task):
     with pytest.raises(ValueError, match="fast, stock"):
         LiberoEnv(task, render=True, render_profile="quick")
@@ -135,6 +167,14 @@ def test_simplify_mesh_meets_the_face_budget_and_keeps_shape_and_texture_range()
     assert simple.texcoord.min() >= 0.0 and simple.texcoord.max() <= 1.0
     radius = np.linalg.norm(simple.vert, axis=1)
     assert radius.min() > 0.8, "clustered vertices should stay near the surface"
+
+
+def test_simplify_mesh_respects_the_minimum_cell_and_keeps_tiny_meshes_valid():
+    mesh = _uv_sphere(40)  # radius 1: extent 2
+    coarse = simplify_mesh(mesh, 10_000, min_cell=0.25)  # at most 8 cells across
+    assert len(coarse.face) < len(mesh.face) and len(coarse.vert) <= 9**3
+    tiny = simplify_mesh(mesh, 10_000, min_cell=5.0)  # cell larger than the mesh: still a valid MuJoCo mesh
+    assert len(tiny.vert) >= 4 and len(tiny.face) >= 1
 
 
 def test_simplify_mesh_leaves_small_meshes_alone():

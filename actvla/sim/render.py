@@ -8,6 +8,18 @@ size — and poses it every frame from the physics data's body frames. The simul
 and data are only read, so the trajectory cannot change; the copy is compiled once per
 scene and cached as an MJB file.
 
+Where a fast frame's time goes (perf + A/B toggles, libero_goal, both 128² cameras, Mesa
+llvmpipe, 2 shared cores): ~80% on the calling thread — llvmpipe's vertex transform, lighting
+and triangle setup for every submitted geom — and ~20% in its rasteriser threads; Python
+(_sync, mjv_updateScene, the observables) and mjr_readPixels are < 0.5 ms. Of the old
+profile (45k faces, ~14 ms CPU under load): mesh triangles ~40%, textured primitives
+(walls, table, legs; cylinders tessellated 28×16) ~25%, the skybox ~5% although walls hide
+it, fixed per-frame work ~15%. No light casts shadows here, so there is no depth pass.
+Hence the defaults: a 5 mm floor on the clustering cell plus 600 faces per mesh (18k faces),
+no skybox, 12×6 primitives, and frustum culling per camera (pixel-identical); together
+~0.6× the CPU time of the old profile for +0.4 MAE. Resolution and texture size matter
+little (32 px still costs ~60% of 128 px). LP_NUM_THREADS made no consistent difference.
+
 Images come out exactly as robosuite's stock camera observations do: (H, W, 3) uint8 in
 OpenGL row order (upside down; ``img[::-1]`` is upright), rendered at the instant the
 robosuite observables sample.
@@ -26,17 +38,23 @@ from actvla.sim import headless  # noqa: F401  (MUJOCO_GL before mujoco is impor
 import mujoco  # noqa: E402
 
 RENDER_PROFILES = ("fast", "stock")
-_CACHE_FORMAT = 3  # bump when the render-model recipe changes, to invalidate old cache files
+_CULLED_GROUP = 5  # geom group that hides frustum-culled geoms
+_CACHE_FORMAT = 4  # bump when the render-model recipe changes, to invalidate old cache files
 
 
 @dataclass(frozen=True)
 class FastRenderSettings:
     """What the 'fast' profile trades for speed; part of the cache key."""
 
-    max_faces_per_mesh: int = 1200
+    max_faces_per_mesh: int = 600
+    min_cell_m: float = 0.005  # never cluster finer than 5 mm: detail below a pixel costs triangles, not looks
     max_texture_size: int = 256
     msaa_samples: int = 0
     reflections: bool = False
+    skybox: bool = False  # hidden behind LIBERO's walls, yet drawn first over the whole viewport
+    frustum_cull: bool = True  # skip geoms whose bounding sphere is outside a camera's view (lossless)
+    primitive_slices: int = 12  # cylinder/sphere tessellation (MuJoCo's default 28 x 16)
+    primitive_stacks: int = 6
 
 
 def check_profile(profile: str) -> str:
@@ -62,27 +80,34 @@ class MeshData:
     facetex: np.ndarray  # (f, 3) int into texcoord, or empty when texcoord is
 
 
-def simplify_mesh(mesh: MeshData, max_faces: int) -> MeshData:
-    """Vertex clustering on a uniform grid: the finest grid that keeps ≤ max_faces faces.
+def simplify_mesh(mesh: MeshData, max_faces: int, min_cell: float = 0.0) -> MeshData:
+    """Vertex clustering on a uniform grid: the finest grid that keeps ≤ max_faces faces and has
+    cells of at least min_cell (so small parts far below a pixel get few faces).
 
     On textured meshes a face corner is clustered by position *and* texture coordinate, so
     corners of different texture-atlas charts never merge and textures keep their place
     (at the price of hairline cracks along seams, invisible at camera resolution).
     """
-    if len(mesh.face) <= max_faces:
-        return mesh
     lo = mesh.vert.min(axis=0)
     extent = float((mesh.vert.max(axis=0) - lo).max()) or 1.0
-    best = None
-    low_res, high_res = 1, 1024
-    while low_res <= high_res:  # binary search on the grid resolution
+    finest = 1024 if min_cell <= 0 else max(1, min(1024, int(extent / min_cell)))
+    if len(mesh.face) <= max_faces and finest == 1024:
+        return mesh
+    best, low_res, high_res = None, 1, finest
+    while low_res <= high_res:  # binary search: the finest grid within the face budget
         res = (low_res + high_res) // 2
         candidate = _cluster(mesh, lo, extent / res, res)
-        if 4 <= len(candidate.face) <= max_faces:
-            best, low_res = candidate, res + 1
+        if len(candidate.face) <= max_faces:
+            best, low_res = (res, candidate), res + 1
         else:
             high_res = res - 1
-    return best if best is not None else mesh
+    res, best = best if best is not None else (1, None)
+    while best is None or len(best.vert) < 4 or len(best.face) < 1:  # MuJoCo needs 4 vertices: refine
+        res += 1
+        if res > 1024:
+            return mesh
+        best = _cluster(mesh, lo, extent / res, res)
+    return best if len(best.face) < len(mesh.face) else mesh
 
 
 def _cluster(mesh: MeshData, lo: np.ndarray, cell: float, uv_res: int) -> MeshData:
@@ -156,7 +181,7 @@ def _build_render_model(physics_model, xml: str, settings: FastRenderSettings, c
     if len(spec.meshes) != physics_model.nmesh:
         raise RuntimeError("scene XML and physics model disagree on the meshes; cannot build a render model")
     for i, mesh_spec in enumerate(spec.meshes):
-        simple = simplify_mesh(compiled_mesh(physics_model, i), settings.max_faces_per_mesh)
+        simple = simplify_mesh(compiled_mesh(physics_model, i), settings.max_faces_per_mesh, settings.min_cell_m)
         mesh_spec.file = ""
         mesh_spec.scale = [1.0, 1.0, 1.0]
         mesh_spec.refpos = [0.0, 0.0, 0.0]
@@ -214,6 +239,8 @@ class FastRenderer:
         self.model.vis.global_.offwidth = image_size * len(self.cameras)  # cameras side by side
         self.model.vis.global_.offheight = image_size
         self.model.vis.quality.offsamples = self.settings.msaa_samples
+        self.model.vis.quality.numslices = self.settings.primitive_slices  # read when MjrContext builds primitives
+        self.model.vis.quality.numstacks = self.settings.primitive_stacks
         self._camera_ids = [self._camera_id(name) for name in self.cameras]
         self.data = mujoco.MjData(self.model)
         self._geom_body = self.model.geom_bodyid.copy()
@@ -228,12 +255,19 @@ class FastRenderer:
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._con)
         self._scene = mujoco.MjvScene(self.model, maxgeom=1000)
         self._scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(self.settings.reflections)
+        self._scene.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = int(self.settings.skybox)
         self._option = mujoco.MjvOption()
         self._option.geomgroup[0] = 0  # collision geometry hidden, as in robosuite's camera observations
         self._option.geomgroup[1] = 1
         self._camera = mujoco.MjvCamera()
         self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self._perturb = mujoco.MjvPerturb()
+        self._base_group = self.model.geom_group.copy()
+        cullable = (self._base_group == 1) & (self.model.geom_rbound > 0)  # rbound 0: infinite planes
+        self._cullable = np.flatnonzero(cullable) if self.settings.frustum_cull else np.zeros(0, dtype=np.int64)
+        self._znear = self.model.vis.map.znear * self.model.stat.extent
+        self._cull_radius = self.model.geom_rbound[self._cullable] * 1.05 + 0.01  # margin against popping
+        self._option.geomgroup[_CULLED_GROUP] = 0
         self._pixels = np.empty((image_size, image_size * len(self.cameras), 3), dtype=np.uint8)
         self._frames: dict[str, np.ndarray] = {}
         self._frames_key: bytes | None = None
@@ -264,12 +298,29 @@ class FastRenderer:
         size = self.image_size
         for k, cam_id in enumerate(self._camera_ids):
             self._camera.fixedcamid = cam_id
+            self._cull(cam_id)
             mujoco.mjv_updateScene(
                 self.model, self.data, self._option, self._perturb, self._camera, mujoco.mjtCatBit.mjCAT_ALL, self._scene
             )
             mujoco.mjr_render(mujoco.MjrRect(k * size, 0, size, size), self._scene, self._con)
         mujoco.mjr_readPixels(self._pixels, None, mujoco.MjrRect(0, 0, size * len(self.cameras), size), self._con)
         return {name: self._pixels[:, k * size : (k + 1) * size].copy() for k, name in enumerate(self.cameras)}
+
+    def _cull(self, cam_id: int) -> None:
+        """Hide geoms outside the camera's view frustum (square viewport) for this camera's pass.
+
+        llvmpipe transforms and lights every vertex it is given, seen or not, on the calling
+        thread; MuJoCo submits every geom. The wrist camera sees a small part of the scene."""
+        if not len(self._cullable):
+            return
+        rd = self.data
+        q = (rd.geom_xpos[self._cullable] - rd.cam_xpos[cam_id]) @ rd.cam_xmat[cam_id].reshape(3, 3)  # camera frame
+        half = np.deg2rad(self.model.cam_fovy[cam_id]) / 2
+        c, s = np.cos(half), np.sin(half)
+        r = self._cull_radius
+        outside_side = np.maximum(np.abs(q[:, 0]), np.abs(q[:, 1])) * c + q[:, 2] * s > r
+        behind_near = -q[:, 2] < self._znear - r
+        self.model.geom_group[self._cullable] = np.where(outside_side | behind_near, _CULLED_GROUP, 1)
 
     def _sync(self) -> None:
         """Pose the render copy from the physics data's current frames (no physics call)."""
