@@ -5,9 +5,11 @@ two camera observables is timed per step, and the images are compared pixel by p
 (the states are checked bitwise equal first). Stepping: stock ``env.step`` without cameras,
 ``LiberoEnv.step_blind``, and the raw ``mj_step`` loop (25 substeps per env step) replaying
 the blind episode's controls — the same states, so the physics limit of that very episode —
-plus a free-running ``mj_step`` loop for reference, interleaved. Medians over repeats (the
-fractions are per-repeat ratios); the machine is shared, so compare ratios. This script owns
-the issue-6 keys in docs/benchmarks.json.
+plus a free-running ``mj_step`` loop for reference. Blind and raw-replay runs alternate
+back to back (PAIRS pairs per repeat, after one recording run that also builds the stepper),
+and the fraction is the median of the per-pair ratios; other rates are medians over repeats.
+The machine is shared, so compare ratios. This script owns the issue-6 keys in
+docs/benchmarks.json.
 
     .venv/bin/python bench/bench_render.py [--steps 20] [--repeats 3]
 """
@@ -30,6 +32,7 @@ from bench.results import DOCS, record_metrics  # noqa: E402
 import mujoco  # noqa: E402
 
 DEMO_STEPS = 120  # a typical scripted demonstration (115–160 steps) before success
+PAIRS = 3  # back-to-back blind / raw-replay timings per repeat (the cores are shared: load comes and goes)
 
 
 def wandering_actions(n: int, seed: int) -> np.ndarray:
@@ -90,27 +93,38 @@ def stepping_rates(task, init, actions) -> dict[str, float]:
         for a in actions:
             env.step(a)
         stock = len(actions) / (time.perf_counter() - t0)
-        env.reset(0, init)
-        t0 = time.perf_counter()
-        for a in actions:
-            env.step_blind(a)
-        blind = len(actions) / (time.perf_counter() - t0)
-        blind_end = env.sim_state()
+        ends: dict[str, np.ndarray] = {}
         ctrls, physics_share = recorded_controls(env, init, actions)
-        env.reset(0, init)
-        t0 = time.perf_counter()
-        for ctrl in ctrls:
-            data.ctrl[:] = ctrl
-            mujoco.mj_step(model, data)
-        physics = len(actions) / (time.perf_counter() - t0)
-        if not np.array_equal(np.asarray(env._env.get_sim_state()), blind_end):
+        blind_rates, physics_rates = [], []
+        for pair in range(PAIRS):  # blind and raw replay back to back, so both see the same load
+            for kind in ("blind", "physics") if pair % 2 == 0 else ("physics", "blind"):
+                env.reset(0, init)
+                t0 = time.perf_counter()
+                if kind == "blind":
+                    for a in actions:
+                        env.step_blind(a)
+                else:
+                    for ctrl in ctrls:
+                        data.ctrl[:] = ctrl
+                        mujoco.mj_step(model, data)
+                (blind_rates if kind == "blind" else physics_rates).append(len(actions) / (time.perf_counter() - t0))
+                if pair == 0:
+                    ends[kind] = env.sim_state()
+        if not np.array_equal(ends["physics"], ends["blind"]):
             raise SystemExit("replaying the controls did not reproduce the blind episode; the physics limit is void")
         env.reset(0, init)
         t0 = time.perf_counter()
         for _ in range(len(actions) * substeps):
             mujoco.mj_step(model, data)
         free = len(actions) / (time.perf_counter() - t0)
-    return {"stock": stock, "blind": blind, "physics": physics, "free": free, "physics_share": physics_share}
+    return {
+        "stock": stock,
+        "blind": float(np.median(blind_rates)),
+        "physics": float(np.median(physics_rates)),
+        "free": free,
+        "physics_share": physics_share,
+        "fractions": [b / p for b, p in zip(blind_rates, physics_rates)],  # per back-to-back pair
+    }
 
 
 def recorded_controls(env: LiberoEnv, init, actions) -> tuple[np.ndarray, float]:
@@ -201,8 +215,8 @@ def main() -> None:
 
     render_fast, render_stock = median_of("fast", "render_ms"), median_of("stock", "render_ms")
     step_fast, step_stock = median_of("fast", "step_ms"), median_of("stock", "step_ms")
-    rate = {k: float(np.median([r[k] for r in rates])) for k in rates[0]}
-    fraction = float(np.median([r["blind"] / r["physics"] for r in rates]))  # ratio per repeat, then median
+    rate = {k: float(np.median([r[k] for r in rates])) for k in rates[0] if k != "fractions"}
+    fraction = float(np.median([f for r in rates for f in r["fractions"]]))  # ratio per back-to-back pair, then median
     fraction_free = float(np.median([r["blind"] / r["free"] for r in rates]))
     demo_steps = SETTLE_STEPS + DEMO_STEPS
     build = {p: np.median([r["build_s"] for r in runs[p]]) for p in runs}
@@ -215,8 +229,8 @@ def main() -> None:
     step_notes = (
         f"{args.suite} '{args.task}', 200 unrendered wandering steps x {args.repeats} repeats; inside a blind step "
         f"{rate['physics_share']:.0%} of the time is mj_step1/mj_step2; the rest is robosuite's OSC per substep "
-        "(numba kernels ~19 us, numpy ~8 us, Python ~15 us per substep) and its set_goal (~0.1 ms per step); "
-        "see actvla/sim/fast_step.py"
+        "(robosuite's numba kernels ~19 us, gathers/BLAS/fused glue ~9 us per substep) and its set_goal (~21 us per step); "
+        f"fraction = median of {PAIRS} back-to-back blind/replay pairs per repeat; see actvla/sim/fast_step.py"
     )
     record_metrics(
         {

@@ -54,12 +54,22 @@ def stepped_states(env: LiberoEnv, seed: int, init, actions, *, blind: bool, ext
     return np.array(states), successes
 
 
+def _kernel_signatures():
+    from robosuite.utils.control_utils import nullspace_torques, opspace_matrices, orientation_error
+
+    return {k.__name__: list(k.signatures) for k in (nullspace_torques, opspace_matrices, orientation_error)}
+
+
 def test_blind_steps_are_bitwise_the_stock_steps_over_whole_episodes(task, init_states):
     actions = wandering_actions(task.step_budget, seed=0)
     stock_extras, blind_extras = [], []
     with LiberoEnv(task) as env:
         stock, stock_success = stepped_states(env, 7, init_states[0], actions, blind=False, extras=stock_extras)
+        stock_signatures = _kernel_signatures()
         blind, blind_success = stepped_states(env, 7, init_states[0], actions, blind=True, extras=blind_extras)
+        # robosuite's numba kernels got the argument layouts the stock step gives them (no new specialisation)
+        assert _kernel_signatures() == stock_signatures
+        assert env._blind._arms[0]._fused, "the libero Panda arm should take the fused path"
         # a second blind episode in the same env: nothing may carry over (robosuite rebuilds controllers on reset)
         again, _ = stepped_states(env, 7, init_states[0], actions[:60], blind=True)
     assert np.abs(stock[-1] - stock[0]).max() > 0.05, "the episode should move the scene"
@@ -68,6 +78,65 @@ def test_blind_steps_are_bitwise_the_stock_steps_over_whole_episodes(task, init_
     # the scalar gripper update and the trimmed OSC path leave robosuite's own bookkeeping as stock does
     assert np.array_equal(np.array(stock_extras), np.array(blind_extras))
     assert np.array_equal(again, stock[:61])
+
+
+def test_blind_steps_without_the_fused_kernels_are_bitwise_the_stock_steps(task, init_states):
+    """The numpy fallback (non-contiguous arms, other grippers) runs the same maths."""
+    actions = wandering_actions(70, seed=5)
+    with LiberoEnv(task) as env:
+        stock, _ = stepped_states(env, 2, init_states[6], actions, blind=False)
+        env.step_blind(actions[0])  # build the stepper, then switch its arm to the fallback
+        env._blind._arms[0]._fused = False
+        blind, _ = stepped_states(env, 2, init_states[6], actions, blind=True)
+    assert np.array_equal(stock, blind)
+
+
+def test_fused_kernels_do_numpys_operations_bit_for_bit():
+    from actvla.sim.fast_step import _desired_wrench, _finish
+
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        goal, pos, pos_vel, ori_err, ori_vel = (rng.normal(0, 1, 3) * 10.0 ** rng.integers(-6, 3) for _ in range(5))
+        kp = rng.uniform(1, 300, 6)
+        kd = 2 * np.sqrt(kp) * rng.uniform(0.5, 2)
+        gains = np.array([kp[0:3], kd[0:3], kp[3:6], kd[3:6]])
+        force, torque = np.empty(3), np.empty(3)
+        _desired_wrench(goal, pos, pos_vel, ori_err, ori_vel, gains, force, torque)
+        # run_controller's own expressions
+        assert np.array_equal(force, np.multiply(np.array(goal - pos), np.array(kp[0:3])) + np.multiply(-pos_vel, kd[0:3]))
+        assert np.array_equal(torque, np.multiply(np.array(ori_err), np.array(kp[3:6])) + np.multiply(-ori_vel, kd[3:6]))
+
+        task_t, bias, null_t = (rng.normal(0, 1, 7) * 10.0 ** rng.integers(-3, 3) for _ in range(3))
+        low, high = -rng.uniform(0.5, 90, 7), rng.uniform(0.5, 90, 7)
+        now, step = rng.uniform(-1, 1, 2), np.array([-1.0, 1.0]) * rng.uniform(0, 0.5) * rng.choice([-1.0, 0.0, 1.0])
+        g_bias, g_weight = rng.normal(0, 0.02, 2), rng.uniform(0, 0.04, 2)
+        ctrl, torques, clipped, grip_now = np.zeros(12), np.empty(7), np.empty(7), now.copy()
+        _finish(task_t, null_t, bias, low, high, ctrl, 1, grip_now, step, g_bias, g_weight, np.array([9, 10]), torques, clipped)
+        expected = task_t + bias
+        expected += null_t
+        assert np.array_equal(torques, expected)
+        assert np.array_equal(clipped, np.clip(expected, low, high)) and np.array_equal(ctrl[1:8], clipped)
+        assert np.array_equal(grip_now, np.clip(now + step, -1.0, 1.0))
+        assert np.array_equal(ctrl[9:11], g_bias + g_weight * np.clip(now + step, -1.0, 1.0))
+
+
+def test_fused_gather_copies_robosuites_controller_inputs(task, init_states):
+    import mujoco
+
+    with LiberoEnv(task) as env:
+        env.reset(3, init_states[3])
+        for a in wandering_actions(20, seed=6):
+            env.step_blind(a)
+        arm, c = env._blind._arms[0], env.inner.robots[0].controller
+        m, d = env.inner.sim.model._model, env.inner.sim.data._data
+        mujoco.mj_step1(m, d)
+        pos_vel, ori_vel, joint_pos, joint_vel, j_pos, j_ori, j_full, mass = arm._gather()
+        c.update(force=True)  # libero-pro's update: sim.forward() (the same stages), then robosuite's gathers
+        for mine, theirs in [(pos_vel, c.ee_pos_vel), (ori_vel, c.ee_ori_vel), (joint_pos, c.joint_pos),
+                             (joint_vel, c.joint_vel), (j_pos, c.J_pos), (j_ori, c.J_ori), (j_full, c.J_full),
+                             (mass, c.mass_matrix)]:
+            assert np.array_equal(mine, theirs)
+            assert mine.flags.f_contiguous == theirs.flags.f_contiguous and mine.flags.c_contiguous == theirs.flags.c_contiguous
 
 
 def test_blind_step_rejects_a_wrong_action_shape(task):
