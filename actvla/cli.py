@@ -18,6 +18,7 @@ def _parser() -> argparse.ArgumentParser:
     o.add_argument("--seed", type=int, default=0)
     o.add_argument("--image-size", type=int, default=128)
     o.add_argument("--no-cameras", action="store_true", help="state-only dataset (fast CPU experiments)")
+    o.add_argument("--stock-render", action="store_true", help="render with robosuite's renderer, not the fast profile")
 
     c = sub.add_parser("compose", help="compose new tasks by re-pairing base objects and targets")
     c.add_argument("--suite", action="append", default=[], help="base suite (repeatable), e.g. libero_goal")
@@ -76,7 +77,11 @@ def _dispatch(args: argparse.Namespace) -> int:
         from schemas.config import OriginalsConfig
         from schemas.recording import RecordingConfig
 
-        recording = RecordingConfig(image_size=args.image_size, cameras=() if args.no_cameras else RecordingConfig().cameras)
+        recording = RecordingConfig(
+            image_size=args.image_size,
+            cameras=() if args.no_cameras else RecordingConfig().cameras,
+            render_profile="stock" if args.stock_render else "fast",
+        )
         report = run_originals(
             OriginalsConfig(
                 workspace=args.workspace, suite=args.suite, tasks=args.task, episodes=args.episodes,

@@ -28,6 +28,11 @@ class RecordingConfig(BaseModel):
     streaming_encoding: bool = Field(
         default=True, description="encode video while frames arrive (fastest; also works inside daemonic workers)"
     )
+    render_profile: Literal["fast", "stock"] = Field(
+        default="fast",
+        description="fast = simplified render copy of the scene (~25x faster on a CPU, see docs/benchmarks.md); "
+        "stock = robosuite's own renderer",
+    )
 
     @field_validator("cameras")
     @classmethod

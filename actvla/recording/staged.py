@@ -63,7 +63,8 @@ def record_staged(
                     task = suite.task(traj.task)
                     if task.instruction not in envs:
                         envs[task.instruction] = LiberoEnv(
-                            task, render=bool(recording.cameras), image_size=recording.image_size
+                            task, render=bool(recording.cameras), image_size=recording.image_size,
+                            render_profile=recording.render_profile,
                         )
                     rows.append(_record_one(writer, manifest, envs[task.instruction], traj, attempt, objects, recording))
                 path.unlink()
