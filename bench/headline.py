@@ -1,7 +1,7 @@
 """The headline comparison (the paper's Table 2 on our policy): three arms on one backbone.
 
-    .venv/bin/python bench/headline.py WORKSPACE [--train-preset default] [--episodes 5]
-        [--max-attempts 24] [--workers 2] [--out docs]
+    .venv/bin/python bench/headline.py WORKSPACE [--train-preset default] [--set KEY=VALUE ...]
+        [--mix SUITE ...] [--episodes 5] [--max-attempts 24] [--workers 2] [--out docs]
 
 WORKSPACE must hold scripted originals of libero_goal and libero_spatial and the reference
 compositions (`actvla compose --suite libero_goal --suite libero_spatial --from-table
@@ -13,6 +13,11 @@ steer, so (b) = (a) there); (c) `synthetic`: retrained with the unchanged recipe
 originals + the accepted steered rollouts of (a). Writes OUT/results.json (the format of the
 synthesis issue) and OUT/headline.md; every stage is the library's own, so a rerun reuses
 every checkpoint, latent, synthetic episode and evaluation already recorded.
+
+`--mix SUITE` adds that suite's scripted originals to the training data of every arm (a
+pretraining mix, e.g. libero_object; it is not evaluated here), `--set` overrides fields of
+the training preset (`steps=6000`) for every arm alike, so the recipe stays unchanged between
+(a) and (c).
 """
 from __future__ import annotations
 
@@ -29,6 +34,7 @@ from actvla.sim.suites import load_suite
 from actvla.synthesis import synthesize
 from actvla.workspace import dataset_root
 from schemas.evaluation import EvalPreset, SteeringSpec
+from schemas.policy import PRESETS, with_overrides
 from schemas.recording import RecordingConfig
 from schemas.synthesis import SynthesisConfig
 
@@ -45,6 +51,12 @@ def covered_tasks(workspace: Path, suite: str) -> list[str]:
     return sorted(str(t) for t in tasks.index)
 
 
+def mix_root(workspace: Path, suite_or_root: str) -> Path:
+    """A `--mix` entry: a LeRobot dataset root as given, else the suite's scripted originals here."""
+    root = Path(suite_or_root)
+    return root if (root / "meta" / "info.json").exists() else dataset_root(workspace, suite_or_root, "scripted")
+
+
 def recording_of(root: Path) -> RecordingConfig:
     """Synthetic episodes are recorded like the originals: state-only originals, state-only synthetic."""
     features = json.loads((root / "meta" / "info.json").read_text())["features"]
@@ -59,6 +71,9 @@ def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="bench/headline.py", description=__doc__.split("\n")[0])
     p.add_argument("workspace", type=Path)
     p.add_argument("--train-preset", default="default")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="training preset override")
+    p.add_argument("--mix", action="append", default=[], metavar="SUITE",
+                   help="also train every arm on this suite's scripted originals, or on a dataset root (repeatable)")
     p.add_argument("--episodes", type=int, default=5, help="evaluation episodes per task (one seed)")
     p.add_argument("--max-attempts", type=int, default=24, help="synthesis attempt budget per composition")
     p.add_argument("--workers", type=int, default=2)
@@ -66,7 +81,13 @@ def main(argv: list[str]) -> int:
     args = p.parse_args(argv)
     ws = args.workspace
     eval_preset = EvalPreset(name=f"headline-{args.episodes}", seeds=1, episodes=args.episodes, videos_per_suite=1)
-    originals = [dataset_root(ws, s, "scripted") for s in BASE_SUITES]
+    if args.train_preset not in PRESETS:
+        raise SystemExit(f"unknown training preset {args.train_preset!r}: use one of {', '.join(PRESETS)}")
+    train_preset = with_overrides(PRESETS[args.train_preset], args.set)
+    originals = [dataset_root(ws, s, "scripted") for s in BASE_SUITES] + [mix_root(ws, m) for m in args.mix]
+    missing = [str(r) for r in originals if not (r / "meta" / "info.json").exists()]
+    if missing:
+        raise SystemExit(f"no scripted originals at {missing}: record them with `actvla originals --suite ...` first")
     ood_dirs = [str(REFERENCE / s) for s in OOD_SUITES]
     ood_tasks = [t.instruction for d in ood_dirs for t in load_suite(d).tasks]
     in_dist = [t for s in BASE_SUITES for t in covered_tasks(ws, s)]
@@ -75,7 +96,7 @@ def main(argv: list[str]) -> int:
         return evaluate(ws, checkpoint, suites, tasks, eval_preset, steering, workers=args.workers)
 
     print("== arm (a): original only", flush=True)
-    ckpt_a = Path(train(ws, originals, args.train_preset).path)
+    ckpt_a = Path(train(ws, originals, train_preset).path)
     arm_a = {**success(run_eval(ckpt_a, list(BASE_SUITES), in_dist)), **success(run_eval(ckpt_a, ood_dirs, ood_tasks))}
 
     print("== latents + synthesis with (a)", flush=True)
@@ -91,7 +112,7 @@ def main(argv: list[str]) -> int:
     print("== arm (c): original + synthetic, same recipe", flush=True)
     synthetic = [r for r in (dataset_root(ws, s, "synthetic") for s in OOD_SUITES) if (r / "meta" / "info.json").exists()]
     if synthetic:
-        ckpt_c = Path(train(ws, originals + synthetic, args.train_preset).path)
+        ckpt_c = Path(train(ws, originals + synthetic, train_preset).path)
         arm_c = {**success(run_eval(ckpt_c, list(BASE_SUITES), in_dist)), **success(run_eval(ckpt_c, ood_dirs, ood_tasks))}
     else:
         print("no synthetic episode was accepted: arm (c) would be arm (a) retrained on the same data; not run")
@@ -100,7 +121,7 @@ def main(argv: list[str]) -> int:
     command = "python bench/headline.py " + " ".join(argv)
     results = {
         "command": command,
-        "preset": {"train": args.train_preset, "evaluate": eval_preset.model_dump(), "synthesis": synth_cfg.model_dump(
+        "preset": {"train": args.train_preset, "train_overrides": args.set, "mix": args.mix, "evaluate": eval_preset.model_dump(), "synthesis": synth_cfg.model_dump(
             include={"mode", "scale", "max_attempts", "workers", "envs_per_worker"})},
         "date": date.today().isoformat(),
         "checkpoints": {"original": ckpt_a.name, **({"synthetic": ckpt_c.name} if synthetic else {})},
