@@ -20,6 +20,11 @@ def _parser() -> argparse.ArgumentParser:
     o.add_argument("--no-cameras", action="store_true", help="state-only dataset (fast CPU experiments)")
     o.add_argument("--stock-render", action="store_true", help="render with robosuite's renderer, not the fast profile")
 
+    ss = sub.add_parser("subset", help="a suite of chosen tasks of a LIBERO suite, as a BDDL directory")
+    ss.add_argument("--from", dest="source", required=True, help="LIBERO suite, e.g. libero_90")
+    ss.add_argument("--task", action="append", required=True, help="BDDL name or instruction (repeatable)")
+    ss.add_argument("--out", type=Path, required=True, help="directory to write; its name is the suite's name")
+
     c = sub.add_parser("compose", help="compose new tasks by re-pairing base objects and targets")
     c.add_argument("--suite", action="append", default=[], help="base suite (repeatable), e.g. libero_goal")
     c.add_argument("--from-table", type=Path, help="declared compositions in the format of pairs.csv")
@@ -89,6 +94,12 @@ def _dispatch(args: argparse.Namespace) -> int:
             )
         )
         print(report.as_table())
+        return 0
+    if args.command == "subset":
+        from actvla.sim.suites import write_subset
+
+        suite = write_subset(args.source, args.task, args.out)
+        print(f"suite {suite.name} ({len(suite.tasks)} tasks) at {args.out}: record it with --suite {args.out}")
         return 0
     if args.command == "compose":
         from actvla.compose import compose

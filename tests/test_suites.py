@@ -40,3 +40,18 @@ def test_originals_skip_tasks_whose_instruction_another_scene_shares(twin_suite,
     assert "keyed by instruction" in skipped[SHARED]
     with pytest.raises(ValueError, match="keyed by instruction"):
         select_tasks(OriginalsConfig(workspace=tmp_path, suite=str(twin_suite), tasks=("SCENE_B_bowl_plate",)))
+
+
+def test_a_subset_picks_one_scene_per_instruction_and_records_as_a_suite(twin_suite, tmp_path):
+    from actvla.sim.suites import write_subset
+
+    out = tmp_path / "picked"
+    suite = write_subset(str(twin_suite), ["SCENE_B_bowl_plate", OTHER], out)
+    assert suite.name == "picked"
+    assert sorted(t.name for t in suite.tasks) == ["SCENE_A_bowl_stove", "SCENE_B_bowl_plate"]
+    assert suite.task(SHARED).name == "SCENE_B_bowl_plate"  # unambiguous in the subset
+    assert write_subset(str(twin_suite), ["SCENE_B_bowl_plate", OTHER], out).tasks == suite.tasks  # rerun: no-op
+    with pytest.raises(ValueError, match="share the instruction"):
+        write_subset(str(twin_suite), ["SCENE_A_bowl_plate", "SCENE_B_bowl_plate"], tmp_path / "both")
+    with pytest.raises(ValueError, match="other BDDL files"):
+        write_subset(str(twin_suite), ["SCENE_A_bowl_plate"], out)

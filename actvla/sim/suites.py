@@ -92,6 +92,33 @@ def _suite_from_dir(path: Path) -> SuiteSpec:
     return SuiteSpec(name=name, kind="bddl_dir", source=str(path.resolve()), step_budget=budget, tasks=tuple(tasks))
 
 
+def write_subset(source: str, names: list[str], out: Path) -> SuiteSpec:
+    """A suite of the named tasks of `source`, as a BDDL directory `out` (its name is the suite's).
+
+    For suites whose scenes repeat instructions (libero_90): one scene per instruction, picked
+    by BDDL name, so the factory's instruction-keyed episodes stay unambiguous. Rewriting the
+    same subset is a no-op; a directory holding other files is refused.
+    """
+    suite = load_suite(source)
+    tasks = [suite.task(n) for n in names]
+    by_instruction: dict[str, str] = {}
+    for t in tasks:
+        if by_instruction.setdefault(t.instruction, t.name) != t.name:
+            raise ValueError(f"{by_instruction[t.instruction]} and {t.name} share the instruction {t.instruction!r}; keep one")
+    out = Path(out)
+    wanted = {t.bddl_path.name: t.bddl_path.read_bytes() for t in tasks}
+    present = {f.name: f.read_bytes() for f in out.glob("*.bddl")} if out.is_dir() else {}
+    if present and present != wanted:
+        raise ValueError(f"{out} already holds other BDDL files; write the subset to a new directory")
+    out.mkdir(parents=True, exist_ok=True)
+    for name, data in wanted.items():
+        tmp = out / f".{name}.tmp"
+        tmp.write_bytes(data)
+        tmp.replace(out / name)
+    load_suite.cache_clear()
+    return load_suite(str(out))
+
+
 def read_instruction(bddl_file: Path) -> str:
     """The `(:language …)` field of a BDDL file, lower case."""
     text = Path(bddl_file).read_text()
