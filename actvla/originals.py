@@ -71,9 +71,10 @@ def select_tasks(cfg: OriginalsConfig) -> tuple[SuiteSpec, list[TaskSpec], dict[
     def reason_against(task: TaskSpec) -> str:
         if task.instruction in shared:
             return (f"suite {suite.name!r} has several tasks with this instruction ({', '.join(shared[task.instruction])}) "
-                    "and episodes are keyed by instruction: record it from a directory holding only its BDDL "
-                    "file (`--suite DIR`)")
-        return unsupported_reason(task)
+                    "and episodes are keyed by instruction: pick one scene with `actvla subset` and record that "
+                    "directory (`--suite DIR`)")
+        reason = unsupported_reason(task)
+        return f"the scripted demonstrator cannot do it: {reason}" if reason else ""
 
     if cfg.tasks:
         tasks = [suite.task(t) for t in cfg.tasks]

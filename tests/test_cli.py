@@ -13,7 +13,7 @@ from actvla.cli import main
     [
         (["originals", "--suite", "libero_nowhere"], "unknown suite 'libero_nowhere'"),
         (["originals", "--suite", "libero_goal", "--task", "juggle the plates"], "unknown task 'juggle the plates'"),
-        (["originals", "--suite", "libero_goal", "--task", "turn on the stove"], "cannot do 'turn on the stove'"),
+        (["originals", "--suite", "libero_goal", "--task", "turn on the stove"], "cannot record 'turn on the stove': the scripted demonstrator cannot do it"),
         (["compose"], "give at least one --suite"),
         (["audit"], "no manifest at"),
         (["evaluate", "--suite", "libero_goal"], "no checkpoint in"),
