@@ -95,45 +95,58 @@ def main(argv: list[str]) -> int:
     def run_eval(checkpoint, suites, tasks, steering=None):
         return evaluate(ws, checkpoint, suites, tasks, eval_preset, steering, workers=args.workers)
 
-    print("== arm (a): original only", flush=True)
-    ckpt_a = Path(train(ws, originals, train_preset).path)
-    arm_a = {**success(run_eval(ckpt_a, list(BASE_SUITES), in_dist)), **success(run_eval(ckpt_a, ood_dirs, ood_tasks))}
-
-    print("== latents + synthesis with (a)", flush=True)
-    extract_latents(ws, ckpt_a, composition_base_tasks(ws, list(OOD_SUITES), ood_tasks))
     synth_cfg = SynthesisConfig(max_attempts=args.max_attempts, workers=args.workers, recording=recording_of(originals[0]))
-    synthesis = synthesize(ws, ckpt_a, list(OOD_SUITES), synth_cfg, tasks=ood_tasks)
-    print(synthesis.as_table(), flush=True)
-
-    print("== arm (b): original + steering at inference", flush=True)
-    steering = SteeringSpec(method="latents", latents_file=latents_dir(ws, ckpt_a.name))
-    arm_b = {**{s: arm_a[s] for s in BASE_SUITES}, **success(run_eval(ckpt_a, ood_dirs, ood_tasks, steering))}
-
-    print("== arm (c): original + synthetic, same recipe", flush=True)
-    synthetic = [r for r in (dataset_root(ws, s, "synthetic") for s in OOD_SUITES) if (r / "meta" / "info.json").exists()]
-    if synthetic:
-        ckpt_c = Path(train(ws, originals + synthetic, train_preset).path)
-        arm_c = {**success(run_eval(ckpt_c, list(BASE_SUITES), in_dist)), **success(run_eval(ckpt_c, ood_dirs, ood_tasks))}
-    else:
-        print("no synthetic episode was accepted: arm (c) would be arm (a) retrained on the same data; not run")
-        arm_c = {}
-
-    command = "python bench/headline.py " + " ".join(argv)
     results = {
-        "command": command,
+        "command": "python bench/headline.py " + " ".join(argv),
         "preset": {"train": args.train_preset, "train_overrides": args.set, "mix": args.mix, "evaluate": eval_preset.model_dump(), "synthesis": synth_cfg.model_dump(
             include={"mode", "scale", "max_attempts", "workers", "envs_per_worker"})},
         "date": date.today().isoformat(),
-        "checkpoints": {"original": ckpt_a.name, **({"synthetic": ckpt_c.name} if synthetic else {})},
-        "arms": {"original": arm_a, "inference_tli": arm_b, "synthetic": arm_c},
-        "yield": {c.instruction: c.accepted / c.attempts if c.attempts else 0.0 for c in synthesis.compositions},
-        "yield_counts": {c.instruction: [c.accepted, c.attempts] for c in synthesis.compositions},
+        "checkpoints": {},
+        "arms": {"original": {}, "inference_tli": {}, "synthetic": {}},
+        "yield": {},
+        "yield_counts": {},
     }
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
-    (args.out / "headline.md").write_text(headline_markdown(results))
+
+    print("== arm (a): original only", flush=True)
+    ckpt_a = Path(train(ws, originals, train_preset).path)
+    results["checkpoints"]["original"] = ckpt_a.name
+    arm_a = {**success(run_eval(ckpt_a, list(BASE_SUITES), in_dist)), **success(run_eval(ckpt_a, ood_dirs, ood_tasks))}
+    results["arms"]["original"] = arm_a
+    write_results(args.out, results)
+
+    print("== latents + synthesis with (a)", flush=True)
+    extract_latents(ws, ckpt_a, composition_base_tasks(ws, list(OOD_SUITES), ood_tasks))
+    synthesis = synthesize(ws, ckpt_a, list(OOD_SUITES), synth_cfg, tasks=ood_tasks)
+    print(synthesis.as_table(), flush=True)
+    results["yield"] = {c.instruction: c.accepted / c.attempts if c.attempts else 0.0 for c in synthesis.compositions}
+    results["yield_counts"] = {c.instruction: [c.accepted, c.attempts] for c in synthesis.compositions}
+    write_results(args.out, results)
+
+    print("== arm (b): original + steering at inference", flush=True)
+    steering = SteeringSpec(method="latents", latents_file=latents_dir(ws, ckpt_a.name))
+    results["arms"]["inference_tli"] = {**{s: arm_a[s] for s in BASE_SUITES}, **success(run_eval(ckpt_a, ood_dirs, ood_tasks, steering))}
+    write_results(args.out, results)
+
+    print("== arm (c): original + synthetic, same recipe", flush=True)
+    synthetic = [r for r in (dataset_root(ws, s, "synthetic") for s in OOD_SUITES) if (r / "meta" / "info.json").exists()]
+    if not synthetic:
+        print("no synthetic episode was accepted: arm (c) would be arm (a) retrained on the same data; not run")
+        return 0
+    ckpt_c = Path(train(ws, originals + synthetic, train_preset).path)
+    results["checkpoints"]["synthetic"] = ckpt_c.name
+    results["arms"]["synthetic"] = {**success(run_eval(ckpt_c, list(BASE_SUITES), in_dist)), **success(run_eval(ckpt_c, ood_dirs, ood_tasks))}
+    write_results(args.out, results)
     print(headline_markdown(results))
     return 0
+
+
+def write_results(out: Path, results: dict) -> None:
+    """OUT/results.json and OUT/headline.md with the arms finished so far (a stopped run keeps them)."""
+    out.mkdir(parents=True, exist_ok=True)
+    for name, text in (("results.json", json.dumps(results, indent=2) + "\n"), ("headline.md", headline_markdown(results))):
+        tmp = out / f".{name}.tmp"
+        tmp.write_text(text)
+        tmp.replace(out / name)
 
 
 def headline_markdown(results: dict) -> str:
@@ -142,7 +155,7 @@ def headline_markdown(results: dict) -> str:
     lines = ["| arm | " + " | ".join(suites) + " | average |", "|---" * (len(suites) + 2) + "|"]
     for arm, scores in arms.items():
         if not scores:
-            lines.append(f"| {arm} | " + " | ".join("—" for _ in suites) + " | — |")
+            lines.append(f"| {arm} | " + " | ".join("—" for _ in suites) + " | — (not run) |")
             continue
         cells = [f"{scores[s]:.0%}" for s in suites]
         lines.append(f"| {arm} | " + " | ".join(cells) + f" | {sum(scores[s] for s in suites) / len(suites):.0%} |")
