@@ -89,10 +89,16 @@ PRESETS: dict[str, dict[str, Any]] = {
         "runner": {"kind": "processes", "max_workers": 2},
     },
     # the paper's scale and protocol: 50 demonstrations of every supported task of both suites
-    # (as LIBERO ships), latents over 20 episodes x 120 frames, synthesis of every composition of
+    # (as LIBERO ships), plus libero_object, the standard LIBERO mix's grocery suite (the OOD
+    # suites' objects: a policy that never grasped them cannot compose them; docs/results.md §3)
+    # — trained on, not composed; latents over 20 episodes x 120 frames, synthesis of every composition of
     # both OOD suites up to parity (400 attempts each at most), retraining with the unchanged recipe.
     "paper": {
-        "originals": [{"suite": "libero_goal", "episodes": 50}, {"suite": "libero_spatial", "episodes": 50}],
+        "originals": [
+            {"suite": "libero_goal", "episodes": 50},
+            {"suite": "libero_spatial", "episodes": 50},
+            {"suite": "libero_object", "episodes": 50},
+        ],
         "train": {"preset": "paper", "origins": ORIGINAL_ORIGINS},
         "evaluate": {
             "suites": ["libero_goal", "libero_spatial", "libero_goal_ood", "libero_spatial_ood"],

@@ -51,7 +51,9 @@ def test_presets_fill_what_the_caller_leaves_out():
     assert [(o.suite, o.episodes, o.workspace) for o in paper.originals] == [
         ("libero_goal", 50, Path("/tmp/ws")),
         ("libero_spatial", 50, Path("/tmp/ws")),
+        ("libero_object", 50, Path("/tmp/ws")),
     ]  # stage entries take the pipeline's workspace
+    assert paper.compose.suites == ("libero_goal", "libero_spatial")  # the mix is trained on, not composed
     # explicit values win, key by key inside a section
     mixed = PipelineConfig(preset="smoke", compose={"from_table": "reference"})
     assert mixed.compose == ComposeConfig(suites=("libero_goal",), from_table="reference")
