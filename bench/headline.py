@@ -28,6 +28,7 @@ from datetime import date
 from pathlib import Path
 
 from actvla.evaluation import evaluate
+from actvla.files import write_atomic
 from actvla.latents import composition_base_tasks, extract_latents, latents_dir
 from actvla.policy.train import train
 from actvla.sim.suites import load_suite
@@ -142,11 +143,8 @@ def main(argv: list[str]) -> int:
 
 def write_results(out: Path, results: dict) -> None:
     """OUT/results.json and OUT/headline.md with the arms finished so far (a stopped run keeps them)."""
-    out.mkdir(parents=True, exist_ok=True)
-    for name, text in (("results.json", json.dumps(results, indent=2) + "\n"), ("headline.md", headline_markdown(results))):
-        tmp = out / f".{name}.tmp"
-        tmp.write_text(text)
-        tmp.replace(out / name)
+    write_atomic(out / "results.json", json.dumps(results, indent=2) + "\n")
+    write_atomic(out / "headline.md", headline_markdown(results))
 
 
 def headline_markdown(results: dict) -> str:

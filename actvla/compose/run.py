@@ -9,9 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import os
 import re
-import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Sequence
@@ -22,6 +20,7 @@ from actvla.compose.declared import DeclaredRow, read_declared_table
 from actvla.compose.grammar import meaning
 from actvla.compose.pairing import Candidate, enumerate_candidates
 from actvla.compose.validate import VALIDATOR, validate_bddl
+from actvla.files import write_atomic
 from actvla.manifest import open_manifest
 from actvla.manifest.compositions import cached_validation, record_validation, upsert_compositions
 from actvla.workspace import compositions_dir
@@ -207,18 +206,3 @@ def _rejected_path(workspace: Path, d: _Draft) -> Path:
 def _remove_if_empty(directory: Path) -> None:
     if directory.is_dir() and not any(directory.iterdir()):
         directory.rmdir()
-
-
-def write_atomic(path: Path, text: str) -> None:
-    """Write via a temp file + rename in the same directory; an unchanged file is left alone."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if path.is_file() and path.read_text() == text:
-        return
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise

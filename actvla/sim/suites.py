@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from actvla.files import write_atomic
 from actvla.sim import headless  # noqa: F401  (sets MUJOCO_GL before libero imports robosuite)
 from schemas.suite import SuiteSpec, TaskSpec
 
@@ -106,15 +107,12 @@ def write_subset(source: str, names: list[str], out: Path) -> SuiteSpec:
         if by_instruction.setdefault(t.instruction, t.name) != t.name:
             raise ValueError(f"{by_instruction[t.instruction]} and {t.name} share the instruction {t.instruction!r}; keep one")
     out = Path(out)
-    wanted = {t.bddl_path.name: t.bddl_path.read_bytes() for t in tasks}
-    present = {f.name: f.read_bytes() for f in out.glob("*.bddl")} if out.is_dir() else {}
+    wanted = {t.bddl_path.name: t.bddl_path.read_text() for t in tasks}
+    present = {f.name: f.read_text() for f in out.glob("*.bddl")} if out.is_dir() else {}
     if present and present != wanted:
         raise ValueError(f"{out} already holds other BDDL files; write the subset to a new directory")
-    out.mkdir(parents=True, exist_ok=True)
-    for name, data in wanted.items():
-        tmp = out / f".{name}.tmp"
-        tmp.write_bytes(data)
-        tmp.replace(out / name)
+    for name, text in wanted.items():
+        write_atomic(out / name, text)
     load_suite.cache_clear()
     return load_suite(str(out))
 
