@@ -90,7 +90,7 @@ def main() -> None:
             start = time.perf_counter()
             record = train(tmp / "ws", roots, "default", seed=0, progress=True)
             metrics["train_wall_s_default"] = (round(time.perf_counter() - start, 1), "s")
-            metrics["train_final_loss_default"] = (round(record.final_loss, 4), "L1 (normalised)")
+            metrics["train_final_loss_default"] = (round(record.final_loss, 4), "chunk loss: L1 on normalised actions, gripper by cross-entropy")
         record_metrics(metrics, notes=notes)
         for name, (value, unit) in metrics.items():
             print(f"{name}: {value} {unit}")
