@@ -63,8 +63,8 @@ ORDER BY 1, 2, 3 NULLS FIRST
 
 def audit(workspace: Path) -> AuditReport:
     """Read the manifest of `workspace` (read-only) into a report."""
-    with open_manifest(Path(workspace), read_only=True) as m:
-        con = m.con
+    m = open_manifest(Path(workspace), read_only=True)
+    with m.connect() as con:  # one connection: every count from the same state of the file
         attempted, accepted = con.execute(
             "SELECT count(*), count(*) FILTER (WHERE verdict = 'accepted') FROM episodes"
         ).fetchone()

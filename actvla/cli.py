@@ -5,6 +5,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from actvla.manifest.db import ManifestBusy
+
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="actvla", description=__doc__)
@@ -71,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         return _dispatch(args)
-    except (ValueError, FileNotFoundError, PermissionError) as exc:
+    except (ValueError, FileNotFoundError, PermissionError, ManifestBusy) as exc:
         print(f"actvla {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

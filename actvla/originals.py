@@ -175,10 +175,10 @@ def run_originals(cfg: OriginalsConfig, *, progress: bool = True) -> OriginalsRe
 def outcomes_of(workspace: Path, suite: str, task: TaskSpec) -> list[AttemptOutcome]:
     """Attempts of one task already in the manifest (what a rerun must not redo)."""
     with open_manifest(workspace) as manifest:
-        rows = manifest.con.execute(
+        rows = manifest.fetchall(
             "SELECT episode_uid, verdict = 'accepted' FROM episodes WHERE suite = ? AND task = ? AND origin = ?",
             [suite, task.instruction, ORIGIN.value],
-        ).fetchall()
+        )
     return [AttemptOutcome(episode_uid=uid, accepted=ok) for uid, ok in rows]
 
 

@@ -138,6 +138,6 @@ def publish_synthesis(workspace: Path, report: SynthesisReport) -> None:
 
 def parity_rows(workspace: Path) -> list[dict]:
     with open_manifest(workspace) as m:
-        rows = m.con.execute("SELECT suite, original_accepted, synthetic_accepted, ratio FROM parity").fetchall()
+        rows = m.fetchall("SELECT suite, original_accepted, synthetic_accepted, ratio FROM parity")
     return [{"suite": s, "original accepted": o, "synthetic accepted": n, "ratio": None if r is None else round(r, 3)}
             for s, o, n, r in rows]

@@ -29,7 +29,7 @@ def test_bad_input_is_a_clear_error(tmp_path, capsys, argv, message):
 def test_audit_of_a_fresh_workspace_reports_nothing_recorded(tmp_path, capsys):
     from actvla.manifest import open_manifest
 
-    open_manifest(tmp_path).close()
+    open_manifest(tmp_path)  # creates the schema
     assert main(["--workspace", str(tmp_path), "audit", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["parity"] == [] and report["attempted"] == 0 and report["accepted"] == 0

@@ -127,7 +127,7 @@ def test_smoke_deployment_runs_every_stage_on_the_worker(prefect_stack, tmp_path
 
     with open_manifest(workspace, read_only=True) as m:
         rows = read_compositions(m)
-        count = lambda sql: m.con.execute(sql).fetchone()[0]  # noqa: E731
+        count = lambda sql: m.fetchone(sql)[0]  # noqa: E731
         scripted = count("SELECT count(*) FROM episodes WHERE origin = 'scripted' AND verdict = 'accepted'")
         synthetic = count("SELECT count(*) FROM episodes WHERE origin = 'synthetic' AND verdict = 'accepted'")
         provenance = count("SELECT count(*) FROM synthetic_episodes")

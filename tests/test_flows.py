@@ -92,7 +92,7 @@ TABLES = ("episodes", "synthetic_episodes", "lambda_probes", "checkpoints", "lat
 
 def _counts(workspace: Path) -> dict[str, int]:
     with open_manifest(workspace, read_only=True) as m:
-        return {t: m.con.execute(f"SELECT count(*) FROM {t}").fetchone()[0] for t in TABLES}
+        return {t: m.fetchone(f"SELECT count(*) FROM {t}")[0] for t in TABLES}
 
 
 def _files(root: Path) -> dict[str, tuple[str, int]]:
@@ -118,7 +118,7 @@ def test_smoke_pipeline_runs_every_stage_and_a_rerun_repeats_no_work(prefect_har
 
     assert report.preset == "smoke" and report.workspace == workspace and list(report.stages) == STAGES
     with open_manifest(workspace, read_only=True) as m:
-        q = lambda sql: m.con.execute(sql).fetchall()  # noqa: E731
+        q = m.fetchall
         originals = q("SELECT task, verdict FROM episodes WHERE origin = 'scripted' ORDER BY task")
         synthetic = q("""SELECT e.suite, e.task, e.verdict, e.dataset_root, s.lam, s.checkpoint_sha256
                          FROM episodes e JOIN synthetic_episodes s USING (episode_uid)""")

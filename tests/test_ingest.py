@@ -64,7 +64,7 @@ def test_ingest_public_names_registers_episodes_and_is_idempotent(tmp_path):
         assert (row.origin, row.verdict, row.steps, row.dataset_episode_index) == (
             Origin.INGESTED, Verdict.ACCEPTED, 3, 1)
         assert row.task == TASKS[1] and row.step_budget == 300
-        assert m.con.execute("SELECT count(*) FROM tasks WHERE suite = 'libero_goal'").fetchone()[0] == 2
+        assert m.fetchone("SELECT count(*) FROM tasks WHERE suite = 'libero_goal'")[0] == 2
     assert [(p.suite, p.original_accepted) for p in audit(ws).parity] == [("libero_goal", 2)]
 
     again = ingest_lerobot_dataset(src, "someone/libero_goal_demo", ws, "libero_goal")
@@ -118,3 +118,16 @@ def test_unwritable_workspace_is_named(tmp_path):
     blocker.write_text("")
     with pytest.raises(PermissionError, match="--workspace"):
         ingest_lerobot_dataset(src, "x/y", blocker / "ws", "libero_goal")
+
+
+def test_a_second_ingest_into_the_same_dataset_at_once_is_refused(tmp_path):
+    from actvla.recording.writer import lock_dataset
+    from actvla.workspace import dataset_root
+
+    src = write_public_style_dataset(tmp_path / "download")
+    ws = tmp_path / "ws"
+    with lock_dataset(dataset_root(ws, "libero_goal", "ingested")):  # another ingest holds it
+        with pytest.raises(RuntimeError, match="being written by another process"):
+            ingest_lerobot_dataset(src, "someone/libero_goal_demo", ws, "libero_goal")
+    assert not (ws / "datasets" / "libero_goal" / "ingested").exists()
+    assert ingest_lerobot_dataset(src, "someone/libero_goal_demo", ws, "libero_goal").episodes == 2

@@ -48,11 +48,11 @@ def manifest(tmp_path):
 
 
 def test_schema_has_the_tables_and_columns_of_the_contract(manifest):
-    tables = {r[0] for r in manifest.con.execute("SELECT table_name FROM information_schema.tables").fetchall()}
+    tables = {r[0] for r in manifest.fetchall("SELECT table_name FROM information_schema.tables")}
     assert {"suites", "tasks", "episodes", "parity"} <= tables
-    columns = [r[0] for r in manifest.con.execute(
+    columns = [r[0] for r in manifest.fetchall(
         "SELECT column_name FROM information_schema.columns WHERE table_name = 'episodes' ORDER BY ordinal_position"
-    ).fetchall()]
+    )]
     assert columns == list(EpisodeAttempt.model_fields)
     assert manifest.version() >= 2
 
@@ -61,10 +61,10 @@ def test_reopening_does_not_reapply_migrations(tmp_path):
     with open_manifest(tmp_path) as m:
         insert_attempts(m, [_attempt("a", "libero_goal", "t", Origin.SCRIPTED, index=0)])
         version = m.version()
-        applied = m.con.execute("SELECT count(*) FROM schema_version").fetchone()[0]
+        applied = m.fetchone("SELECT count(*) FROM schema_version")[0]
     with open_manifest(tmp_path) as m:
         assert m.version() == version
-        assert m.con.execute("SELECT count(*) FROM schema_version").fetchone()[0] == applied
+        assert m.fetchone("SELECT count(*) FROM schema_version")[0] == applied
         assert get_attempt(m, "a").dataset_episode_index == 0
 
 
@@ -82,8 +82,8 @@ def test_rejected_attempt_with_dataset_position_is_refused(manifest):
     )
     with pytest.raises(ValueError, match="accepted episodes need both"):
         insert_attempts(manifest, [bad])
-    with pytest.raises(duckdb.ConstraintException):  # the table itself enforces it as well
-        manifest.con.execute(
+    with pytest.raises(duckdb.ConstraintException), manifest.connect() as con:  # the table itself enforces it too
+        con.execute(
             "INSERT INTO episodes VALUES ('x','s','t','scripted',0,0,true,1,1,'accepted','',NULL,NULL,'c','r',now())"
         )
 
@@ -111,7 +111,7 @@ def _fill_parity(m) -> None:
 
 def test_parity_counts_ood_synthetic_against_its_base_suite(manifest):
     _fill_parity(manifest)
-    rows = manifest.con.execute("SELECT suite, original_accepted, synthetic_accepted, ratio FROM parity").fetchall()
+    rows = manifest.fetchall("SELECT suite, original_accepted, synthetic_accepted, ratio FROM parity")
     assert rows == [("libero_goal", 4, 2, 0.5)]
     assert accepted_count(manifest, "libero_goal", origin=Origin.SCRIPTED) == 3
     assert accepted_count(manifest, "libero_goal_ood", task="put the cream cheese on the plate") == 2
@@ -120,13 +120,13 @@ def test_parity_counts_ood_synthetic_against_its_base_suite(manifest):
 def test_parity_of_a_suite_without_originals_has_no_ratio(manifest):
     register_named_suite(manifest, "orphan_ood", kind="bddl_dir", source="x", step_budget=300, instructions=["t"])
     insert_attempts(manifest, [_attempt("y", "orphan_ood", "t", Origin.SYNTHETIC, index=0)])
-    assert manifest.con.execute("SELECT * FROM parity").fetchall() == [("orphan_ood", 0, 1, None)]
+    assert manifest.fetchall("SELECT * FROM parity") == [("orphan_ood", 0, 1, None)]
 
 
 def test_an_explicit_base_suite_overrides_the_naming_convention(manifest):
     register_suite(manifest, _suite("libero_spatial_ood", ["put the milk on the plate"]), base_suite="libero_goal")
     register_suite(manifest, _suite("libero_spatial", ["t"]))
-    assert manifest.con.execute("SELECT name, base_suite FROM suites ORDER BY name").fetchall() == [
+    assert manifest.fetchall("SELECT name, base_suite FROM suites ORDER BY name") == [
         ("libero_spatial", None), ("libero_spatial_ood", "libero_goal")]
 
 

@@ -79,8 +79,8 @@ def ws(base, tmp_path) -> Path:
 def attempts(ws: Path) -> list[tuple]:
     """(attempt, worker, verdict, dataset index, uid) of every steered attempt, in attempt order."""
     with open_manifest(ws, read_only=True) as m:
-        return m.con.execute("""SELECT s.attempt, s.worker, e.verdict, e.dataset_episode_index, e.episode_uid FROM
-                                synthetic_episodes s JOIN episodes e USING (episode_uid) ORDER BY s.attempt""").fetchall()
+        return m.fetchall("""SELECT s.attempt, s.worker, e.verdict, e.dataset_episode_index, e.episode_uid FROM
+                             synthetic_episodes s JOIN episodes e USING (episode_uid) ORDER BY s.attempt""")
 
 
 def test_steered_shards_fan_out_over_a_local_two_worker_dask_cluster(prefect_harness, ws):
@@ -159,5 +159,4 @@ def test_killed_synthesize_flow_resumes_without_duplicates_or_lost_episodes(pref
     assert [r[0] for r in rows] == list(range(len(rows))) == list(range(outcome.attempts))  # none twice
     assert json.loads(info.read_text())["total_episodes"] == 3
     with open_manifest(ws, read_only=True) as m:
-        assert m.con.execute("SELECT count(*) FROM synthetic_episodes s ANTI JOIN episodes e USING (episode_uid)"
-                             ).fetchone() == (0,)
+        assert m.fetchone("SELECT count(*) FROM synthetic_episodes s ANTI JOIN episodes e USING (episode_uid)") == (0,)

@@ -94,7 +94,7 @@ def checkpoint_of(ws: Path) -> Path:
 
 def sql(ws: Path, query: str, params=()) -> list[tuple]:
     with open_manifest(ws, read_only=True) as m:
-        return m.con.execute(query, list(params)).fetchall()
+        return m.fetchall(query, list(params))
 
 
 def test_lockstep_batch_acts_like_one_env_rollouts_and_replays(base):

@@ -52,17 +52,15 @@ def record_checkpoint(manifest: Manifest, record: CheckpointRecord) -> None:
 
 
 def get_checkpoint(manifest: Manifest, checkpoint_id: str) -> CheckpointRecord:
-    row = manifest.con.execute(
-        f"SELECT {_COLUMNS} FROM checkpoints WHERE checkpoint_id = ?", [checkpoint_id]
-    ).fetchone()
+    row = manifest.fetchone(f"SELECT {_COLUMNS} FROM checkpoints WHERE checkpoint_id = ?", [checkpoint_id])
     if row is None:
-        known = [r[0] for r in manifest.con.execute("SELECT checkpoint_id FROM checkpoints ORDER BY created_at")]
+        known = [r[0] for r in manifest.fetchall("SELECT checkpoint_id FROM checkpoints ORDER BY created_at")]
         raise KeyError(f"no checkpoint {checkpoint_id!r} in {manifest.path}; known: {known or 'none (run train)'}")
     return _record(row)
 
 
 def list_checkpoints(manifest: Manifest) -> list[CheckpointRecord]:
-    rows = manifest.con.execute(f"SELECT {_COLUMNS} FROM checkpoints ORDER BY created_at").fetchall()
+    rows = manifest.fetchall(f"SELECT {_COLUMNS} FROM checkpoints ORDER BY created_at")
     return [_record(r) for r in rows]
 
 

@@ -84,7 +84,7 @@ def read_compositions(
     if valid_only:
         sql += " AND verdict = 'valid'"
     sql += " ORDER BY ood_suite, instruction, composition_id"
-    rows = manifest.con.execute(sql, [ood_suite, ood_suite]).fetchall()
+    rows = manifest.fetchall(sql, [ood_suite, ood_suite])
     return [
         Composition(
             composition_id=r[0],
@@ -104,9 +104,9 @@ def read_compositions(
 
 
 def cached_validation(manifest: Manifest, bddl_sha256: str, validator: str) -> tuple[bool, str] | None:
-    row = manifest.con.execute(
+    row = manifest.fetchone(
         "SELECT valid, reason FROM bddl_validations WHERE bddl_sha256 = ? AND validator = ?", [bddl_sha256, validator]
-    ).fetchone()
+    )
     return (bool(row[0]), row[1]) if row else None
 
 

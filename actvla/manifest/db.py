@@ -1,4 +1,4 @@
-"""Connection, schema versioning and migrations of `<workspace>/manifest.duckdb`.
+"""Connections, schema versioning and migrations of `<workspace>/manifest.duckdb`.
 
 Each module that owns tables registers its migrations here by appending to MIGRATIONS
 (version, description, statements). Each table module owns a range of versions, and a
@@ -8,13 +8,20 @@ being silently misread.
 """
 from __future__ import annotations
 
+import random
+import tempfile
+import time
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, Sequence
 
 import duckdb
 
 MANIFEST_FILE = "manifest.duckdb"
+# How long opening waits for another process to release the file, and DuckDB's words for that case
+# (it raises an IOException, as for a missing directory or a full disk, which are not waited out).
+LOCK_WAIT_S = 60.0
+LOCK_CONFLICT = "Conflicting lock is held"
 
 # (version, description, [SQL statements]); append new versions, never edit applied ones.
 MIGRATIONS: list[tuple[int, str, list[str]]] = []
@@ -51,91 +58,144 @@ def _load_table_modules() -> None:
         importlib.import_module(name)
 
 
-class Manifest:
-    """A thin owner of one DuckDB connection with the schema brought up to date."""
+class ManifestBusy(TimeoutError):
+    """Another process kept the manifest file locked for longer than we were willing to wait."""
 
-    def __init__(self, path: Path, *, read_only: bool = False):
+
+class Manifest:
+    """The manifest file with its schema brought up to date, opened anew for each operation.
+
+    DuckDB lets one process at a time open a file read-write (or several read-only), so no
+    connection is held between operations: two stages, or a stage and `actvla audit`, can share
+    a workspace and take turns. Opening waits out another process's lock for `lock_wait_s`.
+    """
+
+    def __init__(self, path: Path, *, read_only: bool = False, lock_wait_s: float = LOCK_WAIT_S):
         self.path = Path(path)
+        self.read_only = read_only
+        self.lock_wait_s = lock_wait_s
         if read_only and not self.path.exists():
             raise FileNotFoundError(
                 f"no manifest at {self.path}; run a stage first (e.g. `actvla originals --suite libero_goal`)"
             )
         if not read_only:
             _check_writable(self.path.parent)
-        self.con = duckdb.connect(str(self.path), read_only=read_only)
-        if not read_only:
-            self.migrate()
-        else:
-            self._check_version()
+        with self.connect() as con:  # once per Manifest, not per connection
+            if read_only:
+                self._check_version(con)
+            else:
+                self._migrate(con)
 
-    def migrate(self) -> None:
+    @contextmanager
+    def connect(self) -> Iterator[duckdb.DuckDBPyConnection]:
+        """A connection for one operation (statements autocommit); the file is locked only inside."""
+        con = self._open()
+        try:
+            yield con
+        finally:
+            con.close()
+
+    @contextmanager
+    def transaction(self) -> Iterator[duckdb.DuckDBPyConnection]:
+        """A connection inside one transaction: committed on exit, rolled back on an exception."""
+        with self.connect() as con, _transaction(con):
+            yield con
+
+    def fetchall(self, sql: str, params: Sequence = ()) -> list[tuple]:
+        with self.connect() as con:
+            return con.execute(sql, params).fetchall()
+
+    def fetchone(self, sql: str, params: Sequence = ()) -> tuple | None:
+        with self.connect() as con:
+            return con.execute(sql, params).fetchone()
+
+    def version(self) -> int:
+        with self.connect() as con:
+            return _version(con)
+
+    def _open(self) -> duckdb.DuckDBPyConnection:
+        """Connect, waiting (with growing pauses) while another process holds the file's lock."""
+        deadline = time.monotonic() + self.lock_wait_s
+        pause = 0.005
+        while True:
+            try:
+                return duckdb.connect(str(self.path), read_only=self.read_only)
+            except duckdb.IOException as exc:
+                if LOCK_CONFLICT not in str(exc):
+                    raise
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise ManifestBusy(
+                        f"the manifest {self.path} is held by another actvla process (or a DuckDB shell or "
+                        f"notebook) and stayed locked for {self.lock_wait_s:g} s: {exc}. Stages lock it only "
+                        "for single statements, so let that process finish, or stop it or close the shell, "
+                        "then rerun"
+                    ) from exc
+            time.sleep(min(left, pause * random.uniform(0.5, 1.5)))
+            pause = min(2 * pause, 0.2)
+
+    def _migrate(self, con: duckdb.DuckDBPyConnection) -> None:
         _load_table_modules()
-        self.con.execute(
+        con.execute(
             "CREATE TABLE IF NOT EXISTS schema_version (version INTEGER, description VARCHAR, "
             "applied_at TIMESTAMPTZ DEFAULT current_timestamp)"
         )
-        current = self.version()
+        current = _version(con)
         newest = code_schema_version()
         if current > newest:
             raise RuntimeError(
                 f"{self.path} has manifest schema v{current} but this code knows up to v{newest}; "
                 "upgrade actvla or use another workspace"
             )
-        applied = self.applied_versions()
+        applied = {int(v) for (v,) in con.execute("SELECT version FROM schema_version").fetchall()}
         for version, description, statements in MIGRATIONS:
             if version in applied:  # by set, not by max: table modules own separate version ranges
                 continue
-            with self.transaction():
+            with _transaction(con):
                 for sql in statements:
-                    self.con.execute(sql)
-                self.con.execute(
-                    "INSERT INTO schema_version (version, description) VALUES (?, ?)", [version, description]
-                )
+                    con.execute(sql)
+                con.execute("INSERT INTO schema_version (version, description) VALUES (?, ?)", [version, description])
 
-    def _check_version(self) -> None:
-        if self.version() > code_schema_version():
+    def _check_version(self, con: duckdb.DuckDBPyConnection) -> None:
+        if _version(con) > code_schema_version():
             raise RuntimeError(f"{self.path} was written by a newer actvla; upgrade to read it")
-
-    def applied_versions(self) -> set[int]:
-        return {int(v) for (v,) in self.con.execute("SELECT version FROM schema_version").fetchall()}
-
-    def version(self) -> int:
-        try:
-            row = self.con.execute("SELECT max(version) FROM schema_version").fetchone()
-        except duckdb.CatalogException:
-            return 0
-        return int(row[0] or 0)
-
-    @contextmanager
-    def transaction(self) -> Iterator[duckdb.DuckDBPyConnection]:
-        self.con.execute("BEGIN TRANSACTION")
-        try:
-            yield self.con
-        except BaseException:
-            self.con.execute("ROLLBACK")
-            raise
-        self.con.execute("COMMIT")
-
-    def close(self) -> None:
-        self.con.close()
 
     def __enter__(self) -> "Manifest":
         return self
 
     def __exit__(self, *exc) -> None:
-        self.close()
+        """Nothing to release: no connection outlives its operation."""
 
 
-def open_manifest(workspace: Path, *, read_only: bool = False) -> Manifest:
-    return Manifest(Path(workspace) / MANIFEST_FILE, read_only=read_only)
+def open_manifest(workspace: Path, *, read_only: bool = False, lock_wait_s: float = LOCK_WAIT_S) -> Manifest:
+    return Manifest(Path(workspace) / MANIFEST_FILE, read_only=read_only, lock_wait_s=lock_wait_s)
+
+
+@contextmanager
+def _transaction(con: duckdb.DuckDBPyConnection) -> Iterator[None]:
+    con.execute("BEGIN TRANSACTION")
+    try:
+        yield
+    except BaseException:
+        con.execute("ROLLBACK")
+        raise
+    con.execute("COMMIT")
+
+
+def _version(con: duckdb.DuckDBPyConnection) -> int:
+    try:
+        row = con.execute("SELECT max(version) FROM schema_version").fetchone()
+    except duckdb.CatalogException:
+        return 0
+    return int(row[0] or 0)
 
 
 def _check_writable(directory: Path) -> None:
+    """Probe with an unnamed temporary file: a fixed probe name raced between processes opening at once."""
     try:
         directory.mkdir(parents=True, exist_ok=True)
-        probe = directory / ".write-probe"
-        probe.write_text("")
-        probe.unlink()
+        with tempfile.TemporaryFile(dir=directory):
+            pass
     except OSError as exc:
         raise PermissionError(
             f"workspace {directory} is not writable ({exc.strerror}); pass --workspace DIR pointing to a writable place"

@@ -80,24 +80,22 @@ def insert_attempts(manifest: Manifest, attempts: list[EpisodeAttempt]) -> int:
 
 
 def get_attempt(manifest: Manifest, episode_uid: str) -> EpisodeAttempt | None:
-    row = manifest.con.execute(
-        f"SELECT {', '.join(EPISODE_COLUMNS)} FROM episodes WHERE episode_uid = ?", [episode_uid]
-    ).fetchone()
+    row = manifest.fetchone(f"SELECT {', '.join(EPISODE_COLUMNS)} FROM episodes WHERE episode_uid = ?", [episode_uid])
     return None if row is None else EpisodeAttempt(**dict(zip(EPISODE_COLUMNS, row)))
 
 
 def existing_uids(manifest: Manifest, uids: list[str]) -> set[str]:
     if not uids:
         return set()
-    rows = manifest.con.execute("SELECT episode_uid FROM episodes WHERE list_contains(?, episode_uid)", [uids])
-    return {r[0] for r in rows.fetchall()}
+    rows = manifest.fetchall("SELECT episode_uid FROM episodes WHERE list_contains(?, episode_uid)", [uids])
+    return {r[0] for r in rows}
 
 
 def dataset_episode_indices(manifest: Manifest, dataset_root: str) -> list[int]:
     """Episode indices the manifest says a dataset holds (accepted rows), ascending."""
-    rows = manifest.con.execute(
+    rows = manifest.fetchall(
         "SELECT dataset_episode_index FROM episodes WHERE dataset_root = ? ORDER BY 1", [dataset_root]
-    ).fetchall()
+    )
     return [r[0] for r in rows]
 
 
@@ -110,7 +108,7 @@ def accepted_count(manifest: Manifest, suite: str, task: str | None = None, orig
     if origin is not None:
         sql += " AND origin = ?"
         params.append(str(origin))
-    return int(manifest.con.execute(sql, params).fetchone()[0])
+    return int(manifest.fetchone(sql, params)[0])
 
 
 @lru_cache(maxsize=1)

@@ -85,15 +85,16 @@ def record_evaluation(manifest: Manifest, row: TaskEvaluation) -> None:
 
 def get_evaluation(manifest: Manifest, evaluation_id: str) -> TaskEvaluation | None:
     """The stored row with its episodes, or None."""
-    row = manifest.con.execute(
-        f"SELECT {', '.join(_COLUMNS)} FROM evaluations WHERE evaluation_id = ?", [evaluation_id]
-    ).fetchone()
-    if row is None:
-        return None
-    episodes = manifest.con.execute(
-        f"SELECT {', '.join(_EPISODE_COLUMNS)} FROM evaluation_episodes WHERE evaluation_id = ? ORDER BY episode",
-        [evaluation_id],
-    ).fetchall()
+    with manifest.connect() as con:
+        row = con.execute(
+            f"SELECT {', '.join(_COLUMNS)} FROM evaluations WHERE evaluation_id = ?", [evaluation_id]
+        ).fetchone()
+        if row is None:
+            return None
+        episodes = con.execute(
+            f"SELECT {', '.join(_EPISODE_COLUMNS)} FROM evaluation_episodes WHERE evaluation_id = ? ORDER BY episode",
+            [evaluation_id],
+        ).fetchall()
     return TaskEvaluation(
         **dict(zip(_COLUMNS, row)),
         episode_results=tuple(EpisodeResult(**dict(zip(_EPISODE_COLUMNS, e))) for e in episodes),
@@ -102,9 +103,9 @@ def get_evaluation(manifest: Manifest, evaluation_id: str) -> TaskEvaluation | N
 
 def list_evaluations(manifest: Manifest, *, checkpoint_id: str | None = None) -> list[TaskEvaluation]:
     """Rows (without episodes) in creation order, optionally of one checkpoint."""
-    rows = manifest.con.execute(
+    rows = manifest.fetchall(
         f"SELECT {', '.join(_COLUMNS)} FROM evaluations WHERE (? IS NULL OR checkpoint_id = ?) "
         "ORDER BY created_at, suite, task, seed",
         [checkpoint_id, checkpoint_id],
-    ).fetchall()
+    )
     return [TaskEvaluation(**dict(zip(_COLUMNS, r))) for r in rows]

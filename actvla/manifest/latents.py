@@ -48,16 +48,15 @@ def record_latent(manifest: Manifest, record: LatentRecord) -> None:
 
 
 def get_latent(manifest: Manifest, latent_id: str) -> LatentRecord | None:
-    row = manifest.con.execute(f"SELECT {', '.join(_COLUMNS)} FROM latents WHERE latent_id = ?", [latent_id]).fetchone()
+    row = manifest.fetchone(f"SELECT {', '.join(_COLUMNS)} FROM latents WHERE latent_id = ?", [latent_id])
     return None if row is None else _record(row)
 
 
 def latents_of_checkpoint(manifest: Manifest, checkpoint_sha256: str) -> dict[str, LatentRecord]:
     """{instruction: newest record} of one checkpoint."""
-    rows = manifest.con.execute(
-        f"SELECT {', '.join(_COLUMNS)} FROM latents WHERE checkpoint_sha256 = ? ORDER BY created_at",
-        [checkpoint_sha256],
-    ).fetchall()
+    rows = manifest.fetchall(
+        f"SELECT {', '.join(_COLUMNS)} FROM latents WHERE checkpoint_sha256 = ? ORDER BY created_at", [checkpoint_sha256]
+    )
     return {r.instruction: r for r in map(_record, rows)}
 
 

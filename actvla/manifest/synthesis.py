@@ -78,12 +78,12 @@ def attempt_tallies(
     manifest: Manifest, composition_id: str, checkpoint_sha256: str, steering: str
 ) -> dict[int, tuple[int, int]]:
     """{λ: (recorded attempts, accepted)} of one composition under one checkpoint and steering."""
-    rows = manifest.con.execute(
+    rows = manifest.fetchall(
         """SELECT s.lam, count(*), count(*) FILTER (WHERE e.verdict = 'accepted')
            FROM synthetic_episodes s JOIN episodes e USING (episode_uid)
            WHERE s.composition_id = ? AND s.checkpoint_sha256 = ? AND s.steering = ? GROUP BY s.lam""",
         [composition_id, checkpoint_sha256, steering],
-    ).fetchall()
+    )
     return {int(lam): (int(n), int(ok)) for lam, n, ok in rows}
 
 
@@ -91,12 +91,12 @@ def probe_tally(
     manifest: Manifest, composition_id: str, checkpoint_sha256: str, steering: str, lam: int, probe_attempts: int
 ) -> tuple[int, int]:
     """(recorded, accepted) among the first `probe_attempts` attempts of one λ: the probe's yield."""
-    row = manifest.con.execute(
+    row = manifest.fetchone(
         """SELECT count(*), count(*) FILTER (WHERE e.verdict = 'accepted')
            FROM synthetic_episodes s JOIN episodes e USING (episode_uid)
            WHERE s.composition_id = ? AND s.checkpoint_sha256 = ? AND s.steering = ? AND s.lam = ? AND s.attempt < ?""",
         [composition_id, checkpoint_sha256, steering, lam, probe_attempts],
-    ).fetchone()
+    )
     return int(row[0]), int(row[1])
 
 
@@ -112,31 +112,31 @@ def record_probes(manifest: Manifest, probes: list[LambdaProbe], chosen: int) ->
 
 def composition_yields(manifest: Manifest, checkpoint_sha256: str | None = None) -> dict[str, tuple[int, int]]:
     """{composed instruction: (accepted, recorded attempts)}, over every λ and steering (of one checkpoint if given)."""
-    rows = manifest.con.execute(
+    rows = manifest.fetchall(
         """SELECT s.task, count(*) FILTER (WHERE e.verdict = 'accepted'), count(*)
            FROM synthetic_episodes s JOIN episodes e USING (episode_uid)
            WHERE ? IS NULL OR s.checkpoint_sha256 = ? GROUP BY s.task ORDER BY s.task""",
         [checkpoint_sha256, checkpoint_sha256],
-    ).fetchall()
+    )
     return {task: (int(ok), int(n)) for task, ok, n in rows}
 
 
 def recorded_attempts(manifest: Manifest, composition_id: str, checkpoint_sha256: str, steering: str, lam: int) -> set[int]:
     """Attempt indices of one (composition, λ) sequence that have an `episodes` row."""
-    rows = manifest.con.execute(
+    rows = manifest.fetchall(
         """SELECT s.attempt FROM synthetic_episodes s JOIN episodes e USING (episode_uid)
            WHERE s.composition_id = ? AND s.checkpoint_sha256 = ? AND s.steering = ? AND s.lam = ?""",
         [composition_id, checkpoint_sha256, steering, lam],
-    ).fetchall()
+    )
     return {int(r[0]) for r in rows}
 
 
 def synthetic_share(manifest: Manifest, ood_suite: str, base_suite: str) -> float | None:
     """Accepted synthetic episodes of an OOD suite over accepted originals of its base suite."""
-    synthetic, original = manifest.con.execute(
+    synthetic, original = manifest.fetchone(
         """SELECT count(*) FILTER (WHERE suite = ? AND origin = 'synthetic'),
                   count(*) FILTER (WHERE suite = ? AND origin IN ('scripted', 'ingested'))
            FROM episodes WHERE verdict = 'accepted'""",
         [ood_suite, base_suite],
-    ).fetchone()
+    )
     return synthetic / original if original else None

@@ -17,6 +17,7 @@ import pyarrow.parquet as pq
 from actvla.manifest.db import open_manifest
 from actvla.manifest.episodes import code_version, insert_attempts, register_named_suite
 from actvla.recording.features import IMAGE_KEYS
+from actvla.recording.writer import lock_dataset
 from actvla.workspace import dataset_root
 from schemas.episode import EpisodeAttempt, Origin, Verdict
 from schemas.recording import IngestResult
@@ -48,10 +49,9 @@ def ingest_lerobot_dataset(src_root: Path, repo_id: str, workspace: Path, suite:
     renames = feature_renames(info["features"], src_root)
     dest = dataset_root(Path(workspace), suite, Origin.INGESTED.value)
     rel_root = dest.relative_to(Path(workspace)).as_posix()
-    with open_manifest(Path(workspace)) as manifest:
-        already = manifest.con.execute(
-            "SELECT count(*) FROM episodes WHERE dataset_root = ?", [rel_root]
-        ).fetchone()[0]
+    # the manifest is locked per statement only, so the dataset's own lock keeps ingests apart
+    with lock_dataset(dest), open_manifest(Path(workspace)) as manifest:
+        already = manifest.fetchone("SELECT count(*) FROM episodes WHERE dataset_root = ?", [rel_root])[0]
         if dest.exists() and already == 0:
             shutil.rmtree(dest)  # an ingest killed after the copy, before its manifest rows: redo it
         if dest.exists():

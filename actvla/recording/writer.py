@@ -17,8 +17,10 @@ committed episode is ever written again.
 Cost (cProfile, state-only, 10 episodes of 100 frames, ~0.2–0.3 s each): lerobot's
 ``save_episode`` is ~90% of it, and ~75% is its ``embed_images``, a per-row ``datasets.map``
 that runs even without image features; the journal, fsyncs, closing and reopening the
-parquet files and the DuckDB row together are ~8% (~0.02 s). So batching several episodes
-into one transaction would save little and is not done; the state-only recording stage's
+parquet files and the DuckDB row together were ~8% (~0.02 s) while the manifest kept one
+connection; since each manifest operation opens its own (so stages can share a workspace),
+the episode's lookup and insert add ~0.04 s. Batching several episodes into one transaction
+would save little and is not done; the state-only recording stage's
 real cost was replaying each trajectory (see staged.py).
 """
 from __future__ import annotations
@@ -70,7 +72,7 @@ class EpisodeWriter:
         self.root = dataset_root(self.workspace, suite, self.origin.value)
         self.rel_root = self.root.relative_to(self.workspace).as_posix()
         self.repo_id = repo_id_for(suite, self.origin)
-        self._lock = _lock_dataset(self.root)
+        self._lock = lock_dataset(self.root)
         self._ds = None  # the open lerobot dataset, created or resumed on the first episode
         try:
             self.recover()
@@ -256,7 +258,7 @@ def _abandon(ds) -> None:
         ds.finalize()
 
 
-def _lock_dataset(root: Path):
+def lock_dataset(root: Path):
     """One writer per dataset at a time (across processes)."""
     try:
         root.parent.mkdir(parents=True, exist_ok=True)

@@ -115,7 +115,7 @@ def _describe(features: dict) -> str:
 
 def base_suite_of(m: Manifest, ood_suite: str) -> str | None:
     """The original suite an OOD suite's volume is measured against (suites.base_suite, else by name)."""
-    row = m.con.execute("SELECT base_suite FROM suites WHERE name = ?", [ood_suite]).fetchone()
+    row = m.fetchone("SELECT base_suite FROM suites WHERE name = ?", [ood_suite])
     return (row[0] if row and row[0] else None) or default_base_suite(ood_suite)
 
 
@@ -127,11 +127,11 @@ def originals_per_task(m: Manifest, ood_suite: str) -> int:
             f"cannot tell which original suite {ood_suite!r} is measured against (name it <suite>_ood or "
             "register its base_suite); or pass target_per_composition"
         )
-    accepted, tasks = m.con.execute(
+    accepted, tasks = m.fetchone(
         "SELECT count(*), count(DISTINCT task) FROM episodes WHERE suite = ? AND verdict = 'accepted' "
         "AND list_contains(?, origin)",
         [base, _ORIGINALS],
-    ).fetchone()
+    )
     if not accepted:
         raise ValueError(
             f"the base suite {base!r} of {ood_suite!r} has no accepted original episodes, so parity has no target: "
@@ -141,7 +141,7 @@ def originals_per_task(m: Manifest, ood_suite: str) -> int:
 
 
 def _originals(m: Manifest, suite: str, instruction: str) -> int:
-    return int(m.con.execute(
+    return int(m.fetchone(
         "SELECT count(*) FROM episodes WHERE suite = ? AND task = ? AND verdict = 'accepted' AND list_contains(?, origin)",
         [suite, instruction, _ORIGINALS],
-    ).fetchone()[0])
+    )[0])
