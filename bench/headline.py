@@ -12,7 +12,9 @@ text-latent steering at inference on the OOD suites (in distribution there is no
 steer, so (b) = (a) there); (c) `synthetic`: retrained with the unchanged recipe on
 originals + the accepted steered rollouts of (a). Writes OUT/results.json (the format of the
 synthesis issue) and OUT/headline.md; every stage is the library's own, so a rerun reuses
-every checkpoint, latent, synthetic episode and evaluation already recorded.
+every checkpoint, latent, synthetic episode and evaluation already recorded. Arm (c) trains on
+the workspace's whole synthetic datasets, so a workspace whose synthetic episodes were steered
+by another checkpoint is refused (right after arm (a)'s training): use a fresh workspace.
 
 `--mix SUITE` adds that suite's scripted originals to the training data of every arm (a
 pretraining mix, e.g. libero_object; it is not evaluated here), `--set` overrides fields of
@@ -30,6 +32,8 @@ from pathlib import Path
 from actvla.evaluation import evaluate
 from actvla.files import write_atomic
 from actvla.latents import composition_base_tasks, extract_latents, latents_dir
+from actvla.manifest.db import open_manifest
+from actvla.manifest.synthesis import accepted_by_checkpoint
 from actvla.policy.train import train
 from actvla.sim.suites import load_suite
 from actvla.synthesis import synthesize
@@ -109,7 +113,9 @@ def main(argv: list[str]) -> int:
     }
 
     print("== arm (a): original only", flush=True)
-    ckpt_a = Path(train(ws, originals, train_preset).path)
+    record_a = train(ws, originals, train_preset)
+    ckpt_a = Path(record_a.path)
+    refuse_foreign_synthetic(ws, record_a.sha256)
     results["checkpoints"]["original"] = ckpt_a.name
     arm_a = {**success(run_eval(ckpt_a, list(BASE_SUITES), in_dist)), **success(run_eval(ckpt_a, ood_dirs, ood_tasks))}
     results["arms"]["original"] = arm_a
@@ -139,6 +145,18 @@ def main(argv: list[str]) -> int:
     write_results(args.out, results)
     print(headline_markdown(results))
     return 0
+
+
+def refuse_foreign_synthetic(ws: Path, sha256: str) -> None:
+    """Arm (c) trains on the workspace's whole synthetic datasets: they must hold arm (a)'s rollouts only."""
+    with open_manifest(ws) as m:
+        foreign = {sha: n for sha, n in accepted_by_checkpoint(m, OOD_SUITES).items() if sha != sha256}
+    if foreign:
+        raise SystemExit(
+            f"{ws}/datasets/*_ood/synthetic hold {sum(foreign.values())} accepted episodes steered by other "
+            f"checkpoints ({', '.join(s[:12] for s in foreign)}), so arm (c) would not train on arm (a)'s rollouts "
+            "alone: run the headline in a fresh workspace (record or copy the originals there)"
+        )
 
 
 def write_results(out: Path, results: dict) -> None:

@@ -23,7 +23,7 @@ import pytest
 from actvla.latents import composition_base_tasks, extract_latents, latents_for
 from actvla.manifest.compositions import upsert_compositions
 from actvla.manifest.db import open_manifest
-from actvla.manifest.synthesis import composition_yields
+from actvla.manifest.synthesis import accepted_by_checkpoint, composition_yields
 from actvla.originals import run_originals
 from actvla.policy.checkpoint import load_policy, read_record
 from actvla.policy.controller import PolicyController
@@ -145,6 +145,8 @@ def test_scripted_driver_accepts_and_records_at_parity(ws):
     assert report.parity == {"libero_goal_ood": outcome.accepted / 2}  # 2 originals in libero_goal
     with open_manifest(ws, read_only=True) as m:
         assert composition_yields(m, sha) == {OOD_TASK: (outcome.accepted, 2)} and composition_yields(m, "other") == {}
+        assert accepted_by_checkpoint(m, ["libero_goal_ood"]) == {sha: outcome.accepted}
+        assert accepted_by_checkpoint(m, ["libero_spatial_ood"]) == {}
 
     # the synthetic dataset has the originals' features, task = the composed instruction
     root = ws / "datasets" / "libero_goal_ood" / "synthetic"

@@ -10,6 +10,8 @@
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 from actvla.manifest.db import Manifest, register_migration
 from schemas.synthesis import LambdaProbe, SyntheticAttempt
 
@@ -129,6 +131,16 @@ def recorded_attempts(manifest: Manifest, composition_id: str, checkpoint_sha256
         [composition_id, checkpoint_sha256, steering, lam],
     )
     return {int(r[0]) for r in rows}
+
+
+def accepted_by_checkpoint(manifest: Manifest, ood_suites: Sequence[str]) -> dict[str, int]:
+    """{checkpoint sha256: accepted synthetic episodes} of the OOD suites: whose rollouts their datasets hold."""
+    rows = manifest.fetchall(
+        """SELECT s.checkpoint_sha256, count(*) FROM synthetic_episodes s JOIN episodes e USING (episode_uid)
+           WHERE e.verdict = 'accepted' AND list_contains(?, s.ood_suite) GROUP BY 1 ORDER BY 1""",
+        [list(ood_suites)],
+    )
+    return {sha: int(n) for sha, n in rows}
 
 
 def synthetic_share(manifest: Manifest, ood_suite: str, base_suite: str) -> float | None:
