@@ -57,6 +57,8 @@ def main() -> None:
             print(f"{suite_name:15s} {task.instruction[:70]:70s} {len(ok)}/{len(trajs)} "
                   f"steps {steps[task.instruction]} {failures}", flush=True)
 
+    if not episodes:
+        raise SystemExit(f"no supported task selected (unsupported: {'; '.join(unsupported) or 'none'})")
     actions = np.concatenate(all_actions) if all_actions else np.zeros((0, 7))
     slow = float(np.mean(np.linalg.norm(actions[:, :3], axis=1) < 0.1)) if len(actions) else float("nan")
     env_rate, physics_rate = step_rates(load_suite("libero_goal").task("put the bowl on the plate"))

@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 
 from actvla.demonstrator import ScriptedDemonstrator, UnsupportedTaskError, collect, parse_goal
+from actvla.demonstrator.grasps import GRASPS, HAND_OPENING, grasp_point, grip_approach
+from actvla.demonstrator.scene import Scene
 from actvla.sim.env import LiberoEnv
 from actvla.sim.rollout import rollout
 from actvla.sim.suites import load_init_states, load_suite
@@ -20,6 +22,8 @@ REFERENCE_OOD = Path(__file__).resolve().parents[2] / "shared" / "reference" / "
     [
         ("libero_goal", "put the bowl on the plate", 2),
         ("libero_spatial", "pick up the black bowl on the cookie box and place it on the plate", 0),
+        ("libero_90", "put the frying pan on the stove", 0),  # a fixed grip on the pan's wall
+        ("libero_90", "put the right moka pot on the stove", 1),  # the handle; the stove is already on
     ],
 )
 def test_succeeds_from_a_shipped_init_state(suite, instruction, init_id):
@@ -70,3 +74,34 @@ def test_goal_parsing_names_object_and_target():
         goal = parse_goal(env.inner)
     assert (goal.relation, goal.obj, goal.target, goal.target_body, goal.target_is_site) == (
         "on", "wine_bottle_1", "wooden_cabinet_1_top_side", "wooden_cabinet_1", True)
+
+
+def test_goal_side_condition_counts_only_when_the_init_did_not_set_it():
+    task = load_suite("libero_90").task("put the right moka pot on the stove")  # (And (On …) (Turnon stove))
+    with LiberoEnv(task) as env:
+        goal = parse_goal(env.inner)
+    assert (goal.obj, goal.target, goal.target_body) == ("moka_pot_1", "flat_stove_1_cook_region", "flat_stove_1")
+    task = load_suite("libero_90").task("KITCHEN_SCENE3_turn_on_the_stove_and_put_the_frying_pan_on_it")  # stove off
+    with LiberoEnv(task) as env, pytest.raises(UnsupportedTaskError, match="2 predicates to achieve"):
+        parse_goal(env.inner)
+
+
+@pytest.mark.parametrize(("instruction", "obj"), [("put the frying pan on the stove", "chefmate_8_frypan_1"),
+                                                  ("put the moka pot on the stove", "moka_pot_1")])
+def test_fixed_grips_lie_on_a_geom_the_fingers_straddle(instruction, obj):
+    task = load_suite("libero_90").task(instruction)
+    with LiberoEnv(task) as env:
+        env.reset(0, load_init_states(task)[0])
+        scene, m, d = Scene(env.inner), env.inner.sim.model._model, env.inner.sim.data._data
+        frame, spec = scene.frame(obj), GRASPS[scene.category(obj)]
+        for grip in spec.grips:
+            approach = grip_approach(grip, frame)
+            point = grasp_point(spec, frame, approach)
+            fingers = np.array([-np.sin(approach.yaw), np.cos(approach.yaw), 0.0])  # world y turned by the yaw
+            holding = []
+            for g in scene._geoms_of(env.inner.obj_body_id[obj]):
+                rot = d.geom_xmat[g].reshape(3, 3)
+                if np.all(np.abs(rot.T @ (point - d.geom_xpos[g])) <= m.geom_size[g]):
+                    holding.append(float(np.abs(rot.T @ fingers) @ m.geom_size[g]))  # half-extent across
+            assert holding, f"{grip} lies on none of {obj}'s geoms"
+            assert min(holding) < HAND_OPENING / 4, f"{grip}: the fingers cannot straddle its geom"

@@ -33,12 +33,15 @@ def parse_goal(inner, instruction: str = "") -> PickPlaceGoal:
     """The pick-and-place goal of a LIBERO env's parsed BDDL problem, or UnsupportedTaskError."""
     goal = inner.parsed_problem["goal_state"]
     label = f"task {instruction!r} with goal {goal}" if instruction else f"goal {goal}"
-    if len(goal) != 1:
-        raise UnsupportedTaskError(f"{label}: {len(goal)} predicates, not one. {_UNSUPPORTED_HINT}")
-    relation = str(goal[0][0]).lower()
-    if relation not in ("on", "in") or len(goal[0]) != 3:
+    # a side condition the init already set (the stove left on) is no work: only On/In and unmet ones remain
+    pending = [p for p in goal if str(p[0]).lower() in ("on", "in") or not inner._eval_predicate(p)]
+    if len(pending) != 1:
+        raise UnsupportedTaskError(
+            f"{label}: {len(pending)} predicates to achieve, not one. {_UNSUPPORTED_HINT}")
+    relation = str(pending[0][0]).lower()
+    if relation not in ("on", "in") or len(pending[0]) != 3:
         raise UnsupportedTaskError(f"{label}: predicate {relation!r} is not On/In. {_UNSUPPORTED_HINT}")
-    obj, target = (str(x).lower() for x in goal[0][1:])
+    obj, target = (str(x).lower() for x in pending[0][1:])
     scene = Scene(inner)
     if not scene.is_object(obj):
         raise UnsupportedTaskError(f"{label}: {obj!r} is not a movable object of the scene. {_UNSUPPORTED_HINT}")

@@ -2,7 +2,9 @@
 
 The Panda fingers close along the world y axis when the hand points down (the pose every
 LIBERO episode starts in); a rim grasp sits on an edge of the object and pinches the wall,
-turning the hand 90° when the edge nearest the robot is the best one.
+turning the hand 90° when the edge nearest the robot is the best one. Objects whose box
+misleads (a pan's handle skews it, a moka pot is a solid body with no rim) list fixed grips
+instead, points on a handle or wall in the object's frame, with the hand yawed to match.
 """
 from __future__ import annotations
 
@@ -26,15 +28,27 @@ HAND_BOXES = (
 
 
 @dataclass(frozen=True)
+class Grip:
+    """A grasp fixed in the object's body frame: `point` where the grip site closes, `axis`
+    the local horizontal direction the fingers close along (across a handle or a wall)."""
+
+    point: tuple[float, float, float]
+    axis: tuple[float, float]
+
+
+@dataclass(frozen=True)
 class GraspSpec:
     """`height`: where the fingers close, as a fraction of the object's height above its bottom
     (capped at FINGER_REACH below the top: tall bottles are taken by the neck).
     `rim`: pinch the wall at an edge instead of closing around the centre (wide bowls).
-    `rim_inset`: how far inside the outer edge the wall is pinched (m)."""
+    `rim_inset`: how far inside the outer edge the wall is pinched (m).
+    `grips`: candidate grasps fixed in the object's frame (choose_approach picks one); height
+    then only sets the reference centre of the reach and collision costs."""
 
     height: float
     rim: bool = False
     rim_inset: float = 0.008
+    grips: tuple[Grip, ...] = ()
 
 
 # every entry was exercised on the base suites or the reference OOD scenes
@@ -48,6 +62,15 @@ GRASPS: dict[str, GraspSpec] = {
     "orange_juice": GraspSpec(height=1.0),
     "tomato_sauce": GraspSpec(height=0.6),
     "bbq_sauce": GraspSpec(height=0.6),
+    # 20 cm pan, handle (geom g1) along local +x: the handle, or the 4 cm wall at the back or sides
+    "chefmate8_frypan": GraspSpec(height=0.6, grips=(
+        Grip(point=(0.2, 0.0, 0.044), axis=(0.0, 1.0)),
+        Grip(point=(-0.087, 0.0, 0.03), axis=(1.0, 0.0)),
+        Grip(point=(0.0, 0.092, 0.03), axis=(0.0, 1.0)),
+        Grip(point=(0.0, -0.093, 0.03), axis=(0.0, 1.0)),
+    )),
+    # a solid 7-8 cm prism (no rim, as wide as the open hand): the handle's upright (geom g14) at local +y
+    "moka_pot": GraspSpec(height=0.6, grips=(Grip(point=(0.0, 0.075, 0.045), axis=(1.0, 0.0)),)),
 }
 
 
@@ -63,10 +86,12 @@ def grasp_spec(category: str, box: Box) -> GraspSpec:
 @dataclass(frozen=True)
 class Approach:
     """Where a grasp sits relative to the object's centre: `direction` (unit, in xy) along the
-    finger axis, and the hand's yaw (rad, world z) that turns the finger axis onto it."""
+    finger axis, and the hand's yaw (rad, world z) that turns the finger axis onto it; or the
+    fixed `grip` it takes."""
 
     direction: tuple[float, float]
     yaw: float
+    grip: Grip | None = None
 
 
 CENTRE = Approach((0.0, 0.0), 0.0)
@@ -80,6 +105,8 @@ def grasp_point(spec: GraspSpec, frame: ObjectFrame, approach: Approach) -> np.n
     Height is measured along the object's own up axis; a rim grasp moves out from the axis
     toward the approach direction (projected into the object's horizontal plane) to the wall.
     """
+    if approach.grip is not None:
+        return frame.to_world(np.array(approach.grip.point))
     box, up = frame.box, frame.up
     k = int(np.argmax(np.abs(up)))
     height = float(box.size[k])
@@ -97,13 +124,17 @@ def grasp_point(spec: GraspSpec, frame: ObjectFrame, approach: Approach) -> np.n
 def choose_approach(
     spec: GraspSpec, frame: ObjectFrame, place_centre: np.ndarray, obstacles: Sequence[Box], shoulder: np.ndarray
 ) -> Approach:
-    """The rim approach whose hand poses at pick and place collide and overreach least.
+    """The rim approach (or fixed grip) whose hand poses at pick and place collide and overreach least.
 
     `place_centre` is where the object's grasp centre will be at release. Cost: hand/obstacle
     overlap (per 10 cm³) plus horizontal reach beyond COMFORT_REACH from the shoulder (per
     cm; a stretched Panda loses its OSC authority). Ties go to the first (robot-side) approach.
     """
-    if not spec.rim:
+    if spec.grips:
+        candidates = tuple(grip_approach(g, frame) for g in spec.grips)
+    elif spec.rim:
+        candidates = RIM_APPROACHES
+    else:
         return CENTRE
     pick_centre = grasp_point(spec, frame, CENTRE)
     obs_lo = np.array([b.lo for b in obstacles]).reshape(-1, 3)
@@ -121,12 +152,22 @@ def choose_approach(
                 total += float(np.prod(sides, axis=1).sum()) / 1e-5
         return total
 
-    costs = [cost(a) for a in RIM_APPROACHES]
-    return RIM_APPROACHES[int(np.argmin(costs))]
+    costs = [cost(a) for a in candidates]
+    return candidates[int(np.argmin(costs))]
+
+
+def grip_approach(grip: Grip, frame: ObjectFrame) -> Approach:
+    """The hand yaw (within ±90°: the fingers are symmetric) that turns the fingers onto the grip's axis."""
+    axis = frame.rot @ np.array([*grip.axis, 0.0])
+    yaw = float(np.arctan2(axis[1], axis[0])) - np.pi / 2  # at yaw 0 the fingers lie along world y
+    return Approach((0.0, 0.0), (yaw + np.pi / 2) % np.pi - np.pi / 2, grip)
 
 
 def _rotate_box(lo: np.ndarray, hi: np.ndarray, yaw: float) -> tuple[np.ndarray, np.ndarray]:
-    """A hand box turned by 0 or 90 degrees about z."""
-    if abs(yaw) < 1e-6:
-        return lo, hi
-    return np.array([lo[1], lo[0], lo[2]]), np.array([hi[1], hi[0], hi[2]])
+    """World-axis bounds of a hand box turned by `yaw` about z (exact at multiples of 90°)."""
+    c, s = abs(np.cos(yaw)), abs(np.sin(yaw))
+    centre, half = (lo + hi) / 2, (hi - lo) / 2
+    rot_centre = np.array([np.cos(yaw) * centre[0] - np.sin(yaw) * centre[1],
+                           np.sin(yaw) * centre[0] + np.cos(yaw) * centre[1], centre[2]])
+    rot_half = np.array([c * half[0] + s * half[1], s * half[0] + c * half[1], half[2]])
+    return rot_centre - rot_half, rot_centre + rot_half
