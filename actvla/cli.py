@@ -47,6 +47,8 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--preset", default="default", help="smoke | default | paper")
     e.add_argument("--checkpoint", type=Path, help="checkpoint directory; default: the newest in the manifest")
     e.add_argument("--workers", type=int, default=2)
+    e.add_argument("--n-execute", type=int, default=None,
+                   help="actions executed before re-planning (1..chunk_len); default: the checkpoint's")
 
     lt = sub.add_parser("latents", help="mean text latents of the base tasks the compositions use")
     lt.add_argument("--ood-suite", action="append", default=None, help="composed suite (repeatable); default: all")
@@ -114,7 +116,6 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "train":
         from actvla.policy.train import train
         from actvla.workspace import dataset_roots
-
         from schemas.policy import get_preset, with_overrides
 
         preset = with_overrides(get_preset(args.preset), args.set) if args.set else args.preset
@@ -125,9 +126,13 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "evaluate":
         from actvla.evaluation import evaluate
         from actvla.manifest.checkpoints import newest_checkpoint
+        from schemas.evaluation import EvalPreset, get_eval_preset
 
         checkpoint = args.checkpoint or newest_checkpoint(args.workspace)
-        report = evaluate(args.workspace, checkpoint, args.suite, args.task, args.preset, workers=args.workers)
+        preset = get_eval_preset(args.preset)
+        if args.n_execute is not None:
+            preset = EvalPreset.model_validate({**preset.model_dump(), "n_execute": args.n_execute})
+        report = evaluate(args.workspace, checkpoint, args.suite, args.task, preset, workers=args.workers)
         print((report.run_dir / "results.md").read_text())
         return 0
     if args.command == "latents":

@@ -20,6 +20,14 @@ class EvalPreset(BaseModel):
     step_budget: int | None = Field(
         None, gt=0, description="override of the suites' budgets (goal 300, spatial 220); for tests only"
     )
+    n_execute: int | None = Field(
+        None, ge=1, description="actions executed before re-planning, instead of the checkpoint's own "
+        "(1..chunk_len; LIBERO's 'replan steps'); None = the checkpoint's"
+    )
+
+    def key(self) -> str:
+        """The preset as evaluation ids and the `preset` column name it: its name, plus an n_execute override."""
+        return self.name if self.n_execute is None else f"{self.name}@execute{self.n_execute}"
 
 
 EVAL_PRESETS: dict[str, EvalPreset] = {

@@ -15,13 +15,14 @@ import av
 import numpy as np
 import pytest
 import torch
+from policy_datasets import write_goal_dataset
 
 from actvla.evaluation import evaluate
 from actvla.evaluation.protocol import EPISODE_SPAN, env_seed
 from actvla.evaluation.results import manifest_table, table1
 from actvla.evaluation.run import evaluations_dir
-from actvla.manifest.db import open_manifest
 from actvla.manifest.compositions import upsert_compositions
+from actvla.manifest.db import open_manifest
 from actvla.manifest.evaluations import get_evaluation, list_evaluations
 from actvla.policy.checkpoint import load_policy
 from actvla.policy.controller import PolicyController
@@ -32,7 +33,6 @@ from actvla.trajectories import load_trajectory
 from schemas.compose import Composition, CompositionSource, CompositionVerdict, TaskRef
 from schemas.evaluation import EvalPreset, SteeringSpec, TaskEvaluation
 from schemas.recording import RecordingConfig
-from policy_datasets import write_goal_dataset
 
 TASK_A = "put the cream cheese in the bowl"
 TASK_B = "put the bowl on the plate"
@@ -99,6 +99,30 @@ def test_protocol_rows_outputs_videos_and_rerun(workspace, checkpoint):
     assert not (again.run_dir / "trajectories").exists()
     with open_manifest(workspace) as m:
         assert len(list_evaluations(m)) == 2
+
+
+def test_n_execute_override_replans_and_is_an_evaluation_of_its_own(workspace, checkpoint):
+    """The preset's n_execute re-plans more often than the checkpoint does: other actions, other ids."""
+    base = evaluate(workspace, checkpoint, ["libero_goal"], [TASK_A], TINY, workers=1, progress=False)
+    every_step = EvalPreset.model_validate({**TINY.model_dump(), "n_execute": 1})
+    replanned = evaluate(workspace, checkpoint, ["libero_goal"], [TASK_A], every_step, workers=1, progress=False)
+    assert not any(r.reused for r in replanned.evaluations)
+    assert {r.preset for r in replanned.evaluations} == {"tiny@execute1"}
+
+    def actions(report) -> list[np.ndarray]:  # in (seed, episode) order
+        by_id = {r.evaluation_id: r.seed for r in report.evaluations}
+        paths = sorted((report.run_dir / "trajectories").glob("*.npz"),
+                       key=lambda p: (by_id[p.name.rsplit("-", 1)[0]], p.name))
+        return [load_trajectory(p)[1].actions for p in paths]
+
+    # the same start: the first query agrees; the smoke checkpoint executes 2 of 4, the override 1
+    for a, b in zip(actions(base), actions(replanned), strict=True):
+        assert np.array_equal(a[0], b[0]) and not np.array_equal(a, b)
+    with pytest.raises(ValueError, match="n_execute=5 must be in 1..chunk_len=4"):
+        evaluate(workspace, checkpoint, ["libero_goal"], [TASK_A],
+                 EvalPreset.model_validate({**TINY.model_dump(), "n_execute": 5}), workers=1, progress=False)
+    with pytest.raises(ValueError, match="greater than or equal to 1"):
+        EvalPreset.model_validate({**TINY.model_dump(), "n_execute": 0})
 
 
 def test_two_worker_processes_reproduce_one_worker(workspace, checkpoint):

@@ -25,6 +25,7 @@ from actvla.manifest.db import open_manifest
 from actvla.manifest.episodes import code_version
 from actvla.manifest.evaluations import evaluation_id, get_evaluation, record_evaluation
 from actvla.policy.checkpoint import load_policy, read_record
+from actvla.policy.controller import checked_n_execute
 from actvla.policy.tokenizer import WordTokenizer
 from actvla.sim.suites import load_suite
 from actvla.trajectories import save_trajectory
@@ -108,13 +109,14 @@ def evaluate(
     record = read_record(checkpoint_dir)
     policy = load_policy(checkpoint_dir)  # refuses a config that does not match the code, or altered weights
     selection = select_tasks([resolve_suite(workspace, s) for s in suites], tasks)
-    setup, task_steering = _steering_setup(workspace, Path(checkpoint_dir), steering, selection, policy)
+    setup, task_steering = _steering_setup(workspace, Path(checkpoint_dir), steering, selection, policy, preset.n_execute)
     absent = [str(t.bddl_path) for _, ts in selection for t in ts if not t.bddl_path.exists()]
     if absent:
         raise FileNotFoundError(f"BDDL files of the evaluated tasks are missing: {absent}")
     needed = {t.instruction for _, ts in selection for t in ts}
     needed |= {x for s in task_steering.values() for x in (s.base_a, s.base_b)}
     _check_instructions(policy, needed)
+    checked_n_execute(policy, preset.n_execute, None)
     del policy
 
     run_id = uuid.uuid4().hex[:12]
@@ -133,9 +135,9 @@ def evaluate(
     return report
 
 
-def _steering_setup(workspace, checkpoint_dir, spec, selection, policy) -> tuple[WorkerSetup, dict]:
+def _steering_setup(workspace, checkpoint_dir, spec, selection, policy, n_execute) -> tuple[WorkerSetup, dict]:
     if spec is None:
-        return WorkerSetup(checkpoint_dir=checkpoint_dir), {}
+        return WorkerSetup(checkpoint_dir=checkpoint_dir, n_execute=n_execute), {}
     resolved: dict[tuple[str, str], TaskSteering] = {}
     with open_manifest(workspace) as manifest:
         for suite, tasks in selection:
@@ -145,7 +147,7 @@ def _steering_setup(workspace, checkpoint_dir, spec, selection, policy) -> tuple
     if spec.method == "latents":
         bases = {x for s in resolved.values() for x in (s.base_a, s.base_b)}
         latents = load_latents(spec, bases, policy.n_layers)
-    return WorkerSetup(checkpoint_dir, spec, resolved, latents), resolved
+    return WorkerSetup(checkpoint_dir, spec, resolved, latents, n_execute=n_execute), resolved
 
 
 class _Unit:
@@ -169,7 +171,7 @@ def _plan(workspace, record: CheckpointRecord, selection, preset: EvalPreset, sp
                 steer = task_steering.get((suite.name, task.instruction))
                 description, lam = (spec.describe(), steer.lam) if spec else (None, None)
                 for seed in range(preset.seeds):
-                    eid = evaluation_id(record.sha256, suite.name, task.instruction, seed, preset.name, description,
+                    eid = evaluation_id(record.sha256, suite.name, task.instruction, seed, preset.key(), description,
                                         lam, step_budget(task, preset))
                     known = get_evaluation(manifest, eid)
                     if known is not None:
@@ -222,7 +224,7 @@ def _row(unit: _Unit, run_id, record: CheckpointRecord, preset: EvalPreset) -> T
         evaluation_id=unit.evaluation_id, checkpoint_id=record.checkpoint_id, checkpoint_sha256=record.sha256,
         suite=first.task.suite, task=first.task.instruction, seed=first.seed, episodes=len(episodes),
         successes=successes, success_rate=successes / len(episodes), step_budget=first.step_budget,
-        steering=unit.steering, steering_lam=unit.lam, preset=preset.name, run_id=run_id, code_version=code_version(),
+        steering=unit.steering, steering_lam=unit.lam, preset=preset.key(), run_id=run_id, code_version=code_version(),
         episode_results=episodes,
     )
 
@@ -248,6 +250,6 @@ def _report(run_id, run_dir, record, preset, description, rows, videos, mismatch
     suites = suite_results(rows)
     return EvaluationReport(
         run_id=run_id, run_dir=run_dir, checkpoint_id=record.checkpoint_id, checkpoint_sha256=record.sha256,
-        preset=preset.name, steering=description, evaluations=tuple(rows), suites=tuple(suites),
+        preset=preset.key(), steering=description, evaluations=tuple(rows), suites=tuple(suites),
         average_success_rate=average(suites), videos=tuple(videos), replay_mismatches=tuple(mismatches),
     )

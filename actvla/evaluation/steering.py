@@ -96,15 +96,15 @@ def load_latents(spec: SteeringSpec, needed: set[str], n_layers: int) -> dict[st
 
 
 def make_controller(policy, instruction: str, spec: SteeringSpec | None, steer: TaskSteering | None,
-                    latents: dict[str, torch.Tensor] | None) -> PolicyController:
+                    latents: dict[str, torch.Tensor] | None, n_execute: int | None = None) -> PolicyController:
     """The rollout controller of one task: plain, text-latent steered, or prompt-switched."""
     if spec is None:
-        return PolicyController(policy, instruction)
+        return PolicyController(policy, instruction, n_execute=n_execute)
     if steer is None:
         raise ValueError(f"no resolved steering for {instruction!r}")
     if spec.method == "prompt_switch":
         q = spec.switch_query if spec.switch_query is not None else steer.lam
-        return PolicyController(policy, steer.base_a, switch=(q, steer.base_b))
+        return PolicyController(policy, steer.base_a, n_execute=n_execute, switch=(q, steer.base_b))
     t_a, t_b = latents[steer.base_a], latents[steer.base_b]
     text = TextSteering(t_a, t_b, lam=steer.lam, layers=spec.layers, mode=spec.mode, scale=spec.scale)
-    return PolicyController(policy, instruction, steering=text)
+    return PolicyController(policy, instruction, n_execute=n_execute, steering=text)

@@ -34,6 +34,7 @@ class WorkerSetup:
     steering: SteeringSpec | None = None
     task_steering: dict[tuple[str, str], TaskSteering] | None = None  # (suite, instruction) -> resolved
     latents: dict[str, torch.Tensor] | None = None
+    n_execute: int | None = None  # the preset's override of the checkpoint's n_execute
     torch_threads: int = 1
 
 
@@ -57,7 +58,8 @@ class EpisodeRunner:
         env = self._env_for(job)
         key = (job.task.suite, job.task.instruction)
         steer = (self.setup.task_steering or {}).get(key)
-        controller = make_controller(self.policy, job.task.instruction, self.setup.steering, steer, self.setup.latents)
+        controller = make_controller(self.policy, job.task.instruction, self.setup.steering, steer, self.setup.latents,
+                                     n_execute=self.setup.n_execute)
         torch.manual_seed(job.env_seed)  # any policy noise follows the episode's seed
         init = None if job.init_state_id < 0 else self._init[job.init_state_id]
         return rollout(
