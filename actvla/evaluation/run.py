@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import uuid
 from collections import defaultdict
+from dataclasses import replace
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -109,7 +110,8 @@ def evaluate(
     record = read_record(checkpoint_dir)
     policy = load_policy(checkpoint_dir)  # refuses a config that does not match the code, or altered weights
     selection = select_tasks([resolve_suite(workspace, s) for s in suites], tasks)
-    setup, task_steering = _steering_setup(workspace, Path(checkpoint_dir), steering, selection, policy, preset.n_execute)
+    setup, task_steering = _steering_setup(workspace, Path(checkpoint_dir), steering, selection, policy)
+    setup = replace(setup, n_execute=preset.n_execute)
     absent = [str(t.bddl_path) for _, ts in selection for t in ts if not t.bddl_path.exists()]
     if absent:
         raise FileNotFoundError(f"BDDL files of the evaluated tasks are missing: {absent}")
@@ -135,9 +137,9 @@ def evaluate(
     return report
 
 
-def _steering_setup(workspace, checkpoint_dir, spec, selection, policy, n_execute) -> tuple[WorkerSetup, dict]:
+def _steering_setup(workspace, checkpoint_dir, spec, selection, policy) -> tuple[WorkerSetup, dict]:
     if spec is None:
-        return WorkerSetup(checkpoint_dir=checkpoint_dir, n_execute=n_execute), {}
+        return WorkerSetup(checkpoint_dir=checkpoint_dir), {}
     resolved: dict[tuple[str, str], TaskSteering] = {}
     with open_manifest(workspace) as manifest:
         for suite, tasks in selection:
@@ -147,7 +149,7 @@ def _steering_setup(workspace, checkpoint_dir, spec, selection, policy, n_execut
     if spec.method == "latents":
         bases = {x for s in resolved.values() for x in (s.base_a, s.base_b)}
         latents = load_latents(spec, bases, policy.n_layers)
-    return WorkerSetup(checkpoint_dir, spec, resolved, latents, n_execute=n_execute), resolved
+    return WorkerSetup(checkpoint_dir, spec, resolved, latents), resolved
 
 
 class _Unit:
