@@ -11,7 +11,7 @@ import duckdb
 import pytest
 
 from actvla.audit import audit
-from actvla.manifest.db import MANIFEST_FILE, ManifestBusy, open_manifest
+from actvla.manifest.db import LOCK_WAIT_ENV, MANIFEST_FILE, ManifestBusy, open_manifest
 from actvla.manifest.episodes import insert_attempts
 from schemas.episode import EpisodeAttempt, Origin, Verdict
 
@@ -108,16 +108,18 @@ def test_a_process_holding_a_manifest_open_locks_out_no_reader_or_writer(tmp_pat
     assert {u for (u,) in m.fetchall("SELECT episode_uid FROM episodes")} == {"held-0", "held-1", "other"}
 
 
+BLOCKER = """
+with open_manifest(ws).transaction() as con:  # a transaction that does not end
+    con.execute("SELECT 1")
+    print("ready", flush=True)
+    sys.stdin.readline()
+"""
+
+
 @pytest.mark.parametrize("read_only", [False, True])
 def test_a_lock_held_past_the_wait_names_the_file_and_its_holder(tmp_path, read_only):
     open_manifest(tmp_path)
-    blocker = """
-    with open_manifest(ws).transaction() as con:  # a transaction that does not end
-        con.execute("SELECT 1")
-        print("ready", flush=True)
-        sys.stdin.readline()
-    """
-    proc = _child(blocker, tmp_path)
+    proc = _child(BLOCKER, tmp_path)
     try:
         _wait_ready(proc)
         started = time.monotonic()
@@ -133,6 +135,27 @@ def test_a_lock_held_past_the_wait_names_the_file_and_its_holder(tmp_path, read_
     finally:
         proc.kill()
     assert open_manifest(tmp_path, read_only=read_only, lock_wait_s=0.5).version() > 0  # free again
+
+
+def test_the_lock_wait_comes_from_the_environment_and_a_bad_value_is_named(tmp_path, monkeypatch):
+    open_manifest(tmp_path)
+    monkeypatch.setenv(LOCK_WAIT_ENV, "0.5")
+    proc = _child(BLOCKER, tmp_path)
+    try:
+        _wait_ready(proc)
+        started = time.monotonic()
+        with pytest.raises(ManifestBusy, match=f"0.5 s.*{LOCK_WAIT_ENV}"):
+            open_manifest(tmp_path)
+        assert time.monotonic() - started < 5  # not the 60 s default
+    finally:
+        proc.kill()
+        proc.wait()
+    monkeypatch.setenv(LOCK_WAIT_ENV, "soon")
+    with pytest.raises(ValueError, match=f"{LOCK_WAIT_ENV}='soon' is not a number of seconds"):
+        open_manifest(tmp_path)
+    monkeypatch.setenv(LOCK_WAIT_ENV, "-1")
+    with pytest.raises(ValueError, match="unset it or set e.g. 300"):
+        open_manifest(tmp_path)
 
 
 def test_other_io_errors_are_not_waited_out(tmp_path):

@@ -8,6 +8,7 @@ being silently misread.
 """
 from __future__ import annotations
 
+import os
 import random
 import tempfile
 import time
@@ -20,7 +21,9 @@ import duckdb
 MANIFEST_FILE = "manifest.duckdb"
 # How long opening waits for another process to release the file, and DuckDB's words for that case
 # (it raises an IOException, as for a missing directory or a full disk, which are not waited out).
+# ACTVLA_MANIFEST_LOCK_WAIT_S overrides the wait for every stage of a run (e.g. during a long audit).
 LOCK_WAIT_S = 60.0
+LOCK_WAIT_ENV = "ACTVLA_MANIFEST_LOCK_WAIT_S"
 LOCK_CONFLICT = "Conflicting lock is held"
 
 # (version, description, [SQL statements]); append new versions, never edit applied ones.
@@ -70,10 +73,10 @@ class Manifest:
     a workspace and take turns. Opening waits out another process's lock for `lock_wait_s`.
     """
 
-    def __init__(self, path: Path, *, read_only: bool = False, lock_wait_s: float = LOCK_WAIT_S):
+    def __init__(self, path: Path, *, read_only: bool = False, lock_wait_s: float | None = None):
         self.path = Path(path)
         self.read_only = read_only
-        self.lock_wait_s = lock_wait_s
+        self.lock_wait_s = default_lock_wait_s() if lock_wait_s is None else lock_wait_s
         if read_only and not self.path.exists():
             raise FileNotFoundError(
                 f"no manifest at {self.path}; run a stage first (e.g. `actvla originals --suite libero_goal`)"
@@ -129,7 +132,7 @@ class Manifest:
                         f"the manifest {self.path} is held by another actvla process (or a DuckDB shell or "
                         f"notebook) and stayed locked for {self.lock_wait_s:g} s: {exc}. Stages lock it only "
                         "for single statements, so let that process finish, or stop it or close the shell, "
-                        "then rerun"
+                        f"then rerun (or give stages a longer wait with {LOCK_WAIT_ENV}=SECONDS)"
                     ) from exc
             time.sleep(min(left, pause * random.uniform(0.5, 1.5)))
             pause = min(2 * pause, 0.2)
@@ -167,7 +170,21 @@ class Manifest:
         """Nothing to release: no connection outlives its operation."""
 
 
-def open_manifest(workspace: Path, *, read_only: bool = False, lock_wait_s: float = LOCK_WAIT_S) -> Manifest:
+def default_lock_wait_s() -> float:
+    """Seconds to wait for another process's lock: ACTVLA_MANIFEST_LOCK_WAIT_S, else LOCK_WAIT_S."""
+    raw = os.environ.get(LOCK_WAIT_ENV, "").strip()
+    if not raw:
+        return LOCK_WAIT_S
+    try:
+        seconds = float(raw)
+    except ValueError:
+        seconds = -1.0
+    if not seconds >= 0:
+        raise ValueError(f"{LOCK_WAIT_ENV}={raw!r} is not a number of seconds >= 0; unset it or set e.g. 300")
+    return seconds
+
+
+def open_manifest(workspace: Path, *, read_only: bool = False, lock_wait_s: float | None = None) -> Manifest:
     return Manifest(Path(workspace) / MANIFEST_FILE, read_only=read_only, lock_wait_s=lock_wait_s)
 
 
