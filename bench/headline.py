@@ -32,6 +32,7 @@ from pathlib import Path
 from actvla.evaluation import evaluate
 from actvla.files import write_atomic
 from actvla.latents import composition_base_tasks, extract_latents, latents_dir
+from actvla.manifest.checkpoints import list_checkpoints
 from actvla.manifest.db import open_manifest
 from actvla.manifest.synthesis import accepted_by_checkpoint
 from actvla.policy.train import train
@@ -113,9 +114,10 @@ def main(argv: list[str]) -> int:
     }
 
     print("== arm (a): original only", flush=True)
+    refuse_foreign_synthetic(ws, {c.sha256 for c in same_recipe_checkpoints(ws, train_preset.name)})  # before ~35 min
     record_a = train(ws, originals, train_preset)
     ckpt_a = Path(record_a.path)
-    refuse_foreign_synthetic(ws, record_a.sha256)
+    refuse_foreign_synthetic(ws, {record_a.sha256})
     results["checkpoints"]["original"] = ckpt_a.name
     arm_a = {**success(run_eval(ckpt_a, list(BASE_SUITES), in_dist)), **success(run_eval(ckpt_a, ood_dirs, ood_tasks))}
     results["arms"]["original"] = arm_a
@@ -147,10 +149,19 @@ def main(argv: list[str]) -> int:
     return 0
 
 
-def refuse_foreign_synthetic(ws: Path, sha256: str) -> None:
-    """Arm (c) trains on the workspace's whole synthetic datasets: they must hold arm (a)'s rollouts only."""
+def same_recipe_checkpoints(ws: Path, preset_name: str) -> list:
+    """Checkpoints already trained here under this preset name: the only ones arm (a) can turn out to be."""
     with open_manifest(ws) as m:
-        foreign = {sha: n for sha, n in accepted_by_checkpoint(m, OOD_SUITES).items() if sha != sha256}
+        return [c for c in list_checkpoints(m) if c.preset == preset_name]
+
+
+def refuse_foreign_synthetic(ws: Path, allowed_sha256: set[str]) -> None:
+    """Arm (c) trains on the workspace's whole synthetic datasets: they must hold arm (a)'s rollouts only.
+
+    Checked before training against every checkpoint of the same preset name (a rerun finds its own
+    rollouts), and again after it against arm (a)'s own checkpoint."""
+    with open_manifest(ws) as m:
+        foreign = {sha: n for sha, n in accepted_by_checkpoint(m, OOD_SUITES).items() if sha not in allowed_sha256}
     if foreign:
         raise SystemExit(
             f"{ws}/datasets/*_ood/synthetic hold {sum(foreign.values())} accepted episodes steered by other "
