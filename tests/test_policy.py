@@ -116,9 +116,7 @@ def test_smoke_training_writes_a_recorded_checkpoint_and_reruns_idempotently(wor
     assert other_seed.checkpoint_id != record.checkpoint_id
 
 
-def test_trained_policy_follows_the_instruction(learned):
-    policy = load_policy(learned.path)
-    assert isinstance(policy, Policy)
+def median_cosine_to_named_object(policy) -> float:
     rng = np.random.default_rng(123)
     cosines = []
     for _ in range(20):
@@ -127,7 +125,33 @@ def test_trained_policy_follows_the_instruction(learned):
             direction = poses[SCENE_B.index(target), :3] - eef
             pred = policy.predict_chunk(frame(eef, poses, SCENE_B, task))[0, 0, :3]
             cosines.append(pred @ direction / (np.linalg.norm(pred) * np.linalg.norm(direction)))
-    assert np.median(cosines) > 0.8, f"median cosine to the named object {np.median(cosines):.2f}"
+    return float(np.median(cosines))
+
+
+def test_trained_policy_follows_the_instruction(learned):
+    policy = load_policy(learned.path)
+    assert isinstance(policy, Policy)
+    assert median_cosine_to_named_object(policy) > 0.8
+
+
+def test_minilm_text_encoder_trains_follows_the_instruction_and_refuses_long_text(workspace, roots):
+    minilm = LEARN.model_copy(update={
+        "name": "learn-minilm", "model": LEARN.model.model_copy(update={"text_encoder": "minilm", "max_text_len": 8}),
+    })
+    record = train(workspace, roots, minilm, seed=0, progress=False)
+    policy = load_policy(record.path, expect=minilm.model)
+    assert policy.model.word is None and policy.model.text_in.in_features == 384
+    assert median_cosine_to_named_object(policy) > 0.8
+    eef, poses = random_scene(np.random.default_rng(4), SCENE_B)
+    lat_plate = policy.capture_text_latents(frame(eef, poses, SCENE_B, "reach the plate"))
+    lat_bowl = policy.capture_text_latents(frame(eef, poses, SCENE_B, "reach the bowl"))
+    assert lat_plate.shape == (1, 2, 8, 32)
+    # [CLS] reach the plate [SEP]: slots 5.. are padding, the same for every 5-token instruction at layer 0;
+    # MiniLM's states are contextual, so even [CLS] and "reach" differ between the two
+    torch.testing.assert_close(lat_plate[0, 0, 5:], lat_bowl[0, 0, 5:])
+    assert not torch.allclose(lat_plate[0, 0, :5], lat_bowl[0, 0, :5], atol=1e-3)
+    with pytest.raises(ValueError, match="MiniLM tokens.*raise ModelConfig.max_text_len"):
+        policy.predict_chunk(frame(eef, poses, SCENE_B, "reach the plate next to the akita black bowl please"))
 
 
 def test_checkpoint_round_trip_and_mismatch_errors(learned, tmp_path):

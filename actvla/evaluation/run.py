@@ -27,7 +27,7 @@ from actvla.manifest.episodes import code_version
 from actvla.manifest.evaluations import evaluation_id, get_evaluation, record_evaluation
 from actvla.policy.checkpoint import load_policy, read_record
 from actvla.policy.controller import checked_n_execute
-from actvla.policy.tokenizer import WordTokenizer
+from actvla.policy.text import text_inputs_for
 from actvla.sim.suites import load_suite
 from actvla.trajectories import save_trajectory
 from actvla.workspace import compositions_dir
@@ -76,9 +76,9 @@ def select_tasks(suites: list[SuiteSpec], tasks: Sequence[str] | None) -> list[t
 
 
 def _check_instructions(policy, instructions: set[str]) -> None:
-    tokenizer = WordTokenizer(policy.config.vocab, policy.config.model.max_text_len)
+    text_inputs = text_inputs_for(policy.config)
     for text in sorted(instructions):
-        tokenizer.encode(text)  # raises when the instruction is longer than the model's text slots
+        text_inputs.check(text)  # raises when the instruction is longer than the model's text slots
 
 
 def evaluate(

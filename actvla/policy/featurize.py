@@ -14,11 +14,10 @@ from typing import Mapping, Sequence
 import numpy as np
 import torch
 
-from actvla.policy.tokenizer import WordTokenizer
+from actvla.policy.text import text_inputs_for
 from schemas.policy import FeatureStats, PolicyConfig
 
 POSE_DIM = 7  # x, y, z, qx, qy, qz, qw
-IDENTITY_WIDTH = 4  # category words kept per instance
 CAMERA_KEYS = ("observation.images.image", "observation.images.wrist_image")
 _STD_FLOOR = 1e-3
 BASE_OBJECT_FEATURES = 10  # normalised position 3 + quaternion 4 + position relative to the hand 3
@@ -72,21 +71,22 @@ class Featurizer:
 
     def __init__(self, config: PolicyConfig):
         self.config = config
-        self.tokenizer = WordTokenizer(config.vocab, config.model.max_text_len)
+        self.text = text_inputs_for(config)
         self._instance_ids = {name: i + 1 for i, name in enumerate(config.instances)}  # 0 = unseen
         s = config.stats
         self._proprio = (np.asarray(s.proprio_mean, np.float32), np.asarray(s.proprio_std, np.float32))
         self._pos = (np.asarray(s.object_pos_mean, np.float32), np.asarray(s.object_pos_std, np.float32))
         self._action = (np.asarray(s.action_mean, np.float32), np.asarray(s.action_std, np.float32))
 
-    def text_ids(self, tasks: Sequence[str]) -> torch.Tensor:
-        return torch.tensor([self.tokenizer.encode(t) for t in tasks], dtype=torch.long)
+    def instructions(self, tasks: Sequence[str]) -> dict[str, torch.Tensor]:
+        """Text inputs per task: 'text' ids or 'text_emb' states, and 'text_mask' (which slots are filled)."""
+        return self.text.instructions(tasks)
 
-    def instance_tensors(self, instances: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
-        """(N, IDENTITY_WIDTH) category-word ids and (N,) learned-identity ids of the instances."""
-        words = [self.tokenizer.encode_instance(n, IDENTITY_WIDTH) for n in instances]
-        names = [self._instance_ids.get(n, 0) for n in instances]
-        return torch.tensor(words, dtype=torch.long).reshape(-1, IDENTITY_WIDTH), torch.tensor(names, dtype=torch.long)
+    def instance_tensors(self, instances: Sequence[str]) -> dict[str, torch.Tensor]:
+        """Identity inputs of the instances: their category words ('object_words' or 'object_text_emb') and
+        (N,) learned-identity ids ('object_names')."""
+        names = torch.tensor([self._instance_ids.get(n, 0) for n in instances], dtype=torch.long)
+        return {**self.text.instances(instances), "object_names": names}
 
     def observation(self, batch: Mapping) -> dict[str, torch.Tensor]:
         """Observation tensors (everything but text) for a batch sharing one instance list."""
@@ -114,14 +114,12 @@ class Featurizer:
         metres = np.concatenate([poses[..., :3], poses[..., :3] - eef], axis=-1)
         objects = np.concatenate([pos_n, poses[..., 3:7], rel, fourier_features(metres, m.position_bands)], axis=-1)
         objects = np.where(present[..., None], np.nan_to_num(objects), 0.0)
-        ident_words, ident_names = self.instance_tensors(instances)
         b = poses.shape[0]
         out = {
             "proprio": torch.from_numpy((proprio - self._proprio[0]) / self._proprio[1]),
             "objects": torch.from_numpy(objects.astype(np.float32)),
             "object_mask": torch.from_numpy(present),
-            "object_words": ident_words.expand(b, -1, -1),
-            "object_names": ident_names.expand(b, -1),
+            **{k: v.expand(b, *v.shape) for k, v in self.instance_tensors(instances).items()},
         }
         if m.observation == "image":
             missing = [k for k in CAMERA_KEYS if k not in batch]
@@ -136,8 +134,7 @@ class Featurizer:
         out = self.observation(batch)
         if len(tasks) == 1 and out["proprio"].shape[0] > 1:
             tasks = tasks * out["proprio"].shape[0]
-        out["text"] = self.text_ids(tasks)
-        return out
+        return {**out, **self.instructions(tasks)}
 
     def normalize_actions(self, actions: np.ndarray) -> np.ndarray:
         """Training targets; with gripper='classify' the gripper channel becomes 1 (close) / 0 (open)."""

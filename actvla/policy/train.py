@@ -27,6 +27,7 @@ from actvla.policy.actvla_vla.modeling_actvla_vla import ActVlaModel, ActVlaPoli
 from actvla.policy.checkpoint import read_record, write_checkpoint
 from actvla.policy.data import DatasetFrames, load_frames
 from actvla.policy.featurize import Featurizer, compute_stats, object_poses, proprio_array
+from actvla.policy.text import text_inputs_for
 from actvla.policy.tokenizer import WordTokenizer
 from actvla.manifest.synthesis import synthetic_share
 from actvla.synthesis.plan import base_suite_of
@@ -97,14 +98,16 @@ def build_config(preset: TrainPreset, datasets: list[DatasetFrames]) -> PolicyCo
     m = preset.model
     tasks = sorted({t for d in datasets for t in d.tasks})
     instances = sorted({i for d in datasets for i in d.instances})
-    tokenizer = WordTokenizer.build(tasks, instances, m.max_text_len)
-    for t in tasks:
-        tokenizer.encode(t)  # raises on an instruction longer than the text slots
+    vocab = WordTokenizer.build(tasks, instances, m.max_text_len).vocab
     proprio = np.concatenate([proprio_array(_frame_batch(d), m.use_joint_pos) for d in datasets])
     poses = np.concatenate([_present_positions(d) for d in datasets])
     actions = np.concatenate([d.action for d in datasets])
     stats = compute_stats(proprio, poses, actions)
-    return PolicyConfig(model=m, vocab=tuple(tokenizer.vocab), instances=tuple(instances), stats=stats)
+    config = PolicyConfig(model=m, vocab=tuple(vocab), instances=tuple(instances), stats=stats)
+    text = text_inputs_for(config)
+    for t in tasks:
+        text.check(t)  # raises on an instruction longer than the text slots
+    return config
 
 
 def _present_positions(d: DatasetFrames) -> np.ndarray:
@@ -121,25 +124,39 @@ def _frame_batch(d: DatasetFrames) -> dict:
 
 
 class TrainingTensors:
-    """All frames as padded tensors, plus each frame's action-chunk indices and pad mask."""
+    """All frames as padded tensors, plus each frame's action-chunk indices and pad mask.
+
+    Inputs that repeat across frames are kept once and gathered per batch: the text inputs per
+    distinct task of a dataset, the object identities per dataset (per frame, MiniLM states
+    would take gigabytes: slots × 384 floats × ~10^5 frames).
+    """
 
     def __init__(self, featurizer: Featurizer, datasets: list[DatasetFrames], chunk_len: int):
         n_max = max(len(d.instances) for d in datasets)
-        parts: list[dict[str, torch.Tensor]] = []
-        actions, chunk_idx, chunk_pad, offset = [], [], [], 0
-        for d in datasets:
+        frames, texts, identities = [], [], []
+        text_row, dataset_row = [], []
+        actions, chunk_idx, chunk_pad, offset, n_texts = [], [], [], 0, 0
+        for i, d in enumerate(datasets):
+            identity = featurizer.instance_tensors(d.instances)
             obs = featurizer.observation(_frame_batch(d))
-            obs = {k: _pad_objects(k, v, n_max) for k, v in obs.items()}
+            frames.append({k: _pad_objects(k, v, n_max) for k, v in obs.items() if k not in identity})
+            identities.append({k: _pad_objects(k, v[None], n_max)[0] for k, v in identity.items()})
             unique = sorted(set(d.tasks))
-            ids = featurizer.text_ids(unique)
-            obs["text"] = ids[[unique.index(t) for t in d.tasks]]
-            parts.append(obs)
+            texts.append(featurizer.instructions(unique))
+            row_of = {t: n_texts + j for j, t in enumerate(unique)}
+            text_row.append(np.array([row_of[t] for t in d.tasks], dtype=np.int64))
+            n_texts += len(unique)
+            dataset_row.append(np.full(len(d), i, dtype=np.int64))
             actions.append(featurizer.normalize_actions(d.action))
             idx, pad = _chunk_indices(d.episode_index, chunk_len)
             chunk_idx.append(idx + offset)
             chunk_pad.append(pad)
             offset += len(d)
-        self.inputs = {k: torch.cat([p[k] for p in parts]).contiguous() for k in parts[0]}
+        self.inputs = {k: torch.cat([f[k] for f in frames]).contiguous() for k in frames[0]}
+        self.texts = {k: torch.cat([t[k] for t in texts]) for k in texts[0]}
+        self.identities = {k: torch.stack([t[k] for t in identities]) for k in identities[0]}
+        self.text_row = torch.from_numpy(np.concatenate(text_row))
+        self.dataset_row = torch.from_numpy(np.concatenate(dataset_row))
         self.actions = torch.from_numpy(np.concatenate(actions).astype(np.float32))
         self.chunk_idx = torch.from_numpy(np.concatenate(chunk_idx))
         self.chunk_valid = torch.from_numpy(~np.concatenate(chunk_pad))
@@ -149,6 +166,8 @@ class TrainingTensors:
 
     def batch(self, idx: torch.Tensor) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
         inputs = {k: v[idx] for k, v in self.inputs.items()}
+        inputs.update({k: v[self.text_row[idx]] for k, v in self.texts.items()})
+        inputs.update({k: v[self.dataset_row[idx]] for k, v in self.identities.items()})
         return inputs, self.actions[self.chunk_idx[idx]], self.chunk_valid[idx]
 
 

@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from actvla.policy.featurize import Featurizer, object_feature_count
+from actvla.policy.text import MINILM_DIM
 from actvla.policy.tokenizer import PAD_ID
 from schemas.policy import ModelConfig, PolicyConfig
 
@@ -71,7 +72,9 @@ class ActVlaModel(nn.Module):
         super().__init__()
         self.m = m
         d = m.d_model
-        self.word = nn.Embedding(vocab_size, d, padding_idx=PAD_ID)
+        # text inputs: learned word embeddings, or a linear map of frozen MiniLM states (actvla.policy.text)
+        self.word = nn.Embedding(vocab_size, d, padding_idx=PAD_ID) if m.text_encoder == "words" else None
+        self.text_in = nn.Linear(MINILM_DIM, d) if m.text_encoder == "minilm" else None
         self.text_pos = nn.Parameter(torch.randn(m.max_text_len, d) * 0.02)
         self.kind = nn.Embedding(5, d)
         self.proprio_in = nn.Linear(m.state_dim + (m.joint_dim if m.use_joint_pos else 0), d)
@@ -84,23 +87,26 @@ class ActVlaModel(nn.Module):
         self.head = nn.Linear(d, m.chunk_len * m.action_dim)
 
     def identity(self, inputs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        """Object identity: mean word embedding of its category words, or a learned per-name vector."""
+        """Object identity: its category words embedded like the instruction, or a learned per-name vector."""
         if self.instance is not None:
             return self.instance(inputs["object_names"])
+        if self.text_in is not None:
+            return self.text_in(inputs["object_text_emb"])
         ids = inputs["object_words"]
         known = (ids != PAD_ID).unsqueeze(-1).float()
         return (self.word(ids) * known).sum(-2) / known.sum(-2).clamp(min=1.0)
 
     def embed(self, inputs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """(tokens (B, S, d), allowed-attention mask (B, S, S))."""
-        text = inputs["text"]
-        b, t = text.shape
+        text_mask = inputs["text_mask"]
+        b, t = text_mask.shape
+        text = self.word(inputs["text"]) if self.word is not None else self.text_in(inputs["text_emb"])
         tokens = [
-            self.word(text) + self.text_pos + self.kind.weight[TEXT],
+            text + self.text_pos + self.kind.weight[TEXT],
             (self.proprio_in(inputs["proprio"]) + self.kind.weight[PROPRIO]).unsqueeze(1),
             self.object_in(inputs["objects"]) + self.identity(inputs) + self.kind.weight[OBJECT],
         ]
-        valid = [text != PAD_ID, torch.ones(b, 1, dtype=torch.bool), inputs["object_mask"]]
+        valid = [text_mask, torch.ones(b, 1, dtype=torch.bool), inputs["object_mask"]]
         if self.images is not None:
             img = self.images(inputs["images"]) + self.kind.weight[IMAGE]
             tokens.append(img)
