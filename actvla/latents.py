@@ -6,10 +6,10 @@ entering every layer is averaged at the text positions: T (n_layers, text_len, d
 is one safetensors file `<workspace>/latents/<checkpoint_id>/<suite>__<task>.safetensors`
 (tensor "latents", metadata naming task, checkpoint and latent_id) and a `latents` row.
 
-Token positions: the tokenizer writes an instruction's words left-aligned into all
-`text_len` slots, padding after (actvla.policy.tokenizer). T_A and T_B are therefore
-combined slot by slot over every slot, padding included: slot k holds the k-th word of
-each instruction, and slots past the shorter one hold that instruction's padding states
+Token positions: the tokenizer writes an instruction's words (text_encoder='minilm': [CLS],
+its wordpieces, [SEP]) left-aligned into all `text_len` slots, padding after
+(actvla.policy.text). T_A and T_B are therefore combined slot by slot over every slot,
+padding included: slot k holds the k-th word (wordpiece) of each instruction, and slots past the shorter one hold that instruction's padding states
 (the published code does the same over its first 9 slots). No word alignment is attempted.
 """
 from __future__ import annotations
