@@ -1,5 +1,7 @@
 """Training throughput of the compact VLA: train_samples_per_s, train_wall_s_default.
 
+Also the MiniLM text encoder's throughput beside the default's, in the same run.
+
 Data: the given LeRobot dataset roots, or (without --datasets) a synthetic state-only
 dataset of libero_goal's shape (its 7 scene instances, 50 episodes × 120 frames) written
 with lerobot. Also compares reading the data with pyarrow (what training does) against
@@ -34,8 +36,12 @@ GOAL_INSTANCES = ("akita_black_bowl_1", "cream_cheese_1", "flat_stove_1", "plate
 GOAL_LIKE_TASKS = {"put the bowl on the plate": "plate_1", "put the cream cheese in the bowl": "akita_black_bowl_1"}
 
 
-def samples_per_s(roots: list[Path], threads: int, steps: int) -> float:
+MINILM = {"text_encoder": "minilm", "max_text_len": 24}  # the MiniLM option as results §5 trains it
+
+
+def samples_per_s(roots: list[Path], threads: int, steps: int, model_overrides: dict | None = None) -> float:
     preset = get_preset("default")
+    preset = preset.model_copy(update={"model": preset.model.model_copy(update=model_overrides or {})})
     datasets = [load_frames(r, preset.model) for r in roots]
     config = build_config(preset, datasets)
     data = TrainingTensors(Featurizer(config), datasets, preset.model.chunk_len)
@@ -77,11 +83,13 @@ def main() -> None:
         ]
         arrow, getitem = read_speeds(roots[0])
         one, two = samples_per_s(roots, 1, args.steps), samples_per_s(roots, 2, args.steps)
+        minilm = samples_per_s(roots, 1, args.steps, MINILM)
         frames = sum(len(load_frames(r, get_preset("default").model)) for r in roots)
         where = f"{frames} frames from {'the given datasets' if args.datasets else 'a synthetic libero_goal-shaped dataset'}"
         metrics = {
             "train_samples_per_s": (round(one, 1), "samples/s"),
             "train_samples_per_s_2_threads": (round(two, 1), "samples/s"),
+            "train_samples_per_s_minilm": (round(minilm, 1), "samples/s (text_encoder=minilm, 24 text slots)"),
             "train_read_pyarrow_frames_per_s": (round(arrow), "frames/s"),
             "train_read_lerobot_getitem_frames_per_s": (round(getitem), "frames/s"),
         }
