@@ -9,8 +9,9 @@ is one safetensors file `<workspace>/latents/<checkpoint_id>/<suite>__<task>.saf
 Token positions: the tokenizer writes an instruction's words (text_encoder='minilm': [CLS],
 its wordpieces, [SEP]) left-aligned into all `text_len` slots, padding after
 (actvla.policy.text). T_A and T_B are therefore combined slot by slot over every slot,
-padding included: slot k holds the k-th word (wordpiece) of each instruction, and slots past the shorter one hold that instruction's padding states
-(the published code does the same over its first 9 slots). No word alignment is attempted.
+padding included: slot k holds the k-th word (wordpiece) of each instruction, and slots
+past the shorter one hold that instruction's padding states (the published code does the
+same over its first 9 slots). No word alignment is attempted.
 """
 from __future__ import annotations
 

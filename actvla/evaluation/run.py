@@ -27,7 +27,6 @@ from actvla.manifest.episodes import code_version
 from actvla.manifest.evaluations import evaluation_id, get_evaluation, record_evaluation
 from actvla.policy.checkpoint import load_policy, read_record
 from actvla.policy.controller import checked_n_execute
-from actvla.policy.text import text_inputs_for
 from actvla.sim.suites import load_suite
 from actvla.trajectories import save_trajectory
 from actvla.workspace import compositions_dir
@@ -76,9 +75,8 @@ def select_tasks(suites: list[SuiteSpec], tasks: Sequence[str] | None) -> list[t
 
 
 def _check_instructions(policy, instructions: set[str]) -> None:
-    text_inputs = text_inputs_for(policy.config)
     for text in sorted(instructions):
-        text_inputs.check(text)  # raises when the instruction is longer than the model's text slots
+        policy.featurizer.text.check(text)  # raises when the instruction is longer than the model's text slots
 
 
 def evaluate(

@@ -27,7 +27,6 @@ from actvla.manifest.synthesis import (
     attempt_tallies, insert_synthetic_attempts, probe_tally, record_probes, recorded_attempts, synthetic_share,
 )
 from actvla.policy.checkpoint import load_policy, read_record
-from actvla.policy.text import text_inputs_for
 from actvla.recording.staged import record_staged
 from actvla.sim.suites import load_suite
 from actvla.synthesis.lam import LamSource, best_lambda, fixed_lambda
@@ -98,9 +97,8 @@ def _check_policy_fits(policy, plans: list[CompositionPlan], cfg: SynthesisConfi
     bad = [l for l in cfg.layers or () if not 0 <= l < policy.n_layers]
     if bad:
         raise ValueError(f"steered layers {bad} out of range: the policy has layers 0..{policy.n_layers - 1}")
-    text_inputs = text_inputs_for(policy.config)
     for plan in plans:
-        text_inputs.check(plan.instruction)  # raises when the instruction is longer than the text slots
+        policy.featurizer.text.check(plan.instruction)  # raises when the instruction is longer than the text slots
 
 
 class _Run:
