@@ -8,7 +8,7 @@ import pytest
 
 from actvla.demonstrator import ScriptedDemonstrator, UnsupportedTaskError, collect, parse_goal
 from actvla.demonstrator.grasps import GRASPS, HAND_OPENING, grasp_point, grip_approach
-from actvla.demonstrator.scene import Scene
+from actvla.sim.scene import Scene
 from actvla.sim.env import LiberoEnv
 from actvla.sim.rollout import rollout
 from actvla.sim.suites import load_init_states, load_suite

@@ -19,7 +19,7 @@ from policy_datasets import write_goal_dataset
 
 from actvla.evaluation import evaluate
 from actvla.evaluation.protocol import EPISODE_SPAN, env_seed
-from actvla.evaluation.results import manifest_table, table1
+from actvla.evaluation.results import failure_table, manifest_table, table1
 from actvla.evaluation.run import evaluations_dir
 from actvla.manifest.compositions import upsert_compositions
 from actvla.manifest.db import open_manifest
@@ -31,7 +31,7 @@ from actvla.sim.env import LiberoEnv
 from actvla.sim.suites import load_init_states, load_suite
 from actvla.trajectories import load_trajectory
 from schemas.compose import Composition, CompositionSource, CompositionVerdict, TaskRef
-from schemas.evaluation import EvalPreset, SteeringSpec, TaskEvaluation
+from schemas.evaluation import EpisodeResult, EvalPreset, SteeringSpec, TaskEvaluation
 from schemas.recording import RecordingConfig
 
 TASK_A = "put the cream cheese in the bowl"
@@ -81,6 +81,7 @@ def test_protocol_rows_outputs_videos_and_rerun(workspace, checkpoint):
     md = (run / "results.md").read_text()
     assert "| policy | steering | preset | libero_goal | Average |" in md
     assert f"| {report.checkpoint_id} | none | tiny | 0.0 | 0.0 |" in md and f"| {TASK_A} | 1 | 0 | 2 |" in md
+    assert "| suite | failed | not_lifted |\n|---|---:|---:|\n| libero_goal | 4 | 4 |" in md  # why they failed
     assert (run / "success.png").read_bytes()[:4] == b"\x89PNG"
     # blind trajectories are kept; same seed + init state -> episode 0 of seed 0 and 1 start alike
     trajs = sorted((run / "trajectories").glob("*.npz"))
@@ -238,3 +239,19 @@ def test_table1_averages_suites_unweighted():
     assert lines[0] == "| policy | steering | preset | goal | spatial | Average |"
     assert lines[2] == "| ck | none | p | 90.0 | 50.0 | 70.0 |"  # not the episode-weighted 63.3
     assert lines[3] == "| ck | prompt_switch(q=λ) | p | 10.0 | – | – |"
+
+
+def test_failure_table_counts_modes_per_suite_and_falls_back_to_the_verdict():
+    def episode(i, verdict, reason, success=False):
+        return EpisodeResult(episode=i, env_seed=i, init_state_id=0, success=success, steps=9, verdict=verdict, reason=reason)
+
+    episodes = (episode(0, "accepted", "", success=True),
+                episode(1, "over_budget", "no success within 9 steps; held: cream_cheese_1 still in the gripper, 9 cm from plate_1"),
+                episode(2, "over_budget", "no success within 9 steps; held: cream_cheese_1 still in the gripper, 4 cm from plate_1"),
+                episode(3, "over_budget", "no success within 9 steps"),  # recorded before failure modes existed
+                episode(4, "exception", "RuntimeError: boom"))
+    row = TaskEvaluation(evaluation_id="e", checkpoint_id="ck", checkpoint_sha256="0" * 64, suite="goal", task="t", seed=0,
+                         episodes=5, successes=1, success_rate=0.2, step_budget=9, preset="p", run_id="r", code_version="c",
+                         episode_results=episodes)
+    assert failure_table([row]).splitlines() == [
+        "| suite | failed | exception | held | over_budget |", "|---|---:|---:|---:|---:|", "| goal | 4 | 1 | 2 | 1 |"]

@@ -112,7 +112,8 @@ def test_lockstep_batch_acts_like_one_env_rollouts_and_replays(base):
                          init_state_id=-1, step_budget=7)
         plain = lockstep_rollouts(envs[:1], SteeredPolicyBatch(policy, OOD_TASK, None), [Start(1, None, -1)], 7)[0]
         for traj in trajs:
-            assert (traj.verdict.value, traj.steps, traj.reason) == ("over_budget", 7, "no success within 7 steps")
+            assert (traj.verdict.value, traj.steps) == ("over_budget", 7)
+            assert traj.reason == "no success within 7 steps; not_lifted: cream_cheese_1 never lifted"
             assert verify_replay(envs[1], traj)[1].ok  # blind lockstep steps re-simulate bitwise with env.step
     finally:
         for env in envs:
@@ -177,7 +178,7 @@ def test_smoke_policy_fills_the_budget_and_searches_lambda(ws):
                       JOIN episodes e USING (episode_uid) ORDER BY s.lam, s.attempt""")
     assert [(r[0], r[1], r[2]) for r in rows] == [(2, "probe", 0), (2, "probe", 1), (2, "main", 2), (2, "main", 3),
                                                    (4, "probe", 0), (4, "probe", 1)]
-    assert {(r[3], r[4], r[5]) for r in rows} == {("over_budget", "no success within 6 steps", None)}
+    assert {(r[3], r[4], r[5]) for r in rows} == {("over_budget", "no success within 6 steps; not_lifted: cream_cheese_1 never lifted", None)}
     assert not (ws / "datasets" / "search_ood" / "synthetic" / "meta").exists() and report.parity == {"search_ood": None}
     assert not list(staging_root(ws, "search_ood").glob("*/*.npz"))  # every staged attempt was recorded
 

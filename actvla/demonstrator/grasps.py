@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from actvla.demonstrator.scene import Box, ObjectFrame
+from actvla.sim.scene import Box, ObjectFrame
 
 MIN_FINGER_HEIGHT = 0.012  # grasp point above the object's bottom, so the pads clear the table
 FINGER_REACH = 0.026  # the palm sits ~3.2 cm above the grip site: deepest grasp below an object's top

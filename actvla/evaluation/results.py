@@ -12,6 +12,7 @@ from pathlib import Path
 
 from actvla.manifest.db import open_manifest
 from actvla.manifest.evaluations import list_evaluations
+from actvla.sim.outcome import failure_mode_of
 from schemas.evaluation import EvaluationReport, SuiteResult, TaskEvaluation
 
 
@@ -63,6 +64,23 @@ def manifest_table(workspace: Path, checkpoint_id: str | None = None) -> str:
         return table1(list_evaluations(manifest, checkpoint_id=checkpoint_id))
 
 
+def failure_table(rows: list[TaskEvaluation]) -> str:
+    """Failed episodes per suite by failure mode (actvla.sim.outcome): what a retraining should fix."""
+    counts: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
+    for r in rows:
+        for e in r.episode_results:
+            if not e.success:
+                counts[r.suite][failure_mode_of(e.verdict, e.reason)] += 1
+    if not counts:
+        return "No episode failed."
+    modes = sorted({m for c in counts.values() for m in c})
+    lines = ["| suite | failed | " + " | ".join(modes) + " |", "|---|" + "---:|" * (len(modes) + 1)]
+    for suite in sorted(counts):
+        c = counts[suite]
+        lines.append(f"| {suite} | {sum(c.values())} | " + " | ".join(str(c.get(m, 0)) for m in modes) + " |")
+    return "\n".join(lines)
+
+
 def markdown(report: EvaluationReport) -> str:
     """The run's Table 1 row (see `table1`), then its rows per task and seed."""
     lines = [
@@ -84,6 +102,10 @@ def markdown(report: EvaluationReport) -> str:
             f"| {r.suite} | {r.task} | {r.seed} | {r.successes} | {r.episodes} | {_pct(r.success_rate)} | "
             f"{r.step_budget} | {lam} | {'yes' if r.reused else 'no'} |"
         )
+    lines += ["", "## Why episodes failed", "",
+              "wrong_object: another object was lifted, the goal's never; not_lifted: nothing was; held: the goal "
+              "object was still in the gripper at the end; released: it was let go off the goal (actvla.sim.outcome).",
+              "", failure_table(list(report.evaluations))]
     if report.videos:
         lines += ["", "## Videos", ""] + [f"- [{Path(v).name}](videos/{Path(v).name})" for v in report.videos]
     if report.replay_mismatches:

@@ -14,6 +14,7 @@ import numpy as np
 
 from actvla.sim import headless  # noqa: F401
 from actvla.sim.fast_step import BlindStepper
+from actvla.sim.outcome import ObjectWatch, over_budget_reason
 from actvla.sim.render import FastRenderer, add_camera_observables, check_profile
 from schemas.suite import TaskSpec
 
@@ -60,6 +61,7 @@ class LiberoEnv:
             ) from exc
         self._blind = None
         self._renderer = None
+        self._watch: ObjectWatch | None = None
         if render and not stock_cameras:
             self._renderer = FastRenderer(self.inner.sim, self.inner.model.get_xml(), CAMERAS, image_size=image_size)
             add_camera_observables(self.inner, self._renderer)
@@ -75,6 +77,7 @@ class LiberoEnv:
         start_state = self.sim_state()
         for _ in range(SETTLE_STEPS):
             obs, *_ = self._env.step(NOOP_ACTION)
+        self._watch = ObjectWatch(self.inner)
         return obs, start_state
 
     def _sample_placements(self) -> dict:
@@ -97,6 +100,7 @@ class LiberoEnv:
 
     def step(self, action: np.ndarray) -> StepResult:
         obs, _reward, _done, _info = self._env.step(np.asarray(action, dtype=np.float64))
+        self._watched()
         return StepResult(obs=obs, success=bool(self._env.check_success()))
 
     def step_blind(self, action: np.ndarray) -> bool:
@@ -104,7 +108,17 @@ class LiberoEnv:
         without observables (see actvla.sim.fast_step); returns success. observe() rebuilds obs."""
         if self._blind is None:
             self._blind = BlindStepper(self.inner)
-        return self._blind.step(action)
+        success = self._blind.step(action)
+        self._watched()
+        return success
+
+    def _watched(self) -> None:
+        if self._watch is not None:
+            self._watch.update()
+
+    def over_budget_reason(self, step_budget: int) -> str:
+        """Why the episode since the last reset has not succeeded (see actvla.sim.outcome)."""
+        return over_budget_reason(step_budget, self._watch)
 
     def observe(self) -> dict:
         """The observation dict at the current state (e.g. after blind steps)."""

@@ -54,7 +54,7 @@ def rollout(
         raise ValueError(f"step_budget must be positive, got {step_budget}")
     start_state = np.asarray(init_state if init_state is not None else [], dtype=np.float64)
     actions: list[np.ndarray] = []
-    success, verdict, reason = False, Verdict.OVER_BUDGET, f"no success within {step_budget} steps"
+    success, verdict, reason = False, Verdict.OVER_BUDGET, ""
     try:
         obs, start_state = env.reset(seed, init_state)
         controller.reset(env, obs)
@@ -70,6 +70,8 @@ def rollout(
             if result.success:
                 success, verdict, reason = True, Verdict.ACCEPTED, ""
                 break
+        else:
+            reason = env.over_budget_reason(step_budget)
         final_state = env.sim_state()
     except Exception as exc:  # an episode that crashes is a recorded outcome, not a crash of the stage
         verdict, reason = Verdict.EXCEPTION, f"{type(exc).__name__}: {exc}"

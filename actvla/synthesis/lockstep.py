@@ -152,7 +152,7 @@ class _Run:
         self.actions: list[np.ndarray] = []
         self.obs: dict | None = None
         self.active = False
-        self.success, self.verdict, self.reason = False, Verdict.OVER_BUDGET, f"no success within {step_budget} steps"
+        self.success, self.verdict, self.reason = False, Verdict.OVER_BUDGET, ""
         self.final_state: np.ndarray | None = None
 
     def reset(self, controller: BatchController, i: int) -> None:
@@ -192,7 +192,7 @@ class _Run:
 
     def trajectory(self) -> Trajectory:
         if self.final_state is None:  # ran out of budget while active
-            self.finish(self.verdict, self.reason)
+            self.finish(Verdict.OVER_BUDGET, self.env.over_budget_reason(self.step_budget))
         return Trajectory(
             suite=self.env.task.suite, task=self.env.task.instruction, seed=self.start.seed,
             init_state_id=self.start.init_state_id, init_state=self.start_state,

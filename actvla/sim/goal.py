@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from actvla.demonstrator.scene import Scene
+from actvla.sim.scene import Scene
 
 
 class UnsupportedTaskError(ValueError):
