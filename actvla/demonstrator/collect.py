@@ -4,8 +4,8 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 from actvla.demonstrator.controller import Motion, ScriptedDemonstrator
-from actvla.sim.goal import parse_goal
 from actvla.sim.env import LiberoEnv
+from actvla.sim.goal import parse_goal
 from actvla.sim.rollout import rollout
 from actvla.sim.suites import load_init_states
 from schemas.episode import Trajectory

@@ -17,8 +17,15 @@ from enum import StrEnum
 
 import numpy as np
 
+from actvla.demonstrator.grasps import (
+    CENTRE,
+    Approach,
+    GraspSpec,
+    choose_approach,
+    grasp_point,
+    grasp_spec,
+)
 from actvla.sim.goal import PickPlaceGoal, parse_goal
-from actvla.demonstrator.grasps import CENTRE, Approach, GraspSpec, choose_approach, grasp_point, grasp_spec
 from actvla.sim.scene import Scene
 
 MAX_TRANSLATION = 0.05  # metres per step at action 1.0 (OSC_POSE output_max)
