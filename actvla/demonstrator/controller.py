@@ -17,14 +17,7 @@ from enum import StrEnum
 
 import numpy as np
 
-from actvla.demonstrator.grasps import (
-    CENTRE,
-    Approach,
-    GraspSpec,
-    choose_approach,
-    grasp_point,
-    grasp_spec,
-)
+from actvla.demonstrator.grasps import CENTRE, Approach, GraspSpec, choose_approach, grasp_point, grasp_spec
 from actvla.sim.goal import PickPlaceGoal, parse_goal
 from actvla.sim.scene import Scene
 
