@@ -184,6 +184,8 @@ class CompositionOutcome(BaseModel):
     accepted: int
     attempts: int
     stopped: Literal["target", "budget"]
+    failures: dict[str, int] = Field(
+        default_factory=dict, description="rejected attempts by failure mode (actvla.sim.outcome), most frequent first")
 
 
 class SynthesisReport(BaseModel):
@@ -195,11 +197,11 @@ class SynthesisReport(BaseModel):
     parity: dict[str, float | None] = Field(description="OOD suite -> synthetic / original accepted of its base suite")
 
     def as_table(self) -> str:
-        lines = ["| OOD suite | composition | λ | accepted | attempts | target | stopped |",
-                 "|---|---|---:|---:|---:|---:|---|"]
+        lines = ["| OOD suite | composition | λ | accepted | attempts | target | stopped | rejected by failure mode |",
+                 "|---|---|---:|---:|---:|---:|---|---|"]
         lines += [
             f"| {c.ood_suite} | {c.instruction} | {c.lam} ({c.lam_source}) | {c.accepted} | {c.attempts} | "
-            f"{c.target} | {c.stopped} |"
+            f"{c.target} | {c.stopped} | {', '.join(f'{m} {n}' for m, n in c.failures.items())} |"
             for c in self.compositions
         ]
         return "\n".join(lines)

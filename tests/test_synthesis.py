@@ -172,6 +172,7 @@ def test_smoke_policy_fills_the_budget_and_searches_lambda(ws):
     (outcome,) = report.compositions
     assert (outcome.lam, outcome.lam_source, outcome.stopped, outcome.accepted, outcome.attempts) == (2, "search", "budget", 0, 6)
     assert [(p.lam, p.attempts, p.accepted) for p in outcome.probes] == [(2, 2, 0), (4, 2, 0)]
+    assert outcome.failures == {"not_lifted": 6} and report.as_table().endswith("| budget | not_lifted 6 |")
     assert sql(ws, "SELECT lam, attempts, accepted, chosen FROM lambda_probes ORDER BY lam") == [(2, 2, 0, True), (4, 2, 0, False)]
     # dual filter: every attempt is an episodes row with its reason; none reached a dataset
     rows = sql(ws, """SELECT s.lam, s.phase, s.attempt, e.verdict, e.reason, e.dataset_root FROM synthetic_episodes s

@@ -89,6 +89,18 @@ def attempt_tallies(
     return {int(lam): (int(n), int(ok)) for lam, n, ok in rows}
 
 
+def rejected_reasons(
+    manifest: Manifest, composition_id: str, checkpoint_sha256: str, steering: str
+) -> list[tuple[str, str]]:
+    """(verdict, reason) of every rejected attempt of one composition under one checkpoint and steering."""
+    rows = manifest.fetchall(
+        """SELECT e.verdict, e.reason FROM synthetic_episodes s JOIN episodes e USING (episode_uid)
+           WHERE s.composition_id = ? AND s.checkpoint_sha256 = ? AND s.steering = ? AND e.verdict <> 'accepted'""",
+        [composition_id, checkpoint_sha256, steering],
+    )
+    return [(str(v), str(r)) for v, r in rows]
+
+
 def probe_tally(
     manifest: Manifest, composition_id: str, checkpoint_sha256: str, steering: str, lam: int, probe_attempts: int
 ) -> tuple[int, int]:

@@ -14,6 +14,7 @@ so the first round (yield unknown) is the only one that can overshoot it.
 from __future__ import annotations
 
 import math
+from collections import Counter
 import multiprocessing
 import uuid
 from concurrent.futures import ProcessPoolExecutor
@@ -24,10 +25,12 @@ from tqdm import tqdm
 
 from actvla.manifest.db import open_manifest
 from actvla.manifest.synthesis import (
-    attempt_tallies, insert_synthetic_attempts, probe_tally, record_probes, recorded_attempts, synthetic_share,
+    attempt_tallies, insert_synthetic_attempts, probe_tally, record_probes, recorded_attempts, rejected_reasons,
+    synthetic_share,
 )
 from actvla.policy.checkpoint import load_policy, read_record
 from actvla.recording.staged import record_staged
+from actvla.sim.outcome import failure_mode_of
 from actvla.sim.suites import load_suite
 from actvla.synthesis.lam import LamSource, best_lambda, fixed_lambda
 from actvla.synthesis.plan import base_suite_of, plan_compositions
@@ -156,6 +159,7 @@ class _Run:
                         lam=lams[p.composition_id][0], lam_source=lams[p.composition_id][1],
                         probes=probes.get(p.composition_id, ()), target=p.target, accepted=accepted,
                         attempts=attempts, stopped="target" if accepted >= p.target else "budget",
+                        failures=self._failures(p),
                     )
                     continue
                 n = next_round_size(p.target - accepted, attempts, accepted, left, per_round)
@@ -168,6 +172,12 @@ class _Run:
         with open_manifest(self.workspace) as m:
             tallies = attempt_tallies(m, plan.composition_id, self.sha, self.steering)
         return sum(n for n, _ in tallies.values()), sum(ok for _, ok in tallies.values())
+
+    def _failures(self, plan: CompositionPlan) -> dict[str, int]:
+        """{failure mode: rejected attempts} (actvla.sim.outcome), most frequent first."""
+        with open_manifest(self.workspace) as m:
+            rejected = rejected_reasons(m, plan.composition_id, self.sha, self.steering)
+        return dict(Counter(failure_mode_of(v, r) for v, r in rejected).most_common())
 
     def _jobs(self, plan: CompositionPlan, lam: int, phase: str, n: int, limit: int | None = None) -> list[ShardJob]:
         """Shards of the next `n` attempts of (plan, λ) not yet recorded (below `limit` if given)."""
