@@ -22,6 +22,9 @@ def _parser() -> argparse.ArgumentParser:
     o.add_argument("--no-cameras", action="store_true", help="state-only dataset (fast CPU experiments)")
     o.add_argument("--stock-render", action="store_true", help="render with robosuite's renderer, not the fast profile")
 
+    co = sub.add_parser("copy-originals", help="seed this workspace with another one's original datasets")
+    co.add_argument("--from", dest="source", type=Path, required=True, help="workspace to copy the originals from")
+
     ss = sub.add_parser("subset", help="a suite of chosen tasks of a LIBERO suite, as a BDDL directory")
     ss.add_argument("--from", dest="source", required=True, help="LIBERO suite, e.g. libero_90")
     ss.add_argument("--task", action="append", required=True, help="BDDL name or instruction (repeatable)")
@@ -98,6 +101,11 @@ def _dispatch(args: argparse.Namespace) -> int:
             )
         )
         print(report.as_table())
+        return 0
+    if args.command == "copy-originals":
+        from actvla.copy_originals import copy_originals
+
+        print(copy_originals(args.source, args.workspace).as_table())
         return 0
     if args.command == "subset":
         from actvla.sim.suites import write_subset

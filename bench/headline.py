@@ -14,7 +14,8 @@ originals + the accepted steered rollouts of (a). Writes OUT/results.json (the f
 synthesis issue) and OUT/headline.md; every stage is the library's own, so a rerun reuses
 every checkpoint, latent, synthetic episode and evaluation already recorded. Arm (c) trains on
 the workspace's whole synthetic datasets, so a workspace whose synthetic episodes were steered
-by another checkpoint is refused (right after arm (a)'s training): use a fresh workspace.
+by another checkpoint is refused (before arm (a)'s training): use a fresh workspace, e.g.
+`actvla --workspace NEW copy-originals --from OLD` and `actvla --workspace NEW compose ...`.
 
 `--mix SUITE` adds that suite's scripted originals to the training data of every arm (a
 pretraining mix, e.g. libero_object; it is not evaluated here), `--set` overrides fields of
@@ -166,7 +167,8 @@ def refuse_foreign_synthetic(ws: Path, allowed_sha256: set[str]) -> None:
         raise SystemExit(
             f"{ws}/datasets/*_ood/synthetic hold {sum(foreign.values())} accepted episodes steered by other "
             f"checkpoints ({', '.join(s[:12] for s in foreign)}), so arm (c) would not train on arm (a)'s rollouts "
-            "alone: run the headline in a fresh workspace (record or copy the originals there)"
+            "alone: run the headline in a fresh workspace (`actvla --workspace NEW copy-originals --from "
+            f"{ws}`, then compose there)"
         )
 
 

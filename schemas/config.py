@@ -31,6 +31,27 @@ class OriginalsConfig(BaseModel):
         return int(round(self.episodes * self.max_attempts_factor))
 
 
+class CopiedDataset(BaseModel):
+    root: str = Field(description="relative to the workspace: datasets/<suite>/<origin>")
+    episodes: int = Field(description="accepted episodes the manifest records in it")
+    copied: bool = Field(description="False: an identical copy was already in place (a rerun)")
+
+
+class OriginalsCopy(BaseModel):
+    """What `copy_originals` put into a workspace (see actvla.copy_originals)."""
+
+    source: Path
+    workspace: Path
+    datasets: tuple[CopiedDataset, ...]
+    rows_inserted: dict[str, int] = Field(description="table -> rows new in the workspace's manifest")
+
+    def as_table(self) -> str:
+        lines = [f"originals of {self.source} in {self.workspace}", "", "| dataset | episodes | copied |", "|---|---:|---|"]
+        lines += [f"| {d.root} | {d.episodes} | {'yes' if d.copied else 'already there'} |" for d in self.datasets]
+        rows = ", ".join(f"{t} {n}" for t, n in self.rows_inserted.items())
+        return "\n".join(lines + ["", f"manifest rows added: {rows}"])
+
+
 class AttemptOutcome(BaseModel):
     """What is already known about one attempt (from the manifest), handed to rollout workers."""
 
