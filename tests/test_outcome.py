@@ -1,6 +1,8 @@
 """Failure modes of over-budget episodes: measured in real LIBERO scenes, named in the reason."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -11,6 +13,8 @@ from actvla.sim.rollout import rollout
 from actvla.sim.scene import Scene
 from actvla.sim.suites import load_init_states, load_suite
 from schemas.episode import Verdict
+
+REFERENCE_OOD = Path(__file__).resolve().parents[2] / "shared" / "reference" / "libero_ood"
 
 TASK = "put the cream cheese in the bowl"
 CHEESE, BOWL = "cream_cheese_1", "akita_black_bowl_1"
@@ -49,6 +53,14 @@ def test_an_idle_policy_never_lifts_the_object():
     traj = run(Still(), 15)
     assert traj.verdict == Verdict.OVER_BUDGET
     assert traj.reason == f"no success within 15 steps; not_lifted: {CHEESE} never lifted"
+
+
+@pytest.mark.skipif(not REFERENCE_OOD.is_dir(), reason="needs the shared reference OOD suites")
+def test_the_reason_names_objects_by_what_they_are():
+    task = load_suite(str(REFERENCE_OOD / "libero_spatial_ood")).task("put the butter on the plate")
+    with LiberoEnv(task) as env:  # its butter is called chocolate_pudding_1 in the BDDL
+        traj = rollout(env, Still(), seed=0, init_state=None, init_state_id=-1, step_budget=5)
+    assert traj.reason == "no success within 5 steps; not_lifted: butter_1 never lifted"
 
 
 @pytest.mark.parametrize(("after", "mode", "words"), [

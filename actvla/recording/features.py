@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from actvla.sim.naming import canonical_names
 from schemas.recording import RecordingConfig
 from schemas.suite import SuiteSpec, TaskSpec
 
@@ -25,18 +26,19 @@ TABLE_CATEGORIES = {"table"}  # the arena's table is a BDDL fixture but not a bo
 
 
 def scene_instances(task: TaskSpec) -> tuple[str, ...]:
-    """Objects and fixtures of one task's scene, as LIBERO names them (from the BDDL file)."""
+    """Objects and fixtures of one task's scene (from the BDDL file), by the names they go by:
+    `<category>_<k>`, LIBERO's own instance names wherever they follow it (actvla.sim.naming)."""
     from libero.libero.envs.bddl_utils import robosuite_parse_problem
 
     problem = robosuite_parse_problem(str(task.bddl_path))
-    names = [
-        name
+    categories = {
+        name: category
         for section in ("fixtures", "objects")
         for category, instances in problem[section].items()
         if category not in TABLE_CATEGORIES
         for name in instances
-    ]
-    return tuple(sorted(names))
+    }
+    return tuple(sorted(canonical_names(categories).values()))
 
 
 def suite_instances(suite: SuiteSpec) -> tuple[str, ...]:
@@ -106,11 +108,11 @@ def frame_from_obs(
 
 def object_poses(env, object_names: tuple[str, ...]) -> np.ndarray:
     """(7·N,) float32 poses (pos xyz, quat xyzw) from the simulator; zeros for absent instances."""
-    inner = env.inner
-    data = inner.sim.data
+    bodies = env.object_bodies
+    data = env.inner.sim.data
     out = np.zeros((len(object_names), 7), dtype=np.float32)
     for i, name in enumerate(object_names):
-        body = inner.obj_body_id.get(name)
+        body = bodies.get(name)
         if body is None:
             continue
         w, x, y, z = data.body_xquat[body]  # MuJoCo stores quaternions w-first

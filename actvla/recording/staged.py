@@ -89,7 +89,7 @@ class FrameCapture:
 
     def __init__(self, controller, env: LiberoEnv):
         self._controller, self._env = controller, env
-        self._names = tuple(sorted(env.inner.obj_body_id))
+        self._names = tuple(sorted(env.object_bodies))
         self._rows: list[dict] = []
 
     def reset(self, env: LiberoEnv, obs: dict) -> None:

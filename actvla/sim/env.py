@@ -9,6 +9,7 @@ start would otherwise leak from one episode into the next.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -16,6 +17,7 @@ from actvla.sim import headless  # noqa: F401
 from actvla.sim.fast_step import BlindStepper
 from actvla.sim.outcome import ObjectWatch, over_budget_reason
 from actvla.sim.render import FastRenderer, add_camera_observables, check_profile
+from actvla.sim.scene import Scene
 from schemas.suite import TaskSpec
 
 SETTLE_STEPS = 10
@@ -134,6 +136,12 @@ class LiberoEnv:
     # -- state ------------------------------------------------------------------------
     def sim_state(self) -> np.ndarray:
         return np.asarray(self._env.get_sim_state(), dtype=np.float64).copy()
+
+    @cached_property
+    def object_bodies(self) -> dict[str, int]:
+        """{name an object or fixture goes by (actvla.sim.naming): its MuJoCo body id}."""
+        inner = self.inner
+        return {key: inner.obj_body_id[instance] for instance, key in Scene(inner).names.items()}
 
     def check_success(self) -> bool:
         return bool(self._env.check_success())

@@ -77,9 +77,11 @@ class ObjectWatch:
         except UnsupportedTaskError:
             return None
         scene = Scene(self._inner)
-        lifted = tuple(n for n, r in zip(self._names, self._rise) if r >= LIFT_M)
+        name = scene.names  # what the objects go by outside the simulator (actvla.sim.naming)
+        lifted = tuple(name[n] for n, r in zip(self._names, self._rise) if r >= LIFT_M)
         distance = float(np.linalg.norm(scene.pos(goal.obj) - scene.pos(goal.target)))
-        return FailureFacts(goal.obj, goal.target, lifted, scene.is_grasped(goal.obj), distance)
+        return FailureFacts(name[goal.obj], name.get(goal.target, goal.target), lifted, scene.is_grasped(goal.obj),
+                            distance)
 
     def describe(self) -> str:
         """'mode: phrase' for the episode so far, or '' when there is no pick-and-place goal to judge."""

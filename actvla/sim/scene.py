@@ -11,6 +11,8 @@ from functools import cached_property
 
 import numpy as np
 
+from actvla.sim.naming import canonical_names
+
 
 @dataclass(frozen=True)
 class Box:
@@ -76,6 +78,11 @@ class Scene:
     def bodies(self) -> list[str]:
         """Every movable object and fixture but the table (which is everything's floor)."""
         return [n for n in [*self.inner.objects_dict, *self.inner.fixtures_dict] if self.category(n) != "table"]
+
+    @cached_property
+    def names(self) -> dict[str, str]:
+        """{instance: the name it goes by outside the simulator} (see actvla.sim.naming)."""
+        return canonical_names({n: self.category(n) for n in self.bodies()})
 
     # -- poses -----------------------------------------------------------------------------
     def pos(self, name: str) -> np.ndarray:
