@@ -31,6 +31,7 @@ from datetime import date
 from pathlib import Path
 
 from actvla.evaluation import evaluate
+from actvla.evaluation.results import failure_counts
 from actvla.files import write_atomic
 from actvla.latents import composition_base_tasks, extract_latents, latents_dir
 from actvla.manifest.checkpoints import list_checkpoints
@@ -74,6 +75,11 @@ def success(report) -> dict[str, float]:
     return {s.suite: s.success_rate for s in report.suites}
 
 
+def failures(*reports) -> dict[str, dict[str, int]]:
+    """{suite: {failure mode: failed episodes}} over the reports' evaluations (actvla.sim.outcome)."""
+    return {k: v for r in reports for k, v in failure_counts(list(r.evaluations)).items()}
+
+
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="bench/headline.py", description=__doc__.split("\n")[0])
     p.add_argument("workspace", type=Path)
@@ -112,6 +118,7 @@ def main(argv: list[str]) -> int:
         "arms": {"original": {}, "inference_tli": {}, "synthetic": {}},
         "yield": {},
         "yield_counts": {},
+        "failures": {"original": {}, "inference_tli": {}, "synthetic": {}},
     }
 
     print("== arm (a): original only", flush=True)
@@ -120,8 +127,10 @@ def main(argv: list[str]) -> int:
     ckpt_a = Path(record_a.path)
     refuse_foreign_synthetic(ws, {record_a.sha256})
     results["checkpoints"]["original"] = ckpt_a.name
-    arm_a = {**success(run_eval(ckpt_a, list(BASE_SUITES), in_dist)), **success(run_eval(ckpt_a, ood_dirs, ood_tasks))}
+    in_a, ood_a = run_eval(ckpt_a, list(BASE_SUITES), in_dist), run_eval(ckpt_a, ood_dirs, ood_tasks)
+    arm_a = {**success(in_a), **success(ood_a)}
     results["arms"]["original"] = arm_a
+    results["failures"]["original"] = failures(in_a, ood_a)
     write_results(args.out, results)
 
     print("== latents + synthesis with (a)", flush=True)
@@ -134,7 +143,9 @@ def main(argv: list[str]) -> int:
 
     print("== arm (b): original + steering at inference", flush=True)
     steering = SteeringSpec(method="latents", latents_file=latents_dir(ws, ckpt_a.name))
-    results["arms"]["inference_tli"] = {**{s: arm_a[s] for s in BASE_SUITES}, **success(run_eval(ckpt_a, ood_dirs, ood_tasks, steering))}
+    ood_b = run_eval(ckpt_a, ood_dirs, ood_tasks, steering)
+    results["arms"]["inference_tli"] = {**{s: arm_a[s] for s in BASE_SUITES}, **success(ood_b)}
+    results["failures"]["inference_tli"] = failures(ood_b)
     write_results(args.out, results)
 
     print("== arm (c): original + synthetic, same recipe", flush=True)
@@ -144,7 +155,9 @@ def main(argv: list[str]) -> int:
         return 0
     ckpt_c = Path(train(ws, originals + synthetic, train_preset).path)
     results["checkpoints"]["synthetic"] = ckpt_c.name
-    results["arms"]["synthetic"] = {**success(run_eval(ckpt_c, list(BASE_SUITES), in_dist)), **success(run_eval(ckpt_c, ood_dirs, ood_tasks))}
+    in_c, ood_c = run_eval(ckpt_c, list(BASE_SUITES), in_dist), run_eval(ckpt_c, ood_dirs, ood_tasks)
+    results["arms"]["synthetic"] = {**success(in_c), **success(ood_c)}
+    results["failures"]["synthetic"] = failures(in_c, ood_c)
     write_results(args.out, results)
     print(headline_markdown(results))
     return 0
@@ -188,6 +201,12 @@ def headline_markdown(results: dict) -> str:
             continue
         cells = [f"{scores[s]:.0%}" for s in suites]
         lines.append(f"| {arm} | " + " | ".join(cells) + f" | {sum(scores[s] for s in suites) / len(suites):.0%} |")
+    modes = sorted({m for arm in results.get("failures", {}).values() for c in arm.values() for m in c})
+    if modes:
+        lines += ["", "Failed episodes by failure mode (actvla.sim.outcome):", "",
+                  "| arm | suite | " + " | ".join(modes) + " |", "|---|---" + "|---:" * len(modes) + "|"]
+        lines += [f"| {arm} | {suite} | " + " | ".join(str(c.get(m, 0)) for m in modes) + " |"
+                  for arm, per_suite in results["failures"].items() for suite, c in sorted(per_suite.items())]
     lines += ["", "| composition | accepted / attempts |", "|---|---:|"]
     lines += [f"| {k} | {a}/{n} |" for k, (a, n) in results["yield_counts"].items()]
     return "\n".join(lines) + "\n"

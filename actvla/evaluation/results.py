@@ -64,13 +64,19 @@ def manifest_table(workspace: Path, checkpoint_id: str | None = None) -> str:
         return table1(list_evaluations(manifest, checkpoint_id=checkpoint_id))
 
 
-def failure_table(rows: list[TaskEvaluation]) -> str:
-    """Failed episodes per suite by failure mode (actvla.sim.outcome): what a retraining should fix."""
+def failure_counts(rows: list[TaskEvaluation]) -> dict[str, dict[str, int]]:
+    """{suite: {failure mode (actvla.sim.outcome): failed episodes}}."""
     counts: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
     for r in rows:
         for e in r.episode_results:
             if not e.success:
                 counts[r.suite][failure_mode_of(e.verdict, e.reason)] += 1
+    return {suite: dict(c) for suite, c in counts.items()}
+
+
+def failure_table(rows: list[TaskEvaluation]) -> str:
+    """Failed episodes per suite by failure mode: what a retraining should fix."""
+    counts = failure_counts(rows)
     if not counts:
         return "No episode failed."
     modes = sorted({m for c in counts.values() for m in c})
