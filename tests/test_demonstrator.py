@@ -1,7 +1,6 @@
 """The scripted demonstrator on real LIBERO scenes: it succeeds, and it refuses what it cannot do."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,8 +12,8 @@ from actvla.sim.env import LiberoEnv
 from actvla.sim.rollout import rollout
 from actvla.sim.suites import load_init_states, load_suite
 from schemas.episode import Verdict
+from reference_data import REFERENCE_OOD, needs_reference
 
-REFERENCE_OOD = Path(__file__).resolve().parents[2] / "shared" / "reference" / "libero_ood"
 
 
 @pytest.mark.parametrize(
@@ -48,7 +47,7 @@ def test_collect_cycles_shipped_init_states_with_consecutive_seeds():
     assert all(t.verdict == Verdict.ACCEPTED for t in trajs), [t.reason for t in trajs]
 
 
-@pytest.mark.skipif(not REFERENCE_OOD.is_dir(), reason="needs the shared reference OOD suites next to the repo")
+@needs_reference
 def test_composed_task_with_sampled_placements():
     task = load_suite(str(REFERENCE_OOD / "libero_goal_ood")).task("put the cream cheese on the plate")
     traj = next(collect(task, 1))

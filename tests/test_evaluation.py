@@ -33,10 +33,11 @@ from actvla.trajectories import load_trajectory
 from schemas.compose import Composition, CompositionSource, CompositionVerdict, TaskRef
 from schemas.evaluation import EpisodeResult, EvalPreset, SteeringSpec, TaskEvaluation
 from schemas.recording import RecordingConfig
+from reference_data import REFERENCE_OOD, needs_reference
 
 TASK_A = "put the cream cheese in the bowl"
 TASK_B = "put the bowl on the plate"
-OOD_DIR = Path(__file__).resolve().parents[2] / "shared" / "reference" / "libero_ood" / "libero_goal_ood"
+OOD_DIR = REFERENCE_OOD / "libero_goal_ood"
 OOD_TASK = "put the cream cheese on the plate"  # A = cream cheese in the bowl, B = bowl on the plate
 STATE_ONLY = RecordingConfig(cameras=())
 # 2 seeds x 2 episodes of 6 steps: enough to see seeds, init states and budgets at work
@@ -126,6 +127,7 @@ def test_n_execute_override_replans_and_is_an_evaluation_of_its_own(workspace, c
         EvalPreset.model_validate({**TINY.model_dump(), "n_execute": 0})
 
 
+@needs_reference
 def test_two_worker_processes_reproduce_one_worker(workspace, checkpoint):
     """Spawned workers roll out the same episodes as the parent process, bit for bit."""
     kwargs = dict(checkpoint_dir=checkpoint, suites=["libero_goal", str(OOD_DIR)], tasks=[TASK_A, OOD_TASK],
@@ -147,6 +149,7 @@ def test_two_worker_processes_reproduce_one_worker(workspace, checkpoint):
         assert [e.init_state_id for e in get_evaluation(m, ood.evaluation_id).episode_results] == [-1, -1]
 
 
+@needs_reference
 def test_steering_is_part_of_the_key(workspace, checkpoint, tmp_path):
     policy = load_policy(checkpoint)
     task = load_suite("libero_goal").task(TASK_A)
@@ -174,6 +177,7 @@ def test_steering_is_part_of_the_key(workspace, checkpoint, tmp_path):
     assert not np.allclose(plain_actions, steered_actions)
 
 
+@needs_reference
 def test_composed_suite_of_the_workspace_steers_with_its_compositions_table(workspace, checkpoint):
     composed = workspace / "compositions" / "my_goal_ood"
     composed.mkdir(parents=True)
@@ -190,6 +194,7 @@ def test_composed_suite_of_the_workspace_steers_with_its_compositions_table(work
     assert (row.suite, row.task, row.steering, row.steering_lam) == ("my_goal_ood", OOD_TASK, "prompt_switch(q=λ)", 7)
 
 
+@needs_reference
 def test_bad_input_is_refused_before_any_work(workspace, checkpoint, tmp_path):
     with pytest.raises(ValueError, match="unknown task 'put the banana in the sink'"):
         evaluate(workspace, checkpoint, ["libero_goal"], ["put the banana in the sink"], ONE, workers=1)

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 import pytest
 
@@ -10,9 +9,8 @@ from actvla.recording.features import scene_instances
 from actvla.sim.env import LiberoEnv
 from actvla.sim.naming import canonical_names
 from actvla.sim.suites import load_suite
+from reference_data import REFERENCE_OOD, needs_reference
 
-REFERENCE_OOD = Path(__file__).resolve().parents[2] / "shared" / "reference" / "libero_ood"
-needs_reference = pytest.mark.skipif(not REFERENCE_OOD.is_dir(), reason="needs the shared reference OOD suites")
 
 
 def test_names_follow_the_category_and_keep_conforming_ones():

@@ -1,7 +1,6 @@
 """Failure modes of over-budget episodes: measured in real LIBERO scenes, named in the reason."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,8 +12,8 @@ from actvla.sim.rollout import rollout
 from actvla.sim.scene import Scene
 from actvla.sim.suites import load_init_states, load_suite
 from schemas.episode import Verdict
+from reference_data import REFERENCE_OOD, needs_reference
 
-REFERENCE_OOD = Path(__file__).resolve().parents[2] / "shared" / "reference" / "libero_ood"
 
 TASK = "put the cream cheese in the bowl"
 CHEESE, BOWL = "cream_cheese_1", "akita_black_bowl_1"
@@ -55,7 +54,7 @@ def test_an_idle_policy_never_lifts_the_object():
     assert traj.reason == f"no success within 15 steps; not_lifted: {CHEESE} never lifted"
 
 
-@pytest.mark.skipif(not REFERENCE_OOD.is_dir(), reason="needs the shared reference OOD suites")
+@needs_reference
 def test_the_reason_names_objects_by_what_they_are():
     task = load_suite(str(REFERENCE_OOD / "libero_spatial_ood")).task("put the butter on the plate")
     with LiberoEnv(task) as env:  # its butter is called chocolate_pudding_1 in the BDDL

@@ -41,9 +41,10 @@ from schemas.compose import Composition, CompositionSource, CompositionVerdict, 
 from schemas.config import OriginalsConfig
 from schemas.recording import RecordingConfig
 from schemas.synthesis import LambdaProbe, LatentConfig, SynthesisConfig
+from reference_data import REFERENCE_OOD, needs_reference
 
 REPO = Path(__file__).resolve().parent.parent
-OOD_BDDL = REPO.parent / "shared" / "reference" / "libero_ood" / "libero_goal_ood" / "put_the_cream_cheese_on_the_plate.bddl"
+OOD_BDDL = REFERENCE_OOD / "libero_goal_ood" / "put_the_cream_cheese_on_the_plate.bddl"
 TASK_A = "put the cream cheese in the bowl"
 TASK_B = "put the bowl on the plate"
 OOD_TASK = "put the cream cheese on the plate"
@@ -97,6 +98,7 @@ def sql(ws: Path, query: str, params=()) -> list[tuple]:
         return m.fetchall(query, list(params))
 
 
+@needs_reference
 def test_lockstep_batch_acts_like_one_env_rollouts_and_replays(base):
     checkpoint = checkpoint_of(base)
     policy = load_policy(checkpoint)
@@ -123,6 +125,7 @@ def test_lockstep_batch_acts_like_one_env_rollouts_and_replays(base):
     assert not np.allclose(plain.actions, single.actions)  # steering changes the actions
 
 
+@needs_reference
 def test_scripted_driver_accepts_and_records_at_parity(ws):
     checkpoint = checkpoint_of(ws)
     assert composition_base_tasks(ws, ["libero_goal_ood"]) == [TaskRef(suite="libero_goal", instruction=t) for t in (TASK_A, TASK_B)]
@@ -164,6 +167,7 @@ def test_scripted_driver_accepts_and_records_at_parity(ws):
     assert again.compositions[0].attempts == 2 and len(sql(ws, "SELECT * FROM episodes WHERE origin = 'synthetic'")) == 2
 
 
+@needs_reference
 def test_smoke_policy_fills_the_budget_and_searches_lambda(ws):
     add_composition(ws, "search_ood", lam=None)
     cfg = SynthesisConfig(lam_candidates=(2, 4), probe_attempts=2, max_attempts=6, step_budget=6,
@@ -184,6 +188,7 @@ def test_smoke_policy_fills_the_budget_and_searches_lambda(ws):
     assert not list(staging_root(ws, "search_ood").glob("*/*.npz"))  # every staged attempt was recorded
 
 
+@needs_reference
 def test_bad_input_is_refused_before_any_rollout(ws, tmp_path):
     checkpoint = checkpoint_of(ws)
     with pytest.raises(pydantic.ValidationError, match="greater than 0"):
@@ -228,6 +233,7 @@ KILLED_RUN = textwrap.dedent("""
 """)
 
 
+@needs_reference
 def test_killed_run_loses_no_accepted_episode_and_rerun_does_not_duplicate(ws):
     checkpoint = checkpoint_of(ws)
     info = ws / "datasets" / "libero_goal_ood" / "synthetic" / "meta" / "info.json"
@@ -259,6 +265,7 @@ def test_killed_run_loses_no_accepted_episode_and_rerun_does_not_duplicate(ws):
     assert len(attempts) == len(set(attempts)) == outcome.attempts
 
 
+@needs_reference
 def test_two_worker_processes_share_a_round_and_agree_with_one(ws, tmp_path):
     other = Path(shutil.copytree(ws, tmp_path / "other"))
     cfg = dict(lam=3, max_attempts=4, step_budget=5, target_per_composition=1, envs_per_worker=2, recording=STATE_ONLY)
