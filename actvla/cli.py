@@ -21,6 +21,9 @@ def _parser() -> argparse.ArgumentParser:
     o.add_argument("--image-size", type=int, default=128)
     o.add_argument("--no-cameras", action="store_true", help="state-only dataset (fast CPU experiments)")
     o.add_argument("--stock-render", action="store_true", help="render with robosuite's renderer, not the fast profile")
+    o.add_argument("--noise-std", type=float, default=None,
+                   help="DART: execute the demonstrator's actions with this xyz noise std (action units), record the clean ones")
+    o.add_argument("--noise-hold", type=int, default=5, help="steps each noise offset is held (with --noise-std)")
 
     co = sub.add_parser("copy-originals", help="seed this workspace with another one's original datasets")
     co.add_argument("--from", dest="source", type=Path, required=True, help="workspace to copy the originals from")
@@ -86,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
 def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "originals":
         from actvla.originals import run_originals
-        from schemas.config import OriginalsConfig
+        from schemas.config import ActionNoise, OriginalsConfig
         from schemas.recording import RecordingConfig
 
         recording = RecordingConfig(
@@ -98,6 +101,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             OriginalsConfig(
                 workspace=args.workspace, suite=args.suite, tasks=args.task, episodes=args.episodes,
                 seed=args.seed, recording=recording,
+                noise=None if args.noise_std is None else ActionNoise(translation_std=args.noise_std, hold_steps=args.noise_hold),
             )
         )
         print(report.as_table())

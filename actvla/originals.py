@@ -110,7 +110,8 @@ def attempt_uids(cfg: OriginalsConfig, task: TaskSpec) -> list[tuple[str, int, i
     for k in range(cfg.max_attempts):
         init_id = k % len(init) if init is not None else -1
         seed = cfg.seed + k
-        out.append((episode_uid(ORIGIN.value, task.suite, task.instruction, seed, init_id), seed, init_id))
+        salt = cfg.noise.key if cfg.noise else ""  # noisy and clean attempts are different episodes
+        out.append((episode_uid(ORIGIN.value, task.suite, task.instruction, seed, init_id, salt), seed, init_id))
     return out
 
 
@@ -147,7 +148,7 @@ def stage_demonstrations(
                 traj = rollout(
                     env, controller, seed=seed,
                     init_state=None if init is None else init[init_id], init_state_id=init_id,
-                    step_budget=task.step_budget,
+                    step_budget=task.step_budget, noise=cfg.noise,
                 )
                 frames = controller.frames() if isinstance(controller, FrameCapture) else None
                 save_trajectory(directory, uid, traj, frames=frames)

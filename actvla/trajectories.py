@@ -32,7 +32,7 @@ def save_trajectory(
     """Stage one rollout; `frames` are optional per-step arrays captured during it (see load_frames)."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    meta = traj.model_dump(exclude={"init_state", "actions", "final_state"}, mode="json")
+    meta = traj.model_dump(exclude={"init_state", "actions", "labels", "final_state"}, mode="json")
     meta["uid"] = uid
     meta["extra"] = extra or {}
     path = directory / f"{uid}.npz"
@@ -42,6 +42,7 @@ def save_trajectory(
         init_state=traj.init_state,
         actions=traj.actions,
         final_state=traj.final_state,
+        **({} if traj.labels is None else {"labels": traj.labels}),
         **{_FRAME + k: v for k, v in (frames or {}).items()},
         **{_META: np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)},
     )
@@ -58,6 +59,7 @@ def load_trajectory(path: Path) -> tuple[str, Trajectory, dict]:
             init_state=z["init_state"],
             actions=z["actions"],
             final_state=z["final_state"],
+            labels=z["labels"] if "labels" in z.files else None,
         )
     return meta["uid"], traj, meta["extra"]
 

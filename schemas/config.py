@@ -9,6 +9,27 @@ from schemas.evaluation import EvalPreset
 from schemas.recording import RecordingConfig
 
 
+class ActionNoise(BaseModel):
+    """Noise injected into executed demonstrator actions while the clean ones become the labels (DART).
+
+    A cloned policy drifts off the demonstrations' narrow state distribution and was never shown
+    how to come back; executing perturbed actions makes the demonstrator correct from states
+    near its path, and its corrections are what the dataset records. The offset is held for
+    `hold_steps` steps (a chunked policy's errors persist over an executed chunk, too).
+    """
+
+    model_config = ConfigDict(frozen=True)
+
+    translation_std: float = Field(gt=0.0, le=1.0, description="std of the xyz offset, in action units (1 = 5 cm per step)")
+    rotation_std: float = Field(default=0.0, ge=0.0, le=1.0, description="std of the rotation offset (1 = 0.5 rad per step)")
+    hold_steps: int = Field(default=5, ge=1, description="steps each drawn offset is held")
+
+    @property
+    def key(self) -> str:
+        """Stable text form: part of the episode uid and of the manifest row."""
+        return f"dart(t={self.translation_std:g},r={self.rotation_std:g},hold={self.hold_steps})"
+
+
 class OriginalsConfig(BaseModel):
     """Scripted demonstrations of base tasks, recorded at `<workspace>/datasets/<suite>/scripted`."""
 
@@ -25,6 +46,9 @@ class OriginalsConfig(BaseModel):
     )
     seed: int = Field(default=0, ge=0, description="attempt k of a task uses seed + k")
     recording: RecordingConfig = RecordingConfig()
+    noise: ActionNoise | None = Field(
+        default=None, description="inject noise into the executed actions, record the clean ones (DART); None = none"
+    )
 
     @property
     def max_attempts(self) -> int:

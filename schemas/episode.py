@@ -32,7 +32,11 @@ class Trajectory(BaseModel):
     seed: int
     init_state_id: int = Field(description="row of the task's init-state file; -1 = sampled at reset")
     init_state: np.ndarray = Field(description="flattened MuJoCo state after reset, before settling")
-    actions: np.ndarray = Field(description="(T, 7) actions after the settle steps")
+    actions: np.ndarray = Field(description="(T, 7) actions after the settle steps, as executed")
+    labels: np.ndarray | None = Field(
+        default=None, description="(T, 7) actions to learn from where they differ from the executed ones (noise injection)"
+    )
+    execution_noise: str = Field(default="", description="ActionNoise.key of the perturbation executed; empty = none")
     final_state: np.ndarray = Field(description="flattened MuJoCo state after the last action")
     success: bool
     step_budget: int
@@ -42,6 +46,11 @@ class Trajectory(BaseModel):
     @property
     def steps(self) -> int:
         return int(len(self.actions))
+
+    @property
+    def targets(self) -> np.ndarray:
+        """What a dataset records as `action`: the labels where noise was injected, else the executed actions."""
+        return self.actions if self.labels is None else self.labels
 
 
 class EpisodeAttempt(BaseModel):
@@ -58,6 +67,7 @@ class EpisodeAttempt(BaseModel):
     step_budget: int
     verdict: Verdict
     reason: str = ""
+    execution_noise: str = Field(default="", description="how executed actions were perturbed (ActionNoise.key); empty = none")
     dataset_root: str | None = None
     dataset_episode_index: int | None = None
     code_version: str

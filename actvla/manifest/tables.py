@@ -5,7 +5,9 @@
 - ``tasks``: the tasks of each suite.
 - ``episodes``: one row per *attempted* episode, accepted or not. ``dataset_root`` is
   relative to the workspace (``datasets/<suite>/<origin>``) so a workspace can move;
-  it and ``dataset_episode_index`` are set for accepted episodes only.
+  it and ``dataset_episode_index`` are set for accepted episodes only. ``execution_noise`` names the
+  perturbation of executed actions (``ActionNoise.key``; '' = none) of DART-style originals,
+  whose dataset ``action`` is the demonstrator's clean label.
 - ``parity`` (view): per original suite, accepted original episodes (scripted + ingested)
   vs accepted synthetic episodes of the suite itself and of every suite whose
   ``base_suite`` it is, and their ratio synthetic / original.
@@ -76,5 +78,15 @@ register_migration(
                CASE WHEN original_accepted = 0 THEN NULL
                     ELSE synthetic_accepted::DOUBLE / original_accepted END AS ratio
         FROM per_suite ORDER BY suite""",
+    ],
+)
+
+register_migration(
+    3,
+    "episodes.execution_noise: how a (scripted) episode's executed actions were perturbed",
+    [  # DuckDB alters no table that an index depends on: drop it around the ALTER
+        "DROP INDEX episodes_dataset_position",
+        "ALTER TABLE episodes ADD COLUMN execution_noise VARCHAR NOT NULL DEFAULT ''",
+        "CREATE UNIQUE INDEX episodes_dataset_position ON episodes (dataset_root, dataset_episode_index)",
     ],
 )

@@ -128,7 +128,7 @@ def _staged_frames(path: Path, traj: Trajectory, objects: tuple[str, ...]) -> It
         if name in column:
             poses[:, j] = staged["objects"][:, column[name]]
     poses = poses.reshape(traj.steps, -1)
-    actions = np.asarray(traj.actions, dtype=np.float32)
+    actions = np.asarray(traj.targets, dtype=np.float32)
     return (
         {"observation.state": staged["observation.state"][k], "observation.joint_pos": staged["observation.joint_pos"][k],
          "observation.objects": poses[k], "action": actions[k], "task": traj.task}
@@ -144,8 +144,8 @@ def _record_one(writer, manifest, env, traj: Trajectory, attempt: EpisodeAttempt
     run = Replay(env, traj)
 
     def frames() -> Iterator[dict]:
-        for obs, action in run:
-            yield frame_from_obs(env, obs, action, traj.task, objects, recording)
+        for obs, label in zip((obs for obs, _ in run), traj.targets):  # executed actions drive the replay
+            yield frame_from_obs(env, obs, label, traj.task, objects, recording)
         if not run.check.ok:  # raising here makes the writer roll the episode back
             raise ReplayMismatch(run.check.reason)
 
@@ -161,5 +161,5 @@ def _attempt(uid: str, traj: Trajectory, origin: Origin, run_id: str) -> Episode
     return EpisodeAttempt(
         episode_uid=uid, suite=traj.suite, task=traj.task, origin=origin, seed=traj.seed,
         init_state_id=traj.init_state_id, success=traj.success, steps=traj.steps, step_budget=traj.step_budget,
-        verdict=traj.verdict, reason=traj.reason, code_version=code_version(), run_id=run_id,
+        verdict=traj.verdict, reason=traj.reason, execution_noise=traj.execution_noise, code_version=code_version(), run_id=run_id,
     )

@@ -20,6 +20,8 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from actvla.sim.env import LiberoEnv
+from actvla.sim.noise import ExecutionNoise
+from schemas.config import ActionNoise
 from schemas.episode import Trajectory, Verdict
 
 ACTION_DIM = 7
@@ -48,12 +50,19 @@ def rollout(
     init_state: np.ndarray | None,
     init_state_id: int,
     step_budget: int,
+    noise: ActionNoise | None = None,
 ) -> Trajectory:
-    """Run one episode blind until success, give-up or budget; never raises for episode errors."""
+    """Run one episode blind until success, give-up or budget; never raises for episode errors.
+
+    With `noise`, the simulator executes perturbed actions and the controller's own become the
+    trajectory's `labels` (see actvla.sim.noise).
+    """
     if step_budget <= 0:
         raise ValueError(f"step_budget must be positive, got {step_budget}")
     start_state = np.asarray(init_state if init_state is not None else [], dtype=np.float64)
     actions: list[np.ndarray] = []
+    labels: list[np.ndarray] = []
+    perturbation = ExecutionNoise(noise, seed) if noise is not None else None
     success, verdict, reason = False, Verdict.OVER_BUDGET, ""
     try:
         obs, start_state = env.reset(seed, init_state)
@@ -63,7 +72,9 @@ def rollout(
             if gave_up:
                 verdict, reason = Verdict.FAILED, gave_up
                 break
-            action = _checked_action(controller.act(obs))
+            label = _checked_action(controller.act(obs))
+            action = label if perturbation is None else perturbation.perturb(len(actions), label)
+            labels.append(label)
             actions.append(action)
             result = env.step(action)
             obs = result.obs
@@ -83,6 +94,8 @@ def rollout(
         init_state_id=init_state_id,
         init_state=start_state,
         actions=np.asarray(actions, dtype=np.float64).reshape(-1, ACTION_DIM),
+        labels=None if noise is None else np.asarray(labels, dtype=np.float64).reshape(-1, ACTION_DIM),
+        execution_noise="" if noise is None else noise.key,
         final_state=final_state,
         success=success,
         step_budget=step_budget,
