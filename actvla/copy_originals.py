@@ -9,14 +9,17 @@ source; `actvla compose` recreates them, reusing the cached validations), checkp
 latents, evaluations and synthetic data.
 
 Reruns are idempotent and resumable: a dataset already in place with the same files is kept,
-one that differs is refused, and rows already in the manifest are left as they are. Datasets
+one that differs (any file's content) is refused, and rows already in the manifest are left as they are. Datasets
 are copied to a hidden sibling and renamed into place, and the rows are inserted in one
 transaction after them, so an interrupted copy never leaves rows without their dataset.
 """
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from actvla.manifest.db import Manifest, open_manifest
@@ -92,27 +95,34 @@ def _copy_dataset(src: Path, dst: Path) -> bool:
         return True
 
 
-def _listing(root: Path) -> list[tuple[str, int]]:
-    return sorted((str(p.relative_to(root)), p.stat().st_size) for p in root.rglob("*") if p.is_file())
+def _listing(root: Path) -> list[tuple[str, str]]:
+    """(relative path, sha256) of every file: what makes two copies of a dataset the same."""
+    return sorted((str(p.relative_to(root)), _sha256(p)) for p in root.rglob("*") if p.is_file())
 
 
-class _locked:
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+@contextmanager
+def _locked(root: Path, must: bool) -> Iterator[None]:
     """The dataset's writer lock (see actvla.recording.writer): no recording may run while it is copied.
     `must=False` (the source) tolerates a read-only workspace, where no writer can be running."""
-
-    def __init__(self, root: Path, must: bool):
-        self.root, self.must, self.fh = root, must, None
-
-    def __enter__(self):
-        try:
-            self.fh = lock_dataset(self.root)
-        except PermissionError:
-            if self.must:
-                raise
-
-    def __exit__(self, *exc):
-        if self.fh is not None:
-            self.fh.close()
+    try:
+        fh = lock_dataset(root)
+    except PermissionError:
+        if must:
+            raise
+        fh = None
+    try:
+        yield
+    finally:
+        if fh is not None:
+            fh.close()
 
 
 def _insert(m: Manifest, rows: dict[str, tuple[list[str], list[tuple]]]) -> dict[str, int]:

@@ -51,6 +51,13 @@ def test_copy_carries_datasets_and_original_rows_only_and_a_rerun_adds_nothing(s
     again = copy_originals(source, dest)
     assert [d.copied for d in again.datasets] == [False] and set(again.rows_inserted.values()) == {0}
 
+    parquet = next(copied.rglob("*.parquet"))  # same names and sizes, one byte changed: a different dataset
+    data = bytearray(parquet.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    parquet.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="already holds a different dataset"):
+        copy_originals(source, dest)
+
 
 def test_a_different_dataset_in_the_way_is_refused_and_left_alone(source, tmp_path, capsys):
     dest = tmp_path / "busy"
