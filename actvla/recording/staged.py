@@ -161,5 +161,6 @@ def _attempt(uid: str, traj: Trajectory, origin: Origin, run_id: str) -> Episode
     return EpisodeAttempt(
         episode_uid=uid, suite=traj.suite, task=traj.task, origin=origin, seed=traj.seed,
         init_state_id=traj.init_state_id, success=traj.success, steps=traj.steps, step_budget=traj.step_budget,
-        verdict=traj.verdict, reason=traj.reason, execution_noise=traj.execution_noise, code_version=code_version(), run_id=run_id,
+        verdict=traj.verdict, reason=traj.reason, execution_noise=traj.execution_noise,
+        code_version=code_version(), run_id=run_id,
     )
