@@ -67,9 +67,10 @@ class EpisodeAttempt(BaseModel):
     step_budget: int
     verdict: Verdict
     reason: str = ""
-    execution_noise: str = Field(default="", description="how executed actions were perturbed (ActionNoise.key); empty = none")
     dataset_root: str | None = None
     dataset_episode_index: int | None = None
     code_version: str
     run_id: str
     created_at: datetime = Field(default_factory=lambda: datetime.now(timezone.utc))
+    # last, as migration 3 appended it: the table's columns keep this model's order
+    execution_noise: str = Field(default="", description="how executed actions were perturbed (ActionNoise.key); empty = none")
