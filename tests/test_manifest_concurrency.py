@@ -58,17 +58,19 @@ def _attempt(uid: str) -> EpisodeAttempt:
                           reason="x", code_version="test", run_id="concurrency")
 
 
-def test_two_processes_write_one_manifest_at_once(tmp_path):
+def test_three_processes_write_one_manifest_at_once_and_no_row_is_lost(tmp_path):
+    """One row per connection, three writers at once: before the turn lock (Manifest._turn), DuckDB
+    alone lost a committed row in 2 of 6 runs of 3 x 150 rows; every row must be there, once."""
     open_manifest(tmp_path)
     writer = """
     m = open_manifest(ws)
     print("ready", flush=True)
-    sys.stdin.readline()  # go: both start together
-    for k in range(40):
+    sys.stdin.readline()  # go: all start together
+    for k in range(80):
         insert_attempts(m, [attempt(f"{sys.argv[2]}-{k:02d}")])
-        time.sleep(0.03)
+        time.sleep(0.01)  # a stage's work between operations
     """
-    procs = [_child(writer, tmp_path, name) for name in ("a", "b")]
+    procs = [_child(writer, tmp_path, name) for name in ("a", "b", "c")]
     for p in procs:
         _wait_ready(p)
     for p in procs:
@@ -80,7 +82,7 @@ def test_two_processes_write_one_manifest_at_once(tmp_path):
     m = open_manifest(tmp_path, read_only=True)
     rows = m.fetchall("SELECT episode_uid FROM episodes ORDER BY created_at")
     uids = [u for (u,) in rows]
-    assert sorted(uids) == [f"{w}-{k:02d}" for w in "ab" for k in range(40)]  # every row, once
+    assert sorted(uids) == [f"{w}-{k:02d}" for w in "abc" for k in range(80)]  # every row, once
     switches = sum(x[0] != y[0] for x, y in zip(uids, uids[1:]))
     assert switches > 10, uids  # they did take turns, not one after the other
 

@@ -8,9 +8,11 @@ being silently misread.
 """
 from __future__ import annotations
 
+import fcntl
 import os
 import random
 import tempfile
+import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -25,6 +27,9 @@ MANIFEST_FILE = "manifest.duckdb"
 LOCK_WAIT_S = 60.0
 LOCK_WAIT_ENV = "ACTVLA_MANIFEST_LOCK_WAIT_S"
 LOCK_CONFLICT = "Conflicting lock is held"
+# Beside the file: our own turn-taking lock, held from connect until close has returned (see Manifest._turn).
+TURN_LOCK_SUFFIX = ".lock"
+_HELD_TURNS = threading.local()  # .paths: manifests whose turn this thread holds (a nested connect reuses it)
 
 # (version, description, [SQL statements]); append new versions, never edit applied ones.
 MIGRATIONS: list[tuple[int, str, list[str]]] = []
@@ -92,11 +97,13 @@ class Manifest:
     @contextmanager
     def connect(self) -> Iterator[duckdb.DuckDBPyConnection]:
         """A connection for one operation (statements autocommit); the file is locked only inside."""
-        con = self._open()
-        try:
-            yield con
-        finally:
-            con.close()
+        deadline = time.monotonic() + self.lock_wait_s
+        with self._turn(deadline):
+            con = self._open(deadline)
+            try:
+                yield con
+            finally:
+                con.close()
 
     @contextmanager
     def transaction(self) -> Iterator[duckdb.DuckDBPyConnection]:
@@ -116,9 +123,43 @@ class Manifest:
         with self.connect() as con:
             return _version(con)
 
-    def _open(self) -> duckdb.DuckDBPyConnection:
+    @contextmanager
+    def _turn(self, deadline: float) -> Iterator[None]:
+        """A writer's turn on the file: an exclusive flock on `<manifest>.lock`, held until `close()` returned.
+
+        DuckDB's own file lock is not enough between processes that open and close in turn: with
+        three processes inserting one row per connection, 2 of 6 runs lost a committed row (DuckDB
+        2.0.1; tests/test_manifest_concurrency.py). DuckDB checkpoints its WAL on close, so holding
+        our lock past `close()` serialises whole write connections. The holder writes its PID into
+        the lock file (named when a wait runs out); a connection opened inside another one in the same
+        thread reuses the turn. Readers write nothing and take DuckDB's lock only, so a read-only copy
+        of a workspace stays readable."""
+        held = _HELD_TURNS.__dict__.setdefault("paths", set())
+        if self.read_only or self.path in held:
+            yield
+            return
+        fd = os.open(self.path.with_name(self.path.name + TURN_LOCK_SUFFIX), os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            pause = 0.005
+            while True:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except BlockingIOError:
+                    holder = os.pread(fd, 32, 0).decode(errors="replace").strip()
+                    pause = self._wait(deadline, pause, f"another actvla process (PID {holder or 'unknown'}) is writing")
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            held.add(self.path)
+            try:
+                yield
+            finally:
+                held.discard(self.path)
+        finally:
+            os.close(fd)  # releases the flock
+
+    def _open(self, deadline: float) -> duckdb.DuckDBPyConnection:
         """Connect, waiting (with growing pauses) while another process holds the file's lock."""
-        deadline = time.monotonic() + self.lock_wait_s
         pause = 0.005
         while True:
             try:
@@ -126,16 +167,20 @@ class Manifest:
             except duckdb.IOException as exc:
                 if LOCK_CONFLICT not in str(exc):
                     raise
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise ManifestBusy(
-                        f"the manifest {self.path} is held by another actvla process (or a DuckDB shell or "
-                        f"notebook) and stayed locked for {self.lock_wait_s:g} s: {exc}. Stages lock it only "
-                        "for single statements, so let that process finish, or stop it or close the shell, "
-                        f"then rerun (or give stages a longer wait with {LOCK_WAIT_ENV}=SECONDS)"
-                    ) from exc
-            time.sleep(min(left, pause * random.uniform(0.5, 1.5)))
-            pause = min(2 * pause, 0.2)
+                pause = self._wait(deadline, pause, str(exc))
+
+    def _wait(self, deadline: float, pause: float, why: str) -> float:
+        """Sleep a jittered, doubling pause (at most 0.2 s) before the deadline; ManifestBusy after it."""
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise ManifestBusy(
+                f"the manifest {self.path} is held by another actvla process (or a DuckDB shell or "
+                f"notebook) and stayed locked for {self.lock_wait_s:g} s: {why}. Stages lock it only "
+                "for single statements, so let that process finish, or stop it or close the shell, "
+                f"then rerun (or give stages a longer wait with {LOCK_WAIT_ENV}=SECONDS)"
+            )
+        time.sleep(min(left, pause * random.uniform(0.5, 1.5)))
+        return min(2 * pause, 0.2)
 
     def _migrate(self, con: duckdb.DuckDBPyConnection) -> None:
         _load_table_modules()
