@@ -28,7 +28,7 @@ from flows.runners import task_runner, with_runner
 from flows.synthesize import synthesize_flow
 from schemas.runner import RunnerConfig
 from schemas.synthesis import SynthesisConfig, SynthesizeStage
-from test_synthesis import OOD_TASK, STATE_ONLY, checkpoint_of, synthesis_workspace
+from test_synthesis import OOD_TASK, STATE_ONLY, checkpoint_of, episodes_written, synthesis_workspace
 from reference_data import needs_reference
 
 REPO = Path(__file__).resolve().parent.parent
@@ -139,7 +139,7 @@ def test_killed_synthesize_flow_resumes_without_duplicates_or_lost_episodes(pref
     deadline = time.monotonic() + 300
     try:
         while time.monotonic() < deadline and proc.poll() is None:
-            if info.exists() and json.loads(info.read_text())["total_episodes"] >= 1:
+            if episodes_written(info) >= 1:
                 break
             time.sleep(0.2)
         log = (tmp_path / "killed.log").read_text()

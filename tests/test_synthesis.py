@@ -233,6 +233,14 @@ KILLED_RUN = textwrap.dedent("""
 """)
 
 
+def episodes_written(info: Path) -> int:
+    """total_episodes of a dataset being written; 0 while lerobot rewrites meta/info.json in place (empty mid-write)."""
+    try:
+        return json.loads(info.read_text())["total_episodes"]
+    except (FileNotFoundError, json.JSONDecodeError):
+        return 0
+
+
 @needs_reference
 def test_killed_run_loses_no_accepted_episode_and_rerun_does_not_duplicate(ws):
     checkpoint = checkpoint_of(ws)
@@ -242,7 +250,7 @@ def test_killed_run_loses_no_accepted_episode_and_rerun_does_not_duplicate(ws):
     deadline = time.monotonic() + 240
     try:
         while time.monotonic() < deadline and proc.poll() is None:
-            if info.exists() and json.loads(info.read_text())["total_episodes"] >= 1:
+            if episodes_written(info) >= 1:
                 break
             time.sleep(0.2)
         assert proc.poll() is None, f"the run ended before it could be killed: {proc.stderr.read().decode()[-2000:]}"
