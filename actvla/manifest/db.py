@@ -29,7 +29,16 @@ LOCK_WAIT_ENV = "ACTVLA_MANIFEST_LOCK_WAIT_S"
 LOCK_CONFLICT = "Conflicting lock is held"
 # Beside the file: our own turn-taking lock, held from connect until close has returned (see Manifest._turn).
 TURN_LOCK_SUFFIX = ".lock"
-_HELD_TURNS = threading.local()  # .paths: manifests whose turn this thread holds (a nested connect reuses it)
+
+
+class _HeldTurns(threading.local):
+    """Manifests whose turn this thread holds (a connect nested in another reuses it)."""
+
+    def __init__(self) -> None:
+        self.paths: set[Path] = set()
+
+
+_HELD_TURNS = _HeldTurns()
 
 # (version, description, [SQL statements]); append new versions, never edit applied ones.
 MIGRATIONS: list[tuple[int, str, list[str]]] = []
@@ -134,7 +143,7 @@ class Manifest:
         the lock file (named when a wait runs out); a connection opened inside another one in the same
         thread reuses the turn. Readers write nothing and take DuckDB's lock only, so a read-only copy
         of a workspace stays readable."""
-        held = _HELD_TURNS.__dict__.setdefault("paths", set())
+        held = _HELD_TURNS.paths
         if self.read_only or self.path in held:
             yield
             return
