@@ -167,3 +167,12 @@ def test_other_io_errors_are_not_waited_out(tmp_path):
         open_manifest(tmp_path, lock_wait_s=30)
     assert time.monotonic() - started < 5
 
+
+
+def test_a_connection_opened_inside_another_reuses_the_writers_turn(tmp_path):
+    m = open_manifest(tmp_path, lock_wait_s=0.5)  # without reuse, the inner connect would wait out its own lock
+    with m.transaction() as con:
+        con.execute("SELECT 1")
+        assert m.fetchone("SELECT count(*) FROM episodes") == (0,)
+    insert_attempts(m, [_attempt("after")])  # and the turn was released
+    assert m.fetchone("SELECT count(*) FROM episodes") == (1,)
