@@ -57,12 +57,12 @@ def _parser() -> argparse.ArgumentParser:
                    help="actions executed before re-planning (1..chunk_len); default: the checkpoint's")
 
     lt = sub.add_parser("latents", help="mean text latents of the base tasks the compositions use")
-    lt.add_argument("--ood-suite", action="append", default=None, help="composed suite (repeatable); default: all")
+    lt.add_argument("--ood-suite", action="append", default=None, help="composed suite by name, e.g. libero_goal_ood (repeatable); default: all")
     lt.add_argument("--task", action="append", default=None, help="composed instruction (repeatable); default: all")
     lt.add_argument("--checkpoint", type=Path, help="checkpoint directory; default: the newest in the manifest")
 
     sy = sub.add_parser("synthesize", help="steered rollouts on composed tasks, filtered and recorded at parity")
-    sy.add_argument("--ood-suite", action="append", required=True, help="composed suite, e.g. libero_goal_ood")
+    sy.add_argument("--ood-suite", action="append", required=True, help="composed suite by name, e.g. libero_goal_ood (repeatable)")
     sy.add_argument("--task", action="append", default=None, help="composed instruction (repeatable); default: all")
     sy.add_argument("--checkpoint", type=Path, help="checkpoint directory; default: the newest in the manifest")
     sy.add_argument("--mode", choices=("add", "replace"), default="add")
@@ -150,9 +150,11 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "latents":
         from actvla.latents import composition_base_tasks, extract_latents
         from actvla.manifest.checkpoints import newest_checkpoint
+        from actvla.workspace import composed_suite_name
 
+        suites = None if args.ood_suite is None else [composed_suite_name(args.workspace, s) for s in args.ood_suite]
         checkpoint = args.checkpoint or newest_checkpoint(args.workspace)
-        bases = composition_base_tasks(args.workspace, args.ood_suite, args.task)
+        bases = composition_base_tasks(args.workspace, suites, args.task)
         for r in extract_latents(args.workspace, checkpoint, bases):
             print(f"{r.latent_id}  {r.suite}: {r.instruction}  ({len(r.episodes)} episodes, {r.frames} frames) → {r.path}")
         return 0
@@ -160,13 +162,15 @@ def _dispatch(args: argparse.Namespace) -> int:
         from actvla.manifest.checkpoints import newest_checkpoint
         from actvla.synthesis import synthesize
         from schemas.recording import RecordingConfig
+        from actvla.workspace import composed_suite_name
         from schemas.synthesis import SynthesisConfig
 
         recording = RecordingConfig(cameras=()) if args.no_cameras else RecordingConfig()
         cfg = SynthesisConfig(mode=args.mode, lam=args.lam, max_attempts=args.max_attempts, workers=args.workers,
                               recording=recording)
+        suites = [composed_suite_name(args.workspace, s) for s in args.ood_suite]
         checkpoint = args.checkpoint or newest_checkpoint(args.workspace)
-        report = synthesize(args.workspace, checkpoint, args.ood_suite, cfg, tasks=args.task)
+        report = synthesize(args.workspace, checkpoint, suites, cfg, tasks=args.task)
         print(report.as_table())
         return 0
     if args.command == "audit":

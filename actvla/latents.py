@@ -86,7 +86,10 @@ def composition_base_tasks(
         comps = [c for s in (ood_suites or [None]) for c in read_compositions(manifest, ood_suite=s, valid_only=True)]
     if not comps:
         wanted = list(ood_suites or ["any suite"])
-        raise ValueError(f"no valid compositions of {wanted} in the manifest: run `actvla compose` first")
+        raise ValueError(
+            f"no valid compositions of {wanted} in the manifest: run `actvla compose` first "
+            "(composed suites are named as compose names them, e.g. libero_goal_ood)"
+        )
     if tasks is not None:
         comps = select_compositions(comps, tasks)
     return list(dict.fromkeys(ref for c in comps for ref in (c.base_a, c.base_b)))

@@ -13,6 +13,21 @@ def compositions_dir(workspace: Path, ood_suite: str) -> Path:
     return Path(workspace) / "compositions" / ood_suite
 
 
+def composed_suite_name(workspace: Path, value: str) -> str:
+    """The name of a composed suite given by name or by its folder `<workspace>/compositions/<name>`.
+
+    Composed suites are keyed by name in the manifest, so any other directory is an error that says so."""
+    path = Path(value)
+    if not path.is_dir():
+        return value
+    if path.resolve().parent == compositions_dir(workspace, "").resolve():
+        return path.name
+    raise ValueError(
+        f"{value!r} is a directory, not a composed suite of this workspace: give the suite's name as "
+        f"`actvla compose` wrote it (a folder name under {compositions_dir(workspace, '')}, e.g. libero_goal_ood)"
+    )
+
+
 def checkpoints_dir(workspace: Path) -> Path:
     return Path(workspace) / "checkpoints"
 

@@ -18,6 +18,8 @@ from actvla.cli import main
         (["audit"], "no manifest at"),
         (["evaluate", "--suite", "libero_goal"], "no checkpoint in"),
         (["latents"], "no checkpoint in"),
+        (["latents", "--ood-suite", "/tmp"], "'/tmp' is a directory, not a composed suite of this workspace"),
+        (["synthesize", "--ood-suite", "/tmp"], "give the suite's name as `actvla compose` wrote it"),
     ],
 )
 def test_bad_input_is_a_clear_error(tmp_path, capsys, argv, message):
@@ -33,3 +35,12 @@ def test_audit_of_a_fresh_workspace_reports_nothing_recorded(tmp_path, capsys):
     assert main(["--workspace", str(tmp_path), "audit", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["parity"] == [] and report["attempted"] == 0 and report["accepted"] == 0
+
+
+def test_a_composed_suite_folder_stands_for_its_name(tmp_path):
+    from actvla.workspace import composed_suite_name, compositions_dir
+
+    folder = compositions_dir(tmp_path, "libero_goal_ood")
+    folder.mkdir(parents=True)
+    assert composed_suite_name(tmp_path, str(folder)) == "libero_goal_ood"
+    assert composed_suite_name(tmp_path, "libero_goal_ood") == "libero_goal_ood"
