@@ -104,3 +104,26 @@ def test_fixed_grips_lie_on_a_geom_the_fingers_straddle(instruction, obj):
                     holding.append(float(np.abs(rot.T @ fingers) @ m.geom_size[g]))  # half-extent across
             assert holding, f"{grip} lies on none of {obj}'s geoms"
             assert min(holding) < HAND_OPENING / 4, f"{grip}: the fingers cannot straddle its geom"
+
+
+def test_near_tied_approaches_go_to_the_first():
+    from actvla.demonstrator.grasps import NEAR_TIE, first_near_best
+
+    assert first_near_best([0.3, 0.0, 0.0]) == 0  # a sliver of overlap does not flip the rim
+    assert first_near_best([NEAR_TIE + 0.5, 0.0, 0.0]) == 1
+    assert first_near_best([NEAR_TIE + 0.5, 0.4, 0.0]) == 1
+
+
+def test_one_scene_gets_one_grasp_across_its_init_states():
+    """The bowl on the stove: an exact argmin picked three different rims over its shipped init
+    states, and a policy cloned from those demos missed the grasp in half its episodes."""
+    task = load_suite("libero_spatial").task("pick up the black bowl on the stove and place it on the plate")
+    init = load_init_states(task)
+    approaches = set()
+    with LiberoEnv(task) as env:
+        for k in range(0, len(init), 5):
+            obs, _ = env.reset(k, init[k])
+            demonstrator = ScriptedDemonstrator()
+            demonstrator.reset(env, obs)
+            approaches.add(demonstrator.approach)
+    assert len(approaches) == 1, approaches

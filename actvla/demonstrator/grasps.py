@@ -25,6 +25,10 @@ HAND_BOXES = (
     (np.array([-0.035, -0.105, 0.024]), np.array([0.035, 0.105, 0.126])),
     (np.array([-0.012, -0.07, -0.015]), np.array([0.012, 0.07, 0.05])),
 )
+# approach costs this close to the lowest count as a tie (2 cm of overreach, 20 cm³ of overlap of
+# the hand boxes above): taking the first candidate then keeps one grasp per scene, where an exact
+# argmin flips between opposite rims on sub-millimetre differences and makes the demonstrations bimodal
+NEAR_TIE = 2.0
 
 
 @dataclass(frozen=True)
@@ -128,7 +132,8 @@ def choose_approach(
 
     `place_centre` is where the object's grasp centre will be at release. Cost: hand/obstacle
     overlap (per 10 cm³) plus horizontal reach beyond COMFORT_REACH from the shoulder (per
-    cm; a stretched Panda loses its OSC authority). Ties go to the first (robot-side) approach.
+    cm; a stretched Panda loses its OSC authority). Ties, up to NEAR_TIE, go to the first
+    (robot-side) approach.
     """
     if spec.grips:
         candidates = tuple(grip_approach(g, frame) for g in spec.grips)
@@ -152,8 +157,13 @@ def choose_approach(
                 total += float(np.prod(sides, axis=1).sum()) / 1e-5
         return total
 
-    costs = [cost(a) for a in candidates]
-    return candidates[int(np.argmin(costs))]
+    return candidates[first_near_best([cost(a) for a in candidates])]
+
+
+def first_near_best(costs: Sequence[float], tie: float = NEAR_TIE) -> int:
+    """Index of the first cost within `tie` of the lowest."""
+    best = min(costs)
+    return next(i for i, c in enumerate(costs) if c <= best + tie)
 
 
 def grip_approach(grip: Grip, frame: ObjectFrame) -> Approach:
