@@ -183,6 +183,7 @@ class CompositionOutcome(BaseModel):
     target: int
     accepted: int
     attempts: int
+    new_attempts: int = Field(0, description="attempts this call made; the others were in the manifest before it")
     stopped: Literal["target", "budget"]
     failures: dict[str, int] = Field(
         default_factory=dict, description="rejected attempts by failure mode (actvla.sim.outcome), most frequent first")
@@ -204,6 +205,11 @@ class SynthesisReport(BaseModel):
             f"{c.target} | {c.stopped} | {', '.join(f'{m} {n}' for m, n in c.failures.items())} |"
             for c in self.compositions
         ]
+        spent = [c for c in self.compositions if c.stopped == "budget" and c.new_attempts == 0]
+        if spent:
+            lines += ["", f"{len(spent)} of {len(self.compositions)} compositions made no attempt: their budget was spent "
+                      "before this call (max_attempts counts every attempt of a composition on this checkpoint, "
+                      "whatever its λ): raise max_attempts to go on."]
         return "\n".join(lines)
 
 

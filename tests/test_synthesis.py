@@ -186,6 +186,11 @@ def test_smoke_policy_fills_the_budget_and_searches_lambda(ws):
     assert {(r[3], r[4], r[5]) for r in rows} == {("over_budget", "no success within 6 steps; not_lifted: cream_cheese_1 never lifted", None)}
     assert not (ws / "datasets" / "search_ood" / "synthetic" / "meta").exists() and report.parity == {"search_ood": None}
     assert not list(staging_root(ws, "search_ood").glob("*/*.npz"))  # every staged attempt was recorded
+    assert outcome.new_attempts == 6 and "made no attempt" not in report.as_table()
+    # another λ on the same checkpoint finds the budget spent: it counts attempts of every λ, and says so
+    again = synthesize(ws, checkpoint_of(ws), ["search_ood"], cfg.model_copy(update={"lam": 4}), progress=False)
+    assert (again.compositions[0].attempts, again.compositions[0].new_attempts) == (6, 0)
+    assert "1 of 1 compositions made no attempt" in again.as_table() and "raise max_attempts" in again.as_table()
 
 
 @needs_reference

@@ -77,9 +77,10 @@ def synthesize(
     try:
         for suite in {p.ood_suite for p in plans}:
             run.record(suite)  # what a killed run staged but never recorded
+        before = {p.composition_id: run.tally(p)[0] for p in plans}
         searched = run.search([p for p in plans if lams[p.composition_id] is None])
         lams.update({cid: (lam, "search") for cid, (lam, _) in searched.items()})
-        outcomes = run.until_target(plans, lams, {cid: probes for cid, (_, probes) in searched.items()})
+        outcomes = run.until_target(plans, lams, {cid: probes for cid, (_, probes) in searched.items()}, before)
     finally:
         run.close()
     with open_manifest(workspace) as m:
@@ -142,8 +143,9 @@ class _Run:
     # -- rounds until parity or budget ----------------------------------------------------
     def until_target(
         self, plans: list[CompositionPlan], lams: dict[str, tuple[int, LamSource]],
-        probes: dict[str, tuple[LambdaProbe, ...]],
+        probes: dict[str, tuple[LambdaProbe, ...]], before: dict[str, int],
     ) -> list[CompositionOutcome]:
+        """`before`: each composition's attempts in the manifest when the call began."""
         done: dict[str, CompositionOutcome] = {}
         per_round = self.cfg.workers * self.cfg.envs_per_worker
         while True:
@@ -151,14 +153,15 @@ class _Run:
             for p in plans:
                 if p.composition_id in done:
                     continue
-                attempts, accepted = self._tally(p)
+                attempts, accepted = self.tally(p)
                 left = self.cfg.max_attempts - attempts
                 if accepted >= p.target or left <= 0:
                     done[p.composition_id] = CompositionOutcome(
                         composition_id=p.composition_id, ood_suite=p.ood_suite, instruction=p.instruction,
                         lam=lams[p.composition_id][0], lam_source=lams[p.composition_id][1],
                         probes=probes.get(p.composition_id, ()), target=p.target, accepted=accepted,
-                        attempts=attempts, stopped="target" if accepted >= p.target else "budget",
+                        attempts=attempts, new_attempts=attempts - before[p.composition_id],
+                        stopped="target" if accepted >= p.target else "budget",
                         failures=self._failures(p),
                     )
                     continue
@@ -168,7 +171,8 @@ class _Run:
                 return [done[p.composition_id] for p in plans]
             self.round(jobs)
 
-    def _tally(self, plan: CompositionPlan) -> tuple[int, int]:
+    def tally(self, plan: CompositionPlan) -> tuple[int, int]:
+        """(attempts, accepted) of a composition on this checkpoint and steering, every λ together."""
         with open_manifest(self.workspace) as m:
             tallies = attempt_tallies(m, plan.composition_id, self.sha, self.steering)
         return sum(n for n, _ in tallies.values()), sum(ok for _, ok in tallies.values())
