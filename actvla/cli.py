@@ -161,8 +161,8 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "synthesize":
         from actvla.manifest.checkpoints import newest_checkpoint
         from actvla.synthesis import synthesize
-        from schemas.recording import RecordingConfig
         from actvla.workspace import composed_suite_name
+        from schemas.recording import RecordingConfig
         from schemas.synthesis import SynthesisConfig
 
         recording = RecordingConfig(cameras=()) if args.no_cameras else RecordingConfig()

@@ -20,11 +20,11 @@ def composed_suite_name(workspace: Path, value: str) -> str:
     path = Path(value)
     if not path.is_dir():
         return value
-    if path.resolve().parent == compositions_dir(workspace, "").resolve():
+    if path.resolve() == compositions_dir(workspace, path.name).resolve():
         return path.name
     raise ValueError(
         f"{value!r} is a directory, not a composed suite of this workspace: give the suite's name as "
-        f"`actvla compose` wrote it (a folder name under {compositions_dir(workspace, '')}, e.g. libero_goal_ood)"
+        f"`actvla compose` wrote it (a folder name under {Path(workspace) / 'compositions'}, e.g. libero_goal_ood)"
     )
 
 

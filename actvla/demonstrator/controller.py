@@ -102,11 +102,15 @@ class ScriptedDemonstrator:
 
     def _choose_approach(self) -> Approach:
         """Pinch the rim where the wide hand stays clear of neighbours and within easy reach."""
+        return choose_approach(*self.approach_inputs())
+
+    def approach_inputs(self) -> tuple:
+        """(spec, frame, place centre, obstacles, shoulder): what the approach is chosen from."""
         frame, box = self.scene.frame(self.goal.obj), self.scene.box(self.goal.obj)
         pick = grasp_point(self.spec, frame, CENTRE)
         place = np.array([*self.target_xy, self._target_surface() + self.motion.drop_height + pick[2] - box.lo[2]])
         obstacles = self.scene.geom_boxes(exclude={self.goal.obj})
-        return choose_approach(self.spec, frame, place, obstacles, self.scene.robot_shoulder())
+        return self.spec, frame, place, obstacles, self.scene.robot_shoulder()
 
     def _close(self, hand, gap, gap_speed):
         lo, hi = self.motion.close_steps

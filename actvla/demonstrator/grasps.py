@@ -135,12 +135,22 @@ def choose_approach(
     cm; a stretched Panda loses its OSC authority). Ties, up to NEAR_TIE, go to the first
     (robot-side) approach.
     """
+    costs = approach_costs(spec, frame, place_centre, obstacles, shoulder)
+    if not costs:
+        return CENTRE
+    return costs[first_near_best([c for _, c in costs])][0]
+
+
+def approach_costs(
+    spec: GraspSpec, frame: ObjectFrame, place_centre: np.ndarray, obstacles: Sequence[Box], shoulder: np.ndarray
+) -> list[tuple[Approach, float]]:
+    """Every candidate approach with its cost (see choose_approach); empty for a centre grasp."""
     if spec.grips:
         candidates = tuple(grip_approach(g, frame) for g in spec.grips)
     elif spec.rim:
         candidates = RIM_APPROACHES
     else:
-        return CENTRE
+        return []
     pick_centre = grasp_point(spec, frame, CENTRE)
     obs_lo = np.array([b.lo for b in obstacles]).reshape(-1, 3)
     obs_hi = np.array([b.hi for b in obstacles]).reshape(-1, 3)
@@ -157,7 +167,7 @@ def choose_approach(
                 total += float(np.prod(sides, axis=1).sum()) / 1e-5
         return total
 
-    return candidates[first_near_best([cost(a) for a in candidates])]
+    return [(a, cost(a)) for a in candidates]
 
 
 def first_near_best(costs: Sequence[float], tie: float = NEAR_TIE) -> int:

@@ -1,0 +1,63 @@
+"""Is a task's grasp one grasp? Two views of the scripted demonstrator's choice (docs/results.md §8).
+
+    .venv/bin/python bench/grasp_spread.py dataset DATASET_ROOT ...        # recorded demos, per task
+    .venv/bin/python bench/grasp_spread.py choices SUITE "TEXT" [EVERY]    # approach per shipped init state
+
+`dataset`: the std over a task's demos of the hand's xy offset from the object it closes on
+(cm) and of the hand's axis-angle (rad), at the first frame that commands the gripper shut.
+Unimodal demos spread ~0.3 cm; two rims a bowl apart spread several cm, and a policy cloned
+from them averages the two. `choices`: for every EVERY-th init state (default 3) of the tasks
+whose instruction contains TEXT, the approach chosen and each candidate's cost.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+
+def dataset_spread(root: Path) -> None:
+    frames = pd.concat([pd.read_parquet(f) for f in sorted(root.glob("data/*/*.parquet"))])
+    names = {r.task_index: t for t, r in pd.read_parquet(root / "meta" / "tasks.parquet").iterrows()}
+    print("| task | demos | xy offset std (cm) | rotation std (rad) |\n|---|---:|---:|---:|")
+    for index, task in frames.groupby("task_index"):
+        rows = []
+        for _, ep in task.groupby("episode_index"):
+            state, objects = np.stack(ep["observation.state"]), np.stack(ep["observation.objects"])
+            close = int(np.argmax(np.stack(ep["action"])[:, 6] > 0))
+            positions = objects[close].reshape(-1, 7)[:, :3]
+            nearest = positions[np.argmin(np.linalg.norm(positions - state[close, :3], axis=1))]
+            rows.append(np.r_[state[close, :3] - nearest, state[close, 3:6]])
+        r = np.array(rows)
+        print(f"| {names[index]} | {len(r)} | {np.linalg.norm(r[:, :2].std(0)) * 100:.1f} | {np.linalg.norm(r[:, 3:].std(0)):.2f} |")
+
+
+def approach_choices(suite: str, text: str, every: int) -> None:
+    from actvla.demonstrator.controller import ScriptedDemonstrator
+    from actvla.demonstrator.grasps import approach_costs
+    from actvla.sim.env import LiberoEnv
+    from actvla.sim.suites import load_init_states, load_suite
+
+    for task in (t for t in load_suite(suite).tasks if text in t.instruction):
+        init, chosen = load_init_states(task), []
+        with LiberoEnv(task) as env:
+            for k in range(0, len(init), every):
+                obs, _ = env.reset(k, init[k])
+                demonstrator = ScriptedDemonstrator()
+                demonstrator.reset(env, obs)
+                costs = approach_costs(*demonstrator.approach_inputs())
+                chosen.append([a for a, _ in costs].index(demonstrator.approach))
+                print(f"init {k}: approach {chosen[-1]}, costs {[round(c, 2) for _, c in costs]}")
+        print(f"{task.instruction}: approaches chosen {np.bincount(chosen, minlength=len(costs)).tolist()}")
+
+
+if __name__ == "__main__":
+    if len(sys.argv) >= 3 and sys.argv[1] == "dataset":
+        for root in sys.argv[2:]:
+            dataset_spread(Path(root))
+    elif len(sys.argv) in (4, 5) and sys.argv[1] == "choices":
+        approach_choices(sys.argv[2], sys.argv[3], int(sys.argv[4]) if len(sys.argv) == 5 else 3)
+    else:
+        sys.exit(__doc__)
