@@ -7,18 +7,21 @@ Two steps, so that rollouts can run in parallel while one process owns the datas
    cameras on, verifies the replay bitwise, writes accepted episodes to the dataset and
    every attempt to the manifest. State-only recordings stage each rollout's frames with it
    (`FrameCapture`) and are written from those, without a replay.
-Attempt k of a task always uses seed `cfg.seed + k` and init state `k mod N`, so a rerun
-re-derives the same uids and repeats nothing that reached the manifest.
+Attempt k of a task always uses seed `cfg.seed + k` and init state `k mod N`, and the order of
+attempts depends only on the outcomes before it (`attempt_order`), so a rerun re-derives the
+same uids and repeats nothing that reached the manifest.
 """
 from __future__ import annotations
 
 import uuid
+from collections.abc import Generator
 from pathlib import Path
 
 from pydantic import BaseModel
 from tqdm import tqdm
 
 from actvla.demonstrator import ScriptedDemonstrator, UnsupportedTaskError, parse_goal
+from actvla.demonstrator.collect import scene_approach
 from actvla.manifest import open_manifest
 from actvla.recording.staged import FrameCapture, record_staged
 from actvla.sim.env import LiberoEnv
@@ -103,16 +106,35 @@ def unsupported_reason(task: TaskSpec) -> str:
     return ""
 
 
-def attempt_uids(cfg: OriginalsConfig, task: TaskSpec) -> list[tuple[str, int, int]]:
-    """(uid, seed, init_state_id) of every attempt the budget allows, in order."""
-    init = load_init_states(task)
-    out = []
-    for k in range(cfg.max_attempts):
-        init_id = k % len(init) if init is not None else -1
-        seed = cfg.seed + k
-        salt = cfg.noise.key if cfg.noise else ""  # noisy and clean attempts are different episodes
-        out.append((episode_uid(ORIGIN.value, task.suite, task.instruction, seed, init_id, salt), seed, init_id))
-    return out
+def attempt(cfg: OriginalsConfig, task: TaskSpec, k: int, n_init: int | None) -> tuple[str, int, int]:
+    """(uid, seed, init_state_id) of attempt k: seed `cfg.seed + k`, init state k mod n_init."""
+    init_id = k % n_init if n_init is not None else -1
+    seed = cfg.seed + k
+    salt = cfg.noise.key if cfg.noise else ""  # noisy and clean attempts are different episodes
+    return episode_uid(ORIGIN.value, task.suite, task.instruction, seed, init_id, salt), seed, init_id
+
+
+def attempt_order(n_init: int | None, tries: int) -> Generator[int, bool | None, None]:
+    """Attempt indices in the order they run; `send` each one's acceptance to get the next.
+
+    The r-th attempt at init state i is attempt i + r·n_init (its own seed). A rejected attempt
+    is retried at the same init state, up to `tries` in a row, before the next state: the states
+    the demonstrator fails in are the hard scenes, and moving on at once would leave them out of
+    the demonstrations. Without shipped states every attempt samples its own scene.
+    """
+    if n_init is None:
+        k = 0
+        while True:
+            yield k
+            k += 1
+    used, i = [0] * n_init, 0
+    while True:
+        for _ in range(tries):
+            k = i + used[i] * n_init
+            used[i] += 1
+            if (yield k):
+                break
+        i = (i + 1) % n_init
 
 
 def stage_demonstrations(
@@ -120,29 +142,35 @@ def stage_demonstrations(
 ) -> list[Path]:
     """Blind-roll out attempts of one task until `cfg.episodes` are accepted; returns staged files.
 
-    `known` are the attempts already in the manifest (they count, and are not redone).
+    `known` are the attempts already in the manifest: they count toward the episodes and the
+    attempt budget, are not redone, and steer the order as they did when they ran.
     """
     outcome = {k.episode_uid: k.accepted for k in known}
+    accepted, attempts = sum(outcome.values()), len(outcome)
     directory = staging_dir(cfg.workspace, task.suite)
     init = load_init_states(task)
+    order = attempt_order(None if init is None else len(init), cfg.tries_per_init)
     paths: list[Path] = []
-    accepted = 0
-    env = None
-    bar = tqdm(total=cfg.episodes, desc=task.instruction[:40], disable=not progress, leave=False)
+    env = approach = None
+    bar = tqdm(total=cfg.episodes, initial=min(accepted, cfg.episodes), desc=task.instruction[:40],
+               disable=not progress, leave=False)
+    ok = None
     try:
-        for uid, seed, init_id in attempt_uids(cfg, task):
-            if accepted >= cfg.episodes:
-                break
+        while accepted < cfg.episodes:
+            uid, seed, init_id = attempt(cfg, task, order.send(ok), None if init is None else len(init))
             if uid in outcome:
-                accepted += outcome[uid]
-                bar.update(int(outcome[uid]))
+                ok = outcome[uid]
                 continue
+            if attempts >= cfg.max_attempts:
+                break
             path = directory / f"{uid}.npz"
             if path.exists():  # staged by a run that died before recording it
                 traj = load_trajectory(path)[1]
             else:
-                env = env or LiberoEnv(task)
-                controller = ScriptedDemonstrator()
+                if env is None:
+                    env = LiberoEnv(task)
+                    approach = scene_approach(env, init)
+                controller = ScriptedDemonstrator(approach=approach)
                 if not cfg.recording.cameras:  # state-only: keep the frames, so recording need not replay
                     controller = FrameCapture(controller, env)
                 traj = rollout(
@@ -153,8 +181,10 @@ def stage_demonstrations(
                 frames = controller.frames() if isinstance(controller, FrameCapture) else None
                 save_trajectory(directory, uid, traj, frames=frames)
             paths.append(path)
-            accepted += traj.verdict == Verdict.ACCEPTED
-            bar.update(int(traj.verdict == Verdict.ACCEPTED))
+            attempts += 1
+            ok = traj.verdict == Verdict.ACCEPTED
+            accepted += ok
+            bar.update(int(ok))
     finally:
         bar.close()
         if env is not None:

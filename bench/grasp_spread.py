@@ -7,7 +7,8 @@
 (cm) and of the hand's axis-angle (rad), at the first frame that commands the gripper shut.
 Unimodal demos spread ~0.3 cm; two rims a bowl apart spread several cm, and a policy cloned
 from them averages the two. `choices`: for every EVERY-th init state (default 3) of the tasks
-whose instruction contains TEXT, the approach chosen and each candidate's cost.
+whose instruction contains TEXT, the approach a choice per state takes and each candidate's
+cost; then the scene's choice over every init state, the one the originals use.
 """
 from __future__ import annotations
 
@@ -35,6 +36,7 @@ def dataset_spread(root: Path) -> None:
 
 
 def approach_choices(suite: str, text: str, every: int) -> None:
+    from actvla.demonstrator.collect import scene_approach
     from actvla.demonstrator.controller import ScriptedDemonstrator
     from actvla.demonstrator.grasps import approach_costs
     from actvla.sim.env import LiberoEnv
@@ -50,7 +52,8 @@ def approach_choices(suite: str, text: str, every: int) -> None:
                 costs = approach_costs(*demonstrator.approach_inputs())
                 chosen.append([a for a, _ in costs].index(demonstrator.approach))
                 print(f"init {k}: approach {chosen[-1]}, costs {[round(c, 2) for _, c in costs]}")
-        print(f"{task.instruction}: approaches chosen {np.bincount(chosen, minlength=len(costs)).tolist()}")
+            scene = scene_approach(env, init)
+        print(f"{task.instruction}: per state {np.bincount(chosen, minlength=len(costs)).tolist()}, scene {scene}")
 
 
 if __name__ == "__main__":

@@ -45,6 +45,9 @@ class OriginalsConfig(BaseModel):
         default=2.0, ge=1.0, description="give up on a task after episodes × this many attempts"
     )
     seed: int = Field(default=0, ge=0, description="attempt k of a task uses seed + k")
+    tries_per_init: int = Field(
+        default=3, ge=1, description="attempts in a row at one shipped init state (fresh seeds) before the next state"
+    )
     recording: RecordingConfig = RecordingConfig()
     noise: ActionNoise | None = Field(
         default=None, description="inject noise into the executed actions, record the clean ones (DART); None = none"

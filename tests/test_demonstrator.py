@@ -114,6 +114,33 @@ def test_near_tied_approaches_go_to_the_first():
     assert first_near_best([NEAR_TIE + 0.5, 0.4, 0.0]) == 1
 
 
+def test_the_scene_choice_minimises_the_worst_state_and_ties_go_first():
+    from actvla.demonstrator.grasps import scene_choice
+
+    assert scene_choice([[0.0, 0.0, 5.0], [3.0, 0.0, 0.0]]) == 1  # rim 0 is blocked in one state, rim 2 in another
+    assert scene_choice([[0.5, 0.0, 0.0], [0.0, 0.3, 0.0]]) == 0
+
+
+def test_the_scene_approach_is_one_grasp_where_a_choice_per_state_switches():
+    """The bowl next to the plate: the robot-side rim is blocked in a few shipped init states,
+    so a choice per state switches rims there (bimodal demos, and the policy failed exactly in
+    those states); the scene's approach holds one rim in all of them."""
+    from actvla.demonstrator.collect import scene_approach
+
+    task = load_suite("libero_spatial").task("pick up the black bowl next to the plate and place it on the plate")
+    init = load_init_states(task)
+    with LiberoEnv(task) as env:
+        scene = scene_approach(env, init)
+        per_state, fixed = set(), set()
+        for k in (0, 4, 33):  # 4 and 33 block the robot-side rim
+            for chosen, approach in ((per_state, None), (fixed, scene)):
+                obs, _ = env.reset(k, init[k])
+                demonstrator = ScriptedDemonstrator(approach=approach)
+                demonstrator.reset(env, obs)
+                chosen.add(demonstrator.approach)
+    assert len(per_state) > 1 and len(fixed) == 1, (per_state, fixed)
+
+
 def test_one_scene_gets_one_grasp_across_its_init_states():
     """The bowl on the stove: an exact argmin picked three different rims over its shipped init
     states, and a policy cloned from those demos missed the grasp in half its episodes."""

@@ -7,7 +7,7 @@ from pydantic import ValidationError
 
 from actvla.manifest.db import open_manifest
 from actvla.manifest.episodes import get_attempt
-from actvla.originals import ORIGIN, attempt_uids, stage_demonstrations, staging_dir
+from actvla.originals import ORIGIN, attempt, stage_demonstrations, staging_dir
 from actvla.recording.staged import STATE_ONLY, record_staged
 from actvla.sim.env import LiberoEnv
 from actvla.sim.noise import ExecutionNoise
@@ -49,7 +49,7 @@ def test_noisy_originals_replay_the_executed_actions_and_record_the_labels(tmp_p
     cfg = OriginalsConfig(workspace=tmp_path / "a", suite="libero_goal", tasks=(task.instruction,), episodes=1,
                           recording=STATE_ONLY, noise=NOISE)
     clean = cfg.model_copy(update={"noise": None})
-    assert not {u for u, _, _ in attempt_uids(cfg, task)} & {u for u, _, _ in attempt_uids(clean, task)}
+    assert not {attempt(cfg, task, k, 50)[0] for k in range(4)} & {attempt(clean, task, k, 50)[0] for k in range(4)}
 
     paths = stage_demonstrations(cfg, task, [], progress=False)
     uid, traj, _ = load_trajectory(paths[-1])  # the staged file keeps both action streams

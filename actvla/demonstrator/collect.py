@@ -3,7 +3,10 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 
+import numpy as np
+
 from actvla.demonstrator.controller import Motion, ScriptedDemonstrator
+from actvla.demonstrator.grasps import approach_costs, scene_choice
 from actvla.sim.env import LiberoEnv
 from actvla.sim.goal import parse_goal
 from actvla.sim.rollout import rollout
@@ -18,9 +21,10 @@ def collect(
     """Yield `n` blind scripted rollouts (accepted or not: the caller filters and records).
 
     Episode k uses seed `seed0 + k` and the task's shipped init state k (cycling when n
-    exceeds them; `init_state_id` says which); tasks without shipped states sample
-    placements at reset from the seed (`init_state_id` -1). Raises UnsupportedTaskError
-    before any rollout when the goal is not a pick-and-place the demonstrator performs.
+    exceeds them; `init_state_id` says which), with the scene's approach (`scene_approach`);
+    tasks without shipped states sample placements at reset from the seed (`init_state_id` -1)
+    and choose the approach per episode. Raises UnsupportedTaskError before any rollout when the
+    goal is not a pick-and-place the demonstrator performs.
     """
     if n < 0:
         raise ValueError(f"n must be >= 0, got {n}")
@@ -29,12 +33,13 @@ def collect(
     env = env or LiberoEnv(task)
     try:
         parse_goal(env.inner, task.instruction)
+        approach = scene_approach(env, inits)
         for k in range(n):
             init_id = -1 if inits is None else k % len(inits)
             init = None if inits is None else inits[init_id]
             yield rollout(
                 env,
-                ScriptedDemonstrator(motion),
+                ScriptedDemonstrator(motion, approach),
                 seed=seed0 + k,
                 init_state=init,
                 init_state_id=init_id,
@@ -43,3 +48,18 @@ def collect(
     finally:
         if own_env:
             env.close()
+
+
+def scene_approach(env: LiberoEnv, inits: np.ndarray | None) -> int | None:
+    """The approach (index into grasps.approach_costs) the demonstrator takes in every one of a
+    task's shipped init states: the lowest worst case over them. None without shipped states or
+    for a centre grasp. Resets `env` once per init state (~0.2 s each)."""
+    if inits is None:
+        return None
+    costs = []
+    for k, init in enumerate(inits):
+        obs, _ = env.reset(k, init)
+        demonstrator = ScriptedDemonstrator()
+        demonstrator.reset(env, obs)
+        costs.append([c for _, c in approach_costs(*demonstrator.approach_inputs())])
+    return scene_choice(costs) if costs[0] else None

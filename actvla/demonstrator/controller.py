@@ -17,7 +17,7 @@ from enum import StrEnum
 
 import numpy as np
 
-from actvla.demonstrator.grasps import CENTRE, Approach, GraspSpec, choose_approach, grasp_point, grasp_spec
+from actvla.demonstrator.grasps import CENTRE, Approach, GraspSpec, approach_costs, choose_approach, grasp_point, grasp_spec
 from actvla.sim.goal import PickPlaceGoal, parse_goal
 from actvla.sim.scene import Scene
 
@@ -57,10 +57,16 @@ class Motion:
 
 
 class ScriptedDemonstrator:
-    """Controller protocol (`reset`, `act`, `gave_up`) for single pick-and-place goals."""
+    """Controller protocol (`reset`, `act`, `gave_up`) for single pick-and-place goals.
 
-    def __init__(self, motion: Motion = Motion()):
+    `approach`: the index of the candidate approach (rim or fixed grip, see grasps.approach_costs)
+    to take whatever the state, the scene's choice (`actvla.demonstrator.collect.scene_approach`);
+    None chooses per state.
+    """
+
+    def __init__(self, motion: Motion = Motion(), approach: int | None = None):
         self.motion = motion
+        self.scene_approach = approach
         self.gave_up = ""
 
     # -- protocol ------------------------------------------------------------------------------
@@ -101,8 +107,11 @@ class ScriptedDemonstrator:
         return goal, OPEN
 
     def _choose_approach(self) -> Approach:
-        """Pinch the rim where the wide hand stays clear of neighbours and within easy reach."""
-        return choose_approach(*self.approach_inputs())
+        """The scene's approach, else the rim where the wide hand stays clear of neighbours and within easy reach."""
+        inputs = self.approach_inputs()
+        if self.scene_approach is None:
+            return choose_approach(*inputs)
+        return approach_costs(*inputs)[self.scene_approach][0]
 
     def approach_inputs(self) -> tuple:
         """(spec, frame, place centre, obstacles, shoulder): what the approach is chosen from."""

@@ -170,6 +170,13 @@ def approach_costs(
     return [(a, cost(a)) for a in candidates]
 
 
+def scene_choice(costs_per_state: Sequence[Sequence[float]]) -> int:
+    """Index of the approach to take in every init state of a scene: the lowest worst-case cost
+    (ties as in choose_approach). One grasp per task keeps its demonstrations unimodal, where a
+    choice per state switches rims in the states that block the usual one."""
+    return first_near_best(np.max(np.asarray(costs_per_state, dtype=np.float64), axis=0).tolist())
+
+
 def first_near_best(costs: Sequence[float], tie: float = NEAR_TIE) -> int:
     """Index of the first cost within `tie` of the lowest."""
     best = min(costs)

@@ -1,0 +1,37 @@
+"""The originals stage's attempt order: a rejected attempt is retried at its init state."""
+from __future__ import annotations
+
+from actvla.originals import attempt, attempt_order, stage_demonstrations
+from actvla.recording.staged import STATE_ONLY
+from actvla.sim.suites import load_suite
+from actvla.trajectories import load_trajectory
+from schemas.config import AttemptOutcome, OriginalsConfig
+
+
+def run_order(n_init, tries, outcomes):
+    order, ks, ok = attempt_order(n_init, tries), [], None
+    for ok_next in outcomes:
+        ks.append(order.send(ok))
+        ok = ok_next
+    return ks
+
+
+def test_a_rejected_attempt_is_retried_at_its_init_state_up_to_tries():
+    # init 0: rejected twice, then accepted; init 1 accepted; init 2 rejected `tries` times: move on
+    ks = run_order(4, 3, [False, False, True, True, False, False, False, True, True])
+    assert ks == [0, 4, 8, 1, 2, 6, 10, 3, 12]  # the r-th attempt at state i is i + 4r, and states cycle
+    assert run_order(4, 1, [False, True, True]) == [0, 1, 2]  # one try: the next state at once
+    assert run_order(None, 3, [False, False, True]) == [0, 1, 2]  # sampled scenes: each attempt its own
+
+
+def test_known_outcomes_steer_the_order_and_the_retry_runs_at_the_same_state(tmp_path):
+    task = load_suite("libero_goal").task("put the cream cheese in the bowl")
+    cfg = OriginalsConfig(workspace=tmp_path, suite="libero_goal", tasks=(task.instruction,), episodes=1,
+                          tries_per_init=2, recording=STATE_ONLY)
+    n_init = 50
+    first = attempt(cfg, task, 0, n_init)
+    paths = stage_demonstrations(cfg, task, [AttemptOutcome(episode_uid=first[0], accepted=False)], progress=False)
+    assert len(paths) == 1
+    uid, traj, _ = load_trajectory(paths[0])
+    assert (uid, traj.seed, traj.init_state_id) == attempt(cfg, task, n_init, n_init) and traj.init_state_id == 0
+    assert stage_demonstrations(cfg, task, [AttemptOutcome(episode_uid=uid, accepted=True)], progress=False) == []
