@@ -15,7 +15,7 @@ class EvalPreset(BaseModel):
 
     name: str
     seeds: int = Field(gt=0, description="seed s of a task runs episodes with env seeds s·EPISODE_SPAN + e")
-    episodes: int = Field(gt=0, description="episodes per seed; episode e starts from init state e mod N")
+    episodes: int = Field(gt=0, description="episodes per seed; episode e of seed s starts from init state (s·episodes + e) mod N")
     videos_per_suite: int = Field(2, ge=0, description="replay-rendered mp4s per suite (agentview)")
     step_budget: int | None = Field(
         None, gt=0, description="override of the suites' budgets (goal 300, spatial 220); for tests only"

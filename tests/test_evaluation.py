@@ -18,7 +18,7 @@ import torch
 from policy_datasets import write_goal_dataset
 
 from actvla.evaluation import evaluate
-from actvla.evaluation.protocol import EPISODE_SPAN, env_seed
+from actvla.evaluation.protocol import EPISODE_SPAN, env_seed, episode_jobs
 from actvla.evaluation.results import failure_table, manifest_table, table1
 from actvla.evaluation.run import evaluations_dir
 from actvla.manifest.compositions import upsert_compositions
@@ -31,7 +31,7 @@ from actvla.sim.env import LiberoEnv
 from actvla.sim.suites import load_init_states, load_suite
 from actvla.trajectories import load_trajectory
 from schemas.compose import Composition, CompositionSource, CompositionVerdict, TaskRef
-from schemas.evaluation import EpisodeResult, EvalPreset, SteeringSpec, TaskEvaluation
+from schemas.evaluation import EpisodeResult, EvalPreset, SteeringSpec, TaskEvaluation, get_eval_preset
 from schemas.recording import RecordingConfig
 from reference_data import REFERENCE_OOD, needs_reference
 
@@ -71,9 +71,10 @@ def test_protocol_rows_outputs_videos_and_rerun(workspace, checkpoint):
         stored = [get_evaluation(m, r.evaluation_id) for r in rows]
     assert len(rows) == 2 and {r.preset for r in rows} == {"tiny"} and rows[0].steering is None
     episodes = [e for s in stored for e in s.episode_results]
-    # seed s episode e -> env seed s*SPAN+e, init state e (mod 50); the smoke policy runs out of budget
+    # seed s episode e -> env seed s*SPAN+e, init state s*episodes+e (mod 50): each seed its own scenes;
+    # the smoke policy runs out of budget
     assert [e.env_seed for e in episodes] == [0, 1, EPISODE_SPAN, EPISODE_SPAN + 1]
-    assert [e.init_state_id for e in episodes] == [0, 1, 0, 1]
+    assert [e.init_state_id for e in episodes] == [0, 1, 2, 3]
     assert all(e.steps == 6 and e.verdict == "over_budget" and not e.success for e in episodes)
     assert report.suite_result("libero_goal").episodes == 4 and report.average_success_rate == 0.0
 
@@ -220,6 +221,14 @@ def test_bad_input_is_refused_before_any_work(workspace, checkpoint, tmp_path):
     if (workspace / "manifest.duckdb").exists():
         with open_manifest(workspace) as m:
             assert list_evaluations(m) == []
+
+
+def test_the_paper_preset_runs_every_init_state_once_per_seed_and_smaller_presets_spread_them():
+    task = load_suite("libero_goal").task(TASK_A)
+    paper, default = get_eval_preset("paper"), get_eval_preset("default")
+    for seed in range(paper.seeds):
+        assert [j.init_state_id for j in episode_jobs(task, seed, paper)] == list(range(50))  # LIBERO's protocol
+    assert [j.init_state_id for s in range(2) for j in episode_jobs(task, s, default)] == list(range(20))
 
 
 def test_env_seeds_are_distinct_per_seed_and_episode():

@@ -1,10 +1,15 @@
 """The LIBERO evaluation protocol: which episodes a (task, seed) runs and how each starts.
 
 Seed s, episode e runs with env seed `s · EPISODE_SPAN + e` (distinct for every pair, and
-also the torch seed of any policy noise) from the task's shipped init state `e mod N`, or,
-for tasks without init states (OOD / BDDL directories), from placements sampled at reset
+also the torch seed of any policy noise) from the task's shipped init state
+`(s · episodes + e) mod N`, or, for tasks without init states (OOD / BDDL directories), from placements sampled at reset
 from that env seed. The 10 settle steps are done by `LiberoEnv.reset`; the budget is the
 suite's (goal 300, spatial 220) unless a preset overrides it; rollouts stop at success.
+
+With LIBERO's 50 episodes per seed every seed runs all 50 states, as LIBERO does; a smaller
+preset gives each seed its own states (default: 0–9 and 10–19), so 2 × 10 episodes sample 20
+scenes rather than 10 twice (the env seed alone barely changes an episode from a shipped
+state: in session 10 the policy failed the same states on both seeds).
 """
 from __future__ import annotations
 
@@ -46,7 +51,7 @@ def episode_jobs(task: TaskSpec, seed: int, preset: EvalPreset) -> list[EpisodeJ
     return [
         EpisodeJob(
             task=task, seed=seed, episode=e, env_seed=env_seed(seed, e),
-            init_state_id=e % len(init) if init is not None else -1, step_budget=budget,
+            init_state_id=(seed * preset.episodes + e) % len(init) if init is not None else -1, step_budget=budget,
         )
         for e in range(preset.episodes)
     ]

@@ -55,13 +55,19 @@ _COLUMNS = (
 _EPISODE_COLUMNS = tuple(EpisodeResult.model_fields)
 
 
+# 2: seed s starts at init state s·episodes (actvla.evaluation.protocol); 1: every seed at state 0
+PROTOCOL = 2
+
+
 def evaluation_id(
     checkpoint_sha256: str, suite: str, task: str, seed: int, preset: str, steering: str | None,
     steering_lam: int | None, step_budget: int,
 ) -> str:
-    """Stable key of one evaluation: the same inputs always give the same id (reruns skip it)."""
+    """Stable key of one evaluation: the same inputs always give the same id (reruns skip it).
+    PROTOCOL is part of it, so rows of an earlier protocol are not reused."""
     lam = "" if steering_lam is None else str(steering_lam)
-    key = "|".join([checkpoint_sha256, suite, task, str(seed), preset, steering or "", lam, str(step_budget)])
+    key = "|".join([checkpoint_sha256, suite, task, str(seed), preset, steering or "", lam, str(step_budget),
+                    f"protocol{PROTOCOL}"])
     return hashlib.sha1(key.encode()).hexdigest()[:16]
 
 
