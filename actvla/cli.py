@@ -50,7 +50,7 @@ def _parser() -> argparse.ArgumentParser:
     e = sub.add_parser("evaluate", help="LIBERO-protocol evaluation of a checkpoint")
     e.add_argument("--suite", action="append", required=True, help="suite name or BDDL directory (repeatable)")
     e.add_argument("--task", action="append", default=None, help="instruction (repeatable); default: all tasks")
-    e.add_argument("--preset", default="default", help="smoke | default | paper")
+    e.add_argument("--preset", default="default", help="smoke | default | paper1 | paper (schemas.evaluation)")
     e.add_argument("--checkpoint", type=Path, help="checkpoint directory; default: the newest in the manifest")
     e.add_argument("--workers", type=int, default=2)
     e.add_argument("--n-execute", type=int, default=None,

@@ -111,6 +111,6 @@ class EvaluateConfig(BaseModel):
     suites: tuple[str, ...] = Field(description="suite names, composed suite names or BDDL directories")
     tasks: tuple[str, ...] | None = Field(default=None, description="instructions; None = every task of the suites")
     preset: str | EvalPreset = Field(
-        default="default", description="evaluation preset: smoke | default | paper (seeds × episodes), or a custom one"
+        default="default", description="evaluation preset: smoke | default | paper1 | paper (seeds × episodes), or a custom one"
     )
     workers: int = Field(default=2, ge=1, description="parallel episode processes")

@@ -34,6 +34,7 @@ EVAL_PRESETS: dict[str, EvalPreset] = {
     "smoke": EvalPreset(name="smoke", seeds=1, episodes=2, videos_per_suite=1),
     "default": EvalPreset(name="default", seeds=2, episodes=10, videos_per_suite=2),
     "paper": EvalPreset(name="paper", seeds=3, episodes=50, videos_per_suite=3),  # the LIBERO protocol
+    "paper1": EvalPreset(name="paper1", seeds=1, episodes=50, videos_per_suite=2),  # every init state once: a third of it
 }
 
 
