@@ -18,6 +18,10 @@ def _parser() -> argparse.ArgumentParser:
     o.add_argument("--task", action="append", default=[], help="instruction (repeatable); default: every supported task")
     o.add_argument("--episodes", type=int, default=10, help="accepted episodes wanted per task")
     o.add_argument("--seed", type=int, default=0)
+    o.add_argument("--tries-per-init", type=int, default=3,
+                   help="attempts in a row at one shipped init state before the next (1: move on at once)")
+    o.add_argument("--sampled-placements", action="store_true",
+                   help="start from placements sampled from the BDDL, not the shipped init states evaluation runs")
     o.add_argument("--image-size", type=int, default=128)
     o.add_argument("--no-cameras", action="store_true", help="state-only dataset (fast CPU experiments)")
     o.add_argument("--stock-render", action="store_true", help="render with robosuite's renderer, not the fast profile")
@@ -100,7 +104,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         report = run_originals(
             OriginalsConfig(
                 workspace=args.workspace, suite=args.suite, tasks=args.task, episodes=args.episodes,
-                seed=args.seed, recording=recording,
+                seed=args.seed, tries_per_init=args.tries_per_init, recording=recording,
+                placements="sampled" if args.sampled_placements else "shipped",
                 noise=None if args.noise_std is None else ActionNoise(translation_std=args.noise_std, hold_steps=args.noise_hold),
             )
         )

@@ -148,7 +148,7 @@ def stage_demonstrations(
     outcome = {k.episode_uid: k.accepted for k in known}
     accepted, attempts = sum(outcome.values()), len(outcome)
     directory = staging_dir(cfg.workspace, task.suite)
-    init = load_init_states(task)
+    init = load_init_states(task) if cfg.placements == "shipped" else None
     order = attempt_order(None if init is None else len(init), cfg.tries_per_init)
     paths: list[Path] = []
     env = approach = None

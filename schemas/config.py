@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -47,6 +48,11 @@ class OriginalsConfig(BaseModel):
     seed: int = Field(default=0, ge=0, description="attempt k of a task uses seed + k")
     tries_per_init: int = Field(
         default=3, ge=1, description="attempts in a row at one shipped init state (fresh seeds) before the next state"
+    )
+    placements: Literal["shipped", "sampled"] = Field(
+        default="shipped", description="shipped: attempt k starts from the task's shipped init state k mod N, the states "
+        "evaluation runs; sampled: from placements sampled from the BDDL's regions with the attempt's seed, so that "
+        "evaluation on the shipped states meets scenes no demonstration showed",
     )
     recording: RecordingConfig = RecordingConfig()
     noise: ActionNoise | None = Field(

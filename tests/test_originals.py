@@ -6,6 +6,7 @@ from actvla.recording.staged import STATE_ONLY
 from actvla.sim.suites import load_suite
 from actvla.trajectories import load_trajectory
 from schemas.config import AttemptOutcome, OriginalsConfig
+from schemas.episode import Verdict
 
 
 def run_order(n_init, tries, outcomes):
@@ -35,3 +36,15 @@ def test_known_outcomes_steer_the_order_and_the_retry_runs_at_the_same_state(tmp
     uid, traj, _ = load_trajectory(paths[0])
     assert (uid, traj.seed, traj.init_state_id) == attempt(cfg, task, n_init, n_init) and traj.init_state_id == 0
     assert stage_demonstrations(cfg, task, [AttemptOutcome(episode_uid=uid, accepted=True)], progress=False) == []
+
+
+def test_sampled_placements_leave_the_shipped_states_to_evaluation(tmp_path):
+    task = load_suite("libero_goal").task("put the bowl on the plate")
+    cfg = OriginalsConfig(workspace=tmp_path, suite="libero_goal", tasks=(task.instruction,), episodes=1,
+                          placements="sampled", recording=STATE_ONLY)
+    paths = stage_demonstrations(cfg, task, [], progress=False)
+    uid, traj, _ = load_trajectory(paths[-1])
+    assert traj.init_state_id == -1 and (uid, traj.seed) == attempt(cfg, task, len(paths) - 1, None)[:2]
+    shipped = attempt(cfg.model_copy(update={"placements": "shipped"}), task, 0, 50)[0]
+    assert uid != shipped  # a sampled scene is another episode than shipped state 0
+    assert traj.verdict == Verdict.ACCEPTED, traj.reason

@@ -21,9 +21,9 @@ def collect(
     """Yield `n` blind scripted rollouts (accepted or not: the caller filters and records).
 
     Episode k uses seed `seed0 + k` and the task's shipped init state k (cycling when n
-    exceeds them; `init_state_id` says which), with the scene's approach (`scene_approach`);
-    tasks without shipped states sample placements at reset from the seed (`init_state_id` -1)
-    and choose the approach per episode. Raises UnsupportedTaskError before any rollout when the
+    exceeds them; `init_state_id` says which); tasks without shipped states sample placements at
+    reset from the seed (`init_state_id` -1). Every episode takes the task's approach
+    (`scene_approach`). Raises UnsupportedTaskError before any rollout when the
     goal is not a pick-and-place the demonstrator performs.
     """
     if n < 0:
@@ -50,14 +50,15 @@ def collect(
             env.close()
 
 
+SCENE_SAMPLES = 50  # placements sampled (seeds 0..49) to choose the approach of a task without shipped states
+
+
 def scene_approach(env: LiberoEnv, inits: np.ndarray | None) -> int | None:
-    """The approach (index into grasps.approach_costs) the demonstrator takes in every one of a
-    task's shipped init states: the lowest worst case over them. None without shipped states or
-    for a centre grasp. Resets `env` once per init state (~0.2 s each)."""
-    if inits is None:
-        return None
+    """The approach (index into grasps.approach_costs) the demonstrator takes in every scene of a
+    task: the lowest worst case over its shipped init states, or over SCENE_SAMPLES sampled
+    placements without them. None for a centre grasp. Resets `env` once per scene (~0.2 s each)."""
     costs = []
-    for k, init in enumerate(inits):
+    for k, init in enumerate([None] * SCENE_SAMPLES if inits is None else inits):
         obs, _ = env.reset(k, init)
         demonstrator = ScriptedDemonstrator()
         demonstrator.reset(env, obs)
