@@ -2,14 +2,14 @@
 
 Seed s, episode e runs with env seed `s · EPISODE_SPAN + e` (distinct for every pair, and
 also the torch seed of any policy noise) from the task's shipped init state
-`(s · episodes + e) mod N`, or, for tasks without init states (OOD / BDDL directories), from placements sampled at reset
-from that env seed. The 10 settle steps are done by `LiberoEnv.reset`; the budget is the
+`(s · episodes + e) mod N`, or, for tasks without init states (OOD / BDDL directories), from
+placements sampled at reset from that env seed. The 10 settle steps are done by `LiberoEnv.reset`; the budget is the
 suite's (goal 300, spatial 220) unless a preset overrides it; rollouts stop at success.
 
 With LIBERO's 50 episodes per seed every seed runs all 50 states, as LIBERO does; a smaller
 preset gives each seed its own states (default: 0–9 and 10–19), so 2 × 10 episodes sample 20
-scenes rather than 10 twice (the env seed alone barely changes an episode from a shipped
-state: in session 10 the policy failed the same states on both seeds).
+scenes rather than 10 twice (from a shipped state the env seed alone barely changes an
+episode: a policy fails the same states whatever the seed, docs/results.md §9).
 """
 from __future__ import annotations
 
