@@ -149,7 +149,8 @@ def stage_demonstrations(
     accepted, attempts = sum(outcome.values()), len(outcome)
     directory = staging_dir(cfg.workspace, task.suite)
     init = load_init_states(task) if cfg.placements == "shipped" else None
-    order = attempt_order(None if init is None else len(init), cfg.tries_per_init)
+    n_init = None if init is None else len(init)
+    order = attempt_order(n_init, cfg.tries_per_init)
     paths: list[Path] = []
     env = approach = None
     bar = tqdm(total=cfg.episodes, initial=min(accepted, cfg.episodes), desc=task.instruction[:40],
@@ -157,7 +158,7 @@ def stage_demonstrations(
     ok = None
     try:
         while accepted < cfg.episodes:
-            uid, seed, init_id = attempt(cfg, task, order.send(ok), None if init is None else len(init))
+            uid, seed, init_id = attempt(cfg, task, order.send(ok), n_init)
             if uid in outcome:
                 ok = outcome[uid]
                 continue

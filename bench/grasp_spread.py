@@ -36,24 +36,20 @@ def dataset_spread(root: Path) -> None:
 
 
 def approach_choices(suite: str, text: str, every: int) -> None:
-    from actvla.demonstrator.collect import scene_approach
-    from actvla.demonstrator.controller import ScriptedDemonstrator
-    from actvla.demonstrator.grasps import approach_costs
+    from actvla.demonstrator.collect import scene_costs
+    from actvla.demonstrator.grasps import first_near_best, scene_choice
     from actvla.sim.env import LiberoEnv
     from actvla.sim.suites import load_init_states, load_suite
 
     for task in (t for t in load_suite(suite).tasks if text in t.instruction):
-        init, chosen = load_init_states(task), []
         with LiberoEnv(task) as env:
-            for k in range(0, len(init), every):
-                obs, _ = env.reset(k, init[k])
-                demonstrator = ScriptedDemonstrator()
-                demonstrator.reset(env, obs)
-                costs = approach_costs(*demonstrator.approach_inputs())
-                chosen.append([a for a, _ in costs].index(demonstrator.approach))
-                print(f"init {k}: approach {chosen[-1]}, costs {[round(c, 2) for _, c in costs]}")
-            scene = scene_approach(env, init)
-        print(f"{task.instruction}: per state {np.bincount(chosen, minlength=len(costs)).tolist()}, scene {scene}")
+            rows = [[c for _, c in row] for row in scene_costs(env, load_init_states(task))]
+        chosen = []
+        for k in range(0, len(rows), every):
+            chosen.append(first_near_best(rows[k]))  # the choice per state (grasps.choose_approach)
+            print(f"init {k}: approach {chosen[-1]}, costs {[round(c, 2) for c in rows[k]]}")
+        print(f"{task.instruction}: per state {np.bincount(chosen, minlength=len(rows[0])).tolist()}, "
+              f"scene {scene_choice(rows)}")
 
 
 if __name__ == "__main__":

@@ -6,13 +6,15 @@ from collections.abc import Iterator
 import numpy as np
 
 from actvla.demonstrator.controller import Motion, ScriptedDemonstrator
-from actvla.demonstrator.grasps import approach_costs, scene_choice
+from actvla.demonstrator.grasps import Approach, approach_costs, scene_choice
 from actvla.sim.env import LiberoEnv
 from actvla.sim.goal import parse_goal
 from actvla.sim.rollout import rollout
 from actvla.sim.suites import load_init_states
 from schemas.episode import Trajectory
 from schemas.suite import TaskSpec
+
+SCENE_SAMPLES = 50  # placements sampled (seeds 0..49) to choose the approach of a task without shipped states
 
 
 def collect(
@@ -50,17 +52,20 @@ def collect(
             env.close()
 
 
-SCENE_SAMPLES = 50  # placements sampled (seeds 0..49) to choose the approach of a task without shipped states
-
-
 def scene_approach(env: LiberoEnv, inits: np.ndarray | None) -> int | None:
     """The approach (index into grasps.approach_costs) the demonstrator takes in every scene of a
-    task: the lowest worst case over its shipped init states, or over SCENE_SAMPLES sampled
-    placements without them. None for a centre grasp. Resets `env` once per scene (~0.2 s each)."""
-    costs = []
+    task: the lowest worst case over its scenes (`scene_costs`). None for a centre grasp."""
+    costs = [[c for _, c in row] for row in scene_costs(env, inits)]
+    return scene_choice(costs) if costs[0] else None
+
+
+def scene_costs(env: LiberoEnv, inits: np.ndarray | None) -> list[list[tuple[Approach, float]]]:
+    """Every candidate approach with its cost, per scene of the task: its shipped init states, or
+    SCENE_SAMPLES sampled placements without them. Resets `env` once per scene (~0.2 s each)."""
+    rows = []
     for k, init in enumerate([None] * SCENE_SAMPLES if inits is None else inits):
         obs, _ = env.reset(k, init)
         demonstrator = ScriptedDemonstrator()
         demonstrator.reset(env, obs)
-        costs.append([c for _, c in approach_costs(*demonstrator.approach_inputs())])
-    return scene_choice(costs) if costs[0] else None
+        rows.append(approach_costs(*demonstrator.approach_inputs()))
+    return rows
