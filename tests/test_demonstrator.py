@@ -11,6 +11,7 @@ from actvla.sim.scene import Scene
 from actvla.sim.env import LiberoEnv
 from actvla.sim.rollout import rollout
 from actvla.sim.suites import load_init_states, load_suite
+from schemas.config import ActionNoise
 from schemas.episode import Verdict
 from reference_data import REFERENCE_OOD, needs_reference
 
@@ -156,3 +157,19 @@ def test_one_scene_gets_one_grasp_across_its_init_states():
             demonstrator.reset(env, obs)
             approaches.add(demonstrator.approach)
     assert len(approaches) == 1, approaches
+
+
+def test_under_noise_the_lowering_onto_the_target_only_goes_down():
+    """The labels of the last steps before the release (or the success) never point up. Aiming at a
+    point above the target, DART-perturbed demos overshot it and labelled the way back up, and a
+    policy cloned from both directions hovered with the bowl over the plate until the budget ran out."""
+    task = load_suite("libero_spatial").task("pick up the black bowl on the cookie box and place it on the plate")
+    init = load_init_states(task)
+    with LiberoEnv(task) as env:
+        for k in range(8):
+            traj = rollout(env, ScriptedDemonstrator(), seed=k, init_state=init[k], init_state_id=k,
+                           step_budget=task.step_budget, noise=ActionNoise(translation_std=0.15, hold_steps=5))
+            assert traj.success, (k, traj.reason)
+            closed = np.flatnonzero(traj.labels[:, 6] > 0)
+            lowering = traj.labels[closed[-1] - 4:closed[-1] + 1, 2]
+            assert (lowering <= 0.05).all(), (k, lowering.round(2))

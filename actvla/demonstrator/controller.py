@@ -8,7 +8,7 @@ shrinks with the horizontal error, so corners are cut instead of stopping above 
 every command is a deterministic function of the current state.
 
 Phases: reach (above the object, then down onto the grasp point) → close → carry (lift
-clear of everything on the way, move over the target, lower) → release → retreat.
+clear of everything on the way, move over the target, lower into contact) → release → retreat.
 """
 from __future__ import annotations
 
@@ -43,7 +43,10 @@ class Motion:
     funnel_slope: float = 3.0  # allowed height above a goal per metre of horizontal error
     approach_clearance: float = 0.04  # hand above the object's top before the final descent
     carry_clearance: float = 0.035  # object's bottom above every obstacle on the way
-    drop_height: float = 0.012  # object's bottom above the target surface at release
+    # the lowering aims the object's bottom this far below the target surface, so it ends in contact
+    # (release on touch or stall) rather than settling onto a point above it, where DART-noised demos
+    # label both up and down and a cloned policy hovers with the object
+    place_depth: float = 0.02
     grasp_tol: float = 0.005  # hand within this (xy) of the grasp point to close
     grasp_tol_z: float = 0.008
     place_tol: float = 0.01  # object within this (xy) of the target to lower the last bit
@@ -117,7 +120,7 @@ class ScriptedDemonstrator:
         """(spec, frame, place centre, obstacles, shoulder): what the approach is chosen from."""
         frame, box = self.scene.frame(self.goal.obj), self.scene.box(self.goal.obj)
         pick = grasp_point(self.spec, frame, CENTRE)
-        place = np.array([*self.target_xy, self._target_surface() + self.motion.drop_height + pick[2] - box.lo[2]])
+        place = np.array([*self.target_xy, self._target_surface() + pick[2] - box.lo[2]])
         obstacles = self.scene.geom_boxes(exclude={self.goal.obj})
         return self.spec, frame, place, obstacles, self.scene.robot_shoulder()
 
@@ -134,10 +137,11 @@ class ScriptedDemonstrator:
         s, g, m = self.scene, self.goal, self.motion
         box = s.box(g.obj)
         self.target_xy = s.pos(g.target)[:2]
-        self.release_bottom = self._target_surface() + m.drop_height
+        surface = self._target_surface()
+        self.release_bottom = surface - m.place_depth
         half_width = float(box.size[:2].max() / 2)
         obstacles = s.highest_along(box.center[:2], self.target_xy, half_width + 0.02, exclude={g.obj})
-        self.carry_bottom = max(obstacles, self.release_bottom) + m.carry_clearance
+        self.carry_bottom = max(obstacles, surface) + m.carry_clearance
         self.grip_offset = float(np.linalg.norm(box.center - hand))
         self.cleared = False
         self.lowest_bottom, self.stalled_steps = np.inf, 0  # progress of the final lowering
