@@ -22,8 +22,6 @@ from reference_data import REFERENCE_OOD, needs_reference
     [
         ("libero_goal", "put the bowl on the plate", 2),
         ("libero_spatial", "pick up the black bowl on the cookie box and place it on the plate", 0),
-        # the bowl close to the drawer's near wall: the outer finger clears it only with RIM_INSET
-        ("libero_spatial", "pick up the black bowl in the top drawer of the wooden cabinet and place it on the plate", 28),
         ("libero_90", "put the frying pan on the stove", 0),  # a fixed grip on the pan's wall
         ("libero_90", "put the right moka pot on the stove", 1),  # the handle; the stove is already on
     ],

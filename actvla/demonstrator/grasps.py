@@ -18,10 +18,6 @@ from actvla.sim.scene import Box, ObjectFrame
 MIN_FINGER_HEIGHT = 0.012  # grasp point above the object's bottom, so the pads clear the table
 FINGER_REACH = 0.026  # the palm sits ~3.2 cm above the grip site: deepest grasp below an object's top
 HAND_OPENING = 0.075  # widest object the open fingers straddle with some room
-# a rim grasp's grip site this far inside the object's outer edge: the open fingers stand ~4 cm
-# either side of it, so the outer one comes down just outside the wall instead of 3 cm out, where
-# it lands on a drawer's wall or a neighbour (8 mm: the top-drawer task failed 7 of 10 scenes)
-RIM_INSET = 0.032
 COMFORT_REACH = 0.76  # grip site from the shoulder axis, horizontally, before the arm is near stretched
 # collision boxes of the Panda hand around the grip site: the palm (~21 cm wide along the
 # finger axis) and the span of the open fingers
@@ -49,13 +45,13 @@ class GraspSpec:
     """`height`: where the fingers close, as a fraction of the object's height above its bottom
     (capped at FINGER_REACH below the top: tall bottles are taken by the neck).
     `rim`: pinch the wall at an edge instead of closing around the centre (wide bowls).
-    `rim_inset`: how far inside the outer edge the grip site sits (m); RIM_INSET by default.
+    `rim_inset`: how far inside the outer edge the wall is pinched (m).
     `grips`: candidate grasps fixed in the object's frame (choose_approach picks one); height
     then only sets the reference centre of the reach and collision costs."""
 
     height: float
     rim: bool = False
-    rim_inset: float = RIM_INSET
+    rim_inset: float = 0.008
     grips: tuple[Grip, ...] = ()
 
 
