@@ -144,6 +144,7 @@ class ScriptedDemonstrator:
         self.carry_bottom = max(obstacles, surface) + m.carry_clearance
         self.grip_offset = float(np.linalg.norm(box.center - hand))
         self.cleared = False
+        self.want_ceiling = np.inf  # the allowed height only ever shrinks (see _carry)
         self.lowest_bottom, self.stalled_steps = np.inf, 0  # progress of the final lowering
         self._enter(Phase.CARRY)
 
@@ -166,7 +167,11 @@ class ScriptedDemonstrator:
         # move sideways only once (nearly) clear of the obstacles, descend as the target comes close
         self.cleared = self.cleared or bottom > self.carry_bottom - 0.03
         lift_gate = 1.0 if self.cleared else float(np.clip(1.0 - (self.carry_bottom - bottom) / 0.03, 0.0, 1.0))
+        # a ratchet: a perturbed step that widens the horizontal error is corrected sideways, never by
+        # climbing back up the funnel, so the labels over the target only point down
         want_bottom = self.release_bottom + min(self.carry_bottom - self.release_bottom, m.funnel_slope * xy_err)
+        if self.cleared:
+            want_bottom = self.want_ceiling = min(self.want_ceiling, want_bottom)
         goal = hand.copy()
         goal[:2] += xy_err_vec * lift_gate
         goal[2] += want_bottom - bottom
