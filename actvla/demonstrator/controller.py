@@ -138,7 +138,7 @@ class ScriptedDemonstrator:
         box = s.box(g.obj)
         self.target_xy = s.pos(g.target)[:2]
         surface = self._target_surface()
-        self.release_bottom = surface - m.place_depth
+        self.aim_bottom = surface - m.place_depth  # where the lowering aims: below the surface, so it ends in contact
         half_width = float(box.size[:2].max() / 2)
         obstacles = s.highest_along(box.center[:2], self.target_xy, half_width + 0.02, exclude={g.obj})
         self.carry_bottom = max(obstacles, surface) + m.carry_clearance
@@ -169,7 +169,7 @@ class ScriptedDemonstrator:
         lift_gate = 1.0 if self.cleared else float(np.clip(1.0 - (self.carry_bottom - bottom) / 0.03, 0.0, 1.0))
         # a ratchet: a perturbed step that widens the horizontal error is corrected sideways, never by
         # climbing back up the funnel, so the labels over the target only point down
-        want_bottom = self.release_bottom + min(self.carry_bottom - self.release_bottom, m.funnel_slope * xy_err)
+        want_bottom = self.aim_bottom + min(self.carry_bottom - self.aim_bottom, m.funnel_slope * xy_err)
         if self.cleared:
             want_bottom = self.want_ceiling = min(self.want_ceiling, want_bottom)
         goal = hand.copy()
@@ -183,7 +183,8 @@ class ScriptedDemonstrator:
         else:
             self.lowest_bottom, self.stalled_steps = np.inf, 0
         stalled = self.stalled_steps >= m.stall_steps
-        if xy_err < m.place_tol and (bottom - self.release_bottom < 0.008 or touching or stalled):
+        # (a target without collision geometry under it, e.g. a bare site region, is never touched)
+        if xy_err < m.place_tol and (bottom - self.aim_bottom < 0.008 or touching or stalled):
             self._enter(Phase.RELEASE)
             self.hold = hand.copy()
         return goal, CLOSE

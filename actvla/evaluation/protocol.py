@@ -3,8 +3,9 @@
 Seed s, episode e runs with env seed `s · EPISODE_SPAN + e` (distinct for every pair, and
 also the torch seed of any policy noise) from the task's shipped init state
 `(s · episodes + e) mod N`, or, for tasks without init states (OOD / BDDL directories), from
-placements sampled at reset from that env seed. The 10 settle steps are done by `LiberoEnv.reset`; the budget is the
-suite's (goal 300, spatial 220) unless a preset overrides it; rollouts stop at success.
+placements sampled at reset from that env seed. The 10 settle steps are done by
+`LiberoEnv.reset`; the budget is the suite's (goal 300, spatial 220) unless a preset
+overrides it; rollouts stop at success.
 
 With LIBERO's 50 episodes per seed every seed runs all 50 states, as LIBERO does; a smaller
 preset gives each seed its own states (default: 0–9 and 10–19), so 2 × 10 episodes sample 20
