@@ -21,7 +21,7 @@ from pydantic import BaseModel
 from tqdm import tqdm
 
 from actvla.demonstrator import ScriptedDemonstrator, UnsupportedTaskError, parse_goal
-from actvla.demonstrator.collect import scene_approach
+from actvla.demonstrator.collect import scene_grasp
 from actvla.manifest import open_manifest
 from actvla.recording.staged import FrameCapture, record_staged
 from actvla.sim.env import LiberoEnv
@@ -152,7 +152,7 @@ def stage_demonstrations(
     n_init = None if init is None else len(init)
     order = attempt_order(n_init, cfg.tries_per_init)
     paths: list[Path] = []
-    env = approach = None
+    env = grasp = None
     bar = tqdm(total=cfg.episodes, initial=min(accepted, cfg.episodes), desc=task.instruction[:40],
                disable=not progress, leave=False)
     ok = None
@@ -170,8 +170,8 @@ def stage_demonstrations(
             else:
                 if env is None:
                     env = LiberoEnv(task)
-                    approach = scene_approach(env, init)
-                controller = ScriptedDemonstrator(approach=approach)
+                    grasp = scene_grasp(env, init, task.step_budget)
+                controller = ScriptedDemonstrator(grasp=grasp)
                 if not cfg.recording.cameras:  # state-only: keep the frames, so recording need not replay
                     controller = FrameCapture(controller, env)
                 traj = rollout(

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from actvla.demonstrator import ScriptedDemonstrator, UnsupportedTaskError, collect, parse_goal
-from actvla.demonstrator.grasps import GRASPS, HAND_OPENING, grasp_point, grip_approach
+from actvla.demonstrator.grasps import GRASPS, HAND_OPENING, RIM_INSETS, SceneGrasp, grasp_point, grip_approach
 from actvla.sim.scene import Scene
 from actvla.sim.env import LiberoEnv
 from actvla.sim.rollout import rollout
@@ -136,10 +136,31 @@ def test_the_scene_approach_is_one_grasp_where_a_choice_per_state_switches():
         for k in (0, 4, 33):  # 4 and 33 block the robot-side rim
             for chosen, approach in ((per_state, None), (fixed, scene)):
                 obs, _ = env.reset(k, init[k])
-                demonstrator = ScriptedDemonstrator(approach=approach)
+                demonstrator = ScriptedDemonstrator(grasp=SceneGrasp(approach))
                 demonstrator.reset(env, obs)
                 chosen.add(demonstrator.approach)
     assert len(per_state) > 1 and len(fixed) == 1, (per_state, fixed)
+
+
+def test_the_rim_inset_is_the_one_the_simulator_accepts_by_trial():
+    """The bowl in the top drawer: pinched 8 mm inside the rim, the outer finger lands on the
+    drawer's near wall in some scenes and the bowl is never lifted; the trial takes the deeper
+    inset there. The bowl on the table keeps the first one (a deeper pinch misses on a grate)."""
+    from actvla.demonstrator.collect import scene_grasp
+
+    drawer = load_suite("libero_spatial").task(
+        "pick up the black bowl in the top drawer of the wooden cabinet and place it on the plate")
+    init = load_init_states(drawer)
+    with LiberoEnv(drawer) as env:
+        chosen = scene_grasp(env, init, drawer.step_budget)
+        assert chosen.rim_inset == RIM_INSETS[1], chosen
+        for grasp, lifted in ((SceneGrasp(chosen.approach, RIM_INSETS[0]), False), (chosen, True)):
+            traj = rollout(env, ScriptedDemonstrator(grasp=grasp), seed=2, init_state=init[2], init_state_id=2,
+                           step_budget=drawer.step_budget)
+            assert traj.success == lifted, (grasp, traj.reason)
+    table = load_suite("libero_goal").task("put the bowl on the plate")
+    with LiberoEnv(table) as env:
+        assert scene_grasp(env, load_init_states(table), table.step_budget).rim_inset == RIM_INSETS[0]
 
 
 def test_one_scene_gets_one_grasp_across_its_init_states():

@@ -6,7 +6,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from actvla.demonstrator.controller import Motion, ScriptedDemonstrator
-from actvla.demonstrator.grasps import Approach, approach_costs, scene_choice
+from actvla.demonstrator.grasps import RIM_INSETS, Approach, SceneGrasp, approach_costs, scene_choice
 from actvla.sim.env import LiberoEnv
 from actvla.sim.goal import parse_goal
 from actvla.sim.rollout import rollout
@@ -15,6 +15,7 @@ from schemas.episode import Trajectory
 from schemas.suite import TaskSpec
 
 SCENE_SAMPLES = 50  # placements sampled (seeds 0..49) to choose the approach of a task without shipped states
+TRIAL_SCENES = 8  # scripted trials per rim inset (collect.scene_grasp): its first scenes, seeds 0..7
 
 
 def collect(
@@ -25,7 +26,7 @@ def collect(
     Episode k uses seed `seed0 + k` and the task's shipped init state k (cycling when n
     exceeds them; `init_state_id` says which); tasks without shipped states sample placements at
     reset from the seed (`init_state_id` -1). Every episode takes the task's approach
-    (`scene_approach`). Raises UnsupportedTaskError before any rollout when the
+    (`scene_grasp`). Raises UnsupportedTaskError before any rollout when the
     goal is not a pick-and-place the demonstrator performs.
     """
     if n < 0:
@@ -35,13 +36,13 @@ def collect(
     env = env or LiberoEnv(task)
     try:
         parse_goal(env.inner, task.instruction)
-        approach = scene_approach(env, inits)
+        grasp = scene_grasp(env, inits, task.step_budget)
         for k in range(n):
             init_id = -1 if inits is None else k % len(inits)
             init = None if inits is None else inits[init_id]
             yield rollout(
                 env,
-                ScriptedDemonstrator(motion, approach),
+                ScriptedDemonstrator(motion, grasp),
                 seed=seed0 + k,
                 init_state=init,
                 init_state_id=init_id,
@@ -50,6 +51,38 @@ def collect(
     finally:
         if own_env:
             env.close()
+
+
+def scene_grasp(env: LiberoEnv, inits: np.ndarray | None, step_budget: int) -> SceneGrasp:
+    """The grasp every demonstration of a task takes: the approach by cost (`scene_approach`), then
+    for a rim grasp the inset by trial. The scripted demonstrator runs on the task's first
+    TRIAL_SCENES scenes with each of RIM_INSETS in turn; the first to succeed in all of them is
+    kept, else the one that succeeded most (ties to the earlier). The simulator decides because
+    the collision boxes cannot: whether a finger lands on a drawer's wall or a grate's bar
+    depends on contact they do not model. Trials run without execution noise even when the
+    recording adds it: they judge the grasp, not the draws (under DART noise an 8-scene count
+    flips between insets that succeed alike without it)."""
+    approach = scene_approach(env, inits)
+    obs, _ = env.reset(0, None if inits is None else inits[0])
+    probe = ScriptedDemonstrator(grasp=SceneGrasp(approach))
+    probe.reset(env, obs)
+    if not probe.spec.rim or probe.spec.grips:
+        return SceneGrasp(approach)
+    best, best_wins = SceneGrasp(approach), -1
+    for inset in RIM_INSETS:
+        grasp = SceneGrasp(approach, inset)
+        wins = 0
+        for k in range(TRIAL_SCENES):
+            init_id = -1 if inits is None else k % len(inits)
+            init = None if inits is None else inits[init_id]
+            trial = rollout(env, ScriptedDemonstrator(grasp=grasp), seed=k, init_state=init, init_state_id=init_id,
+                            step_budget=step_budget)
+            wins += trial.success
+        if wins == TRIAL_SCENES:
+            return grasp
+        if wins > best_wins:
+            best, best_wins = grasp, wins
+    return best
 
 
 def scene_approach(env: LiberoEnv, inits: np.ndarray | None) -> int | None:

@@ -12,12 +12,14 @@ clear of everything on the way, move over the target, lower into contact) → re
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import StrEnum
 
 import numpy as np
 
-from actvla.demonstrator.grasps import CENTRE, Approach, GraspSpec, approach_costs, choose_approach, grasp_point, grasp_spec
+from actvla.demonstrator.grasps import (
+    CENTRE, Approach, GraspSpec, SceneGrasp, approach_costs, choose_approach, grasp_point, grasp_spec,
+)
 from actvla.sim.goal import PickPlaceGoal, parse_goal
 from actvla.sim.scene import Scene
 
@@ -62,14 +64,14 @@ class Motion:
 class ScriptedDemonstrator:
     """Controller protocol (`reset`, `act`, `gave_up`) for single pick-and-place goals.
 
-    `approach`: the index of the candidate approach (rim or fixed grip, see grasps.approach_costs)
-    to take whatever the state, the scene's choice (`actvla.demonstrator.collect.scene_approach`);
-    None chooses per state.
+    `grasp`: the scene's grasp (`actvla.demonstrator.collect.scene_grasp`), taken whatever the
+    state: the candidate approach (rim or fixed grip, see grasps.approach_costs; None chooses per
+    state) and the rim inset (None keeps the object's spec).
     """
 
-    def __init__(self, motion: Motion = Motion(), approach: int | None = None):
+    def __init__(self, motion: Motion = Motion(), grasp: SceneGrasp = SceneGrasp()):
         self.motion = motion
-        self.scene_approach = approach
+        self.scene_grasp = grasp
         self.gave_up = ""
 
     # -- protocol ------------------------------------------------------------------------------
@@ -79,6 +81,8 @@ class ScriptedDemonstrator:
         self.goal: PickPlaceGoal = parse_goal(env.inner, env.task.instruction)
         box = self.scene.box(self.goal.obj)
         self.spec: GraspSpec = grasp_spec(self.scene.category(self.goal.obj), box)
+        if self.scene_grasp.rim_inset is not None:
+            self.spec = replace(self.spec, rim_inset=self.scene_grasp.rim_inset)
         self.target_xy = self.scene.pos(self.goal.target)[:2]
         self.approach = self._choose_approach()
         self.hand_rot_goal = _yaw_mat(self.approach.yaw) @ _quat_xyzw_to_mat(obs["robot0_eef_quat"])
@@ -112,9 +116,9 @@ class ScriptedDemonstrator:
     def _choose_approach(self) -> Approach:
         """The scene's approach, else the rim where the wide hand stays clear of neighbours and within easy reach."""
         inputs = self.approach_inputs()
-        if self.scene_approach is None:
+        if self.scene_grasp.approach is None:
             return choose_approach(*inputs)
-        return approach_costs(*inputs)[self.scene_approach][0]
+        return approach_costs(*inputs)[self.scene_grasp.approach][0]
 
     def approach_inputs(self) -> tuple:
         """(spec, frame, place centre, obstacles, shoulder): what the approach is chosen from."""

@@ -25,6 +25,11 @@ HAND_BOXES = (
     (np.array([-0.035, -0.105, 0.024]), np.array([0.035, 0.105, 0.126])),
     (np.array([-0.012, -0.07, -0.015]), np.array([0.012, 0.07, 0.05])),
 )
+# how far inside the outer edge a rim grasp pinches the wall (m), tried in this order per task
+# (collect.scene_grasp): 8 mm holds a bowl on a flat surface or a stove grate, where a deeper pinch
+# pushes the far finger onto the rim and misses; in a drawer the outer finger lands on the drawer's
+# near wall at 8 mm, and only 32 mm (the bowl slides onto the far finger) lifts it
+RIM_INSETS = (0.008, 0.032)
 # approach costs this close to the lowest count as a tie (2 cm of overreach, 20 cm³ of overlap of
 # the hand boxes above): taking the first candidate then keeps one grasp per scene, where an exact
 # argmin flips between opposite rims on sub-millimetre differences and makes the demonstrations bimodal
@@ -45,13 +50,14 @@ class GraspSpec:
     """`height`: where the fingers close, as a fraction of the object's height above its bottom
     (capped at FINGER_REACH below the top: tall bottles are taken by the neck).
     `rim`: pinch the wall at an edge instead of closing around the centre (wide bowls).
-    `rim_inset`: how far inside the outer edge the wall is pinched (m).
+    `rim_inset`: how far inside the outer edge the wall is pinched (m); a task's demonstrations
+    may take another of RIM_INSETS (SceneGrasp).
     `grips`: candidate grasps fixed in the object's frame (choose_approach picks one); height
     then only sets the reference centre of the reach and collision costs."""
 
     height: float
     rim: bool = False
-    rim_inset: float = 0.008
+    rim_inset: float = RIM_INSETS[0]
     grips: tuple[Grip, ...] = ()
 
 
@@ -96,6 +102,15 @@ class Approach:
     direction: tuple[float, float]
     yaw: float
     grip: Grip | None = None
+
+
+@dataclass(frozen=True)
+class SceneGrasp:
+    """The grasp every demonstration of a task takes (collect.scene_grasp): `approach`, the index
+    into approach_costs' candidates (None: chosen per state), and `rim_inset` (None: the spec's)."""
+
+    approach: int | None = None
+    rim_inset: float | None = None
 
 
 CENTRE = Approach((0.0, 0.0), 0.0)
