@@ -38,8 +38,7 @@ def collect(
         parse_goal(env.inner, task.instruction)
         grasp = scene_grasp(env, inits, task.step_budget)
         for k in range(n):
-            init_id = -1 if inits is None else k % len(inits)
-            init = None if inits is None else inits[init_id]
+            init_id, init = scene_of(inits, k)
             yield rollout(
                 env,
                 ScriptedDemonstrator(motion, grasp),
@@ -51,6 +50,13 @@ def collect(
     finally:
         if own_env:
             env.close()
+
+
+def scene_of(inits: np.ndarray | None, k: int) -> tuple[int, np.ndarray | None]:
+    """(init_state_id, init state) of episode k: shipped state k, cycling; (-1, None) samples placements."""
+    if inits is None:
+        return -1, None
+    return k % len(inits), inits[k % len(inits)]
 
 
 def scene_grasp(env: LiberoEnv, inits: np.ndarray | None, step_budget: int) -> SceneGrasp:
@@ -73,8 +79,7 @@ def scene_grasp(env: LiberoEnv, inits: np.ndarray | None, step_budget: int) -> S
         grasp = SceneGrasp(approach, inset)
         wins = 0
         for k in range(TRIAL_SCENES):
-            init_id = -1 if inits is None else k % len(inits)
-            init = None if inits is None else inits[init_id]
+            init_id, init = scene_of(inits, k)
             trial = rollout(env, ScriptedDemonstrator(grasp=grasp), seed=k, init_state=init, init_state_id=init_id,
                             step_budget=step_budget)
             wins += trial.success

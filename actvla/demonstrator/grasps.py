@@ -26,9 +26,9 @@ HAND_BOXES = (
     (np.array([-0.012, -0.07, -0.015]), np.array([0.012, 0.07, 0.05])),
 )
 # how far inside the outer edge a rim grasp pinches the wall (m), tried in this order per task
-# (collect.scene_grasp): 8 mm holds a bowl on a flat surface or a stove grate, where a deeper pinch
-# pushes the far finger onto the rim and misses; in a drawer the outer finger lands on the drawer's
-# near wall at 8 mm, and only 32 mm (the bowl slides onto the far finger) lifts it
+# (collect.scene_grasp): 8 mm lifts the bowl off the stove's grate, where 32 mm missed every grasp;
+# in the top drawer the outer finger lands on the drawer's near wall at 8 mm, and 32 mm lifts it
+# (the bowl slides onto the far finger; docs/results.md §10-11)
 RIM_INSETS = (0.008, 0.032)
 # approach costs this close to the lowest count as a tie (2 cm of overreach, 20 cm³ of overlap of
 # the hand boxes above): taking the first candidate then keeps one grasp per scene, where an exact
