@@ -5,7 +5,7 @@ whether the in-distribution target holds (every evaluated libero_goal / libero_s
 >= 90%). The headline's docs/results.json is bench/headline.py's own output; this file sits
 beside it so that neither overwrites the other.
 
-    .venv/bin/python bench/policy_results.py WORKSPACE CHECKPOINT_ID:PRESET [...] \
+    .venv/bin/python bench/policy_results.py WORKSPACE:CHECKPOINT_ID:PRESET [...] \
         --evaluated-with "the evaluate commands, verbatim"
 """
 from __future__ import annotations
@@ -56,16 +56,16 @@ def checkpoint_results(workspace: Path, checkpoint_id: str, preset: str) -> dict
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("workspace", type=Path)
-    parser.add_argument("evaluations", nargs="+", metavar="CHECKPOINT_ID:PRESET")
+    parser.add_argument("evaluations", nargs="+", metavar="WORKSPACE:CHECKPOINT_ID:PRESET")
     parser.add_argument("--evaluated-with", action="append", default=[], help="an evaluate command (repeatable)")
     args = parser.parse_args()
     results: dict[str, list[dict]] = defaultdict(list)
     for spec in args.evaluations:
-        checkpoint_id, sep, preset = spec.rpartition(":")
-        if not sep:
-            raise SystemExit(f"{spec!r}: expected CHECKPOINT_ID:PRESET, e.g. dart6k-lc-seed0-e129e7af1b:paper1")
-        results[checkpoint_id].append(checkpoint_results(args.workspace, checkpoint_id, preset))
+        parts = spec.rsplit(":", 2)
+        if len(parts) != 3:
+            raise SystemExit(f"{spec!r}: expected WORKSPACE:CHECKPOINT_ID:PRESET, e.g. ws:dart6k-lc-seed0-e129e7af1b:paper1")
+        workspace, checkpoint_id, preset = parts
+        results[checkpoint_id].append({"workspace": workspace, **checkpoint_results(Path(workspace), checkpoint_id, preset)})
     doc = {
         "command": this_command(),
         "evaluated_with": args.evaluated_with,
