@@ -154,10 +154,10 @@ def test_the_rim_inset_is_the_one_the_simulator_accepts_by_trial():
     with LiberoEnv(drawer) as env:
         chosen = scene_grasp(env, init, drawer.step_budget)
         assert chosen.rim_inset == RIM_INSETS[1], chosen
-        for grasp, lifted in ((SceneGrasp(chosen.approach, RIM_INSETS[0]), False), (chosen, True)):
+        for grasp, succeeds in ((SceneGrasp(chosen.approach, RIM_INSETS[0]), False), (chosen, True)):
             traj = rollout(env, ScriptedDemonstrator(grasp=grasp), seed=2, init_state=init[2], init_state_id=2,
                            step_budget=drawer.step_budget)
-            assert traj.success == lifted, (grasp, traj.reason)
+            assert traj.success == succeeds, (grasp, traj.reason)
     table = load_suite("libero_goal").task("put the bowl on the plate")
     with LiberoEnv(table) as env:
         assert scene_grasp(env, load_init_states(table), table.step_budget).rim_inset == RIM_INSETS[0]
