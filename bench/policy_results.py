@@ -21,8 +21,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from actvla.evaluation.results import average, suite_results  # noqa: E402
 from actvla.manifest.db import open_manifest  # noqa: E402
+from actvla.files import write_atomic  # noqa: E402
 from actvla.manifest.evaluations import list_evaluations  # noqa: E402
-from bench.results import _atomic_write, machine, this_command  # noqa: E402
+from bench.results import machine, this_command  # noqa: E402
 
 OUT = Path(__file__).resolve().parent.parent / "docs" / "results-policy.json"
 IN_DISTRIBUTION = ("libero_goal", "libero_spatial")
@@ -73,7 +74,7 @@ def main() -> None:
         "machine": machine(),
         "checkpoints": results,
     }
-    _atomic_write(OUT, json.dumps(doc, indent=2) + "\n")
+    write_atomic(OUT, json.dumps(doc, indent=2) + "\n")
     print(f"wrote {OUT}")
 
 

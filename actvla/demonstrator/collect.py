@@ -69,7 +69,7 @@ def scene_grasp(env: LiberoEnv, inits: np.ndarray | None, step_budget: int) -> S
     recording adds it: they judge the grasp, not the draws (under DART noise an 8-scene count
     flips between insets that succeed alike without it)."""
     approach = scene_approach(env, inits)
-    obs, _ = env.reset(0, None if inits is None else inits[0])
+    obs, _ = env.reset(0, scene_of(inits, 0)[1])
     probe = ScriptedDemonstrator(grasp=SceneGrasp(approach))
     probe.reset(env, obs)
     if not probe.spec.rim or probe.spec.grips:
