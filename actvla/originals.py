@@ -21,7 +21,7 @@ from pydantic import BaseModel
 from tqdm import tqdm
 
 from actvla.demonstrator import ScriptedDemonstrator, UnsupportedTaskError, parse_goal
-from actvla.demonstrator.collect import scene_grasp
+from actvla.demonstrator.collect import task_grasp
 from actvla.manifest import open_manifest
 from actvla.recording.staged import FrameCapture, record_staged
 from actvla.sim.env import LiberoEnv
@@ -170,7 +170,7 @@ def stage_demonstrations(
             else:
                 if env is None:
                     env = LiberoEnv(task)
-                    grasp = scene_grasp(env, init, task.step_budget)
+                    grasp = task_grasp(env, task)
                 controller = ScriptedDemonstrator(grasp=grasp)
                 if not cfg.recording.cameras:  # state-only: keep the frames, so recording need not replay
                     controller = FrameCapture(controller, env)

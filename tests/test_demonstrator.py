@@ -163,6 +163,19 @@ def test_the_rim_inset_is_the_one_the_simulator_accepts_by_trial():
         assert scene_grasp(env, load_init_states(table), table.step_budget).rim_inset == RIM_INSETS[0]
 
 
+def test_sampled_placements_take_the_grasp_of_the_shipped_scenes():
+    """Next to the plate: judged on sampled placements the cheapest rim is another than on the
+    shipped scenes, so demos recorded from both would grasp the bowl two ways (the bimodal clone
+    of results §8). Every demonstration of a task takes the grasp of its shipped scenes."""
+    from actvla.demonstrator.collect import scene_grasp, task_grasp
+
+    task = load_suite("libero_spatial").task("pick up the black bowl next to the plate and place it on the plate")
+    with LiberoEnv(task) as env:
+        shipped = scene_grasp(env, load_init_states(task), task.step_budget)
+        assert scene_grasp(env, None, task.step_budget).approach != shipped.approach
+        assert task_grasp(env, task) == shipped
+
+
 def test_one_scene_gets_one_grasp_across_its_init_states():
     """The bowl on the stove: an exact argmin picked three different rims over its shipped init
     states, and a policy cloned from those demos missed the grasp in half its episodes."""

@@ -36,7 +36,7 @@ def collect(
     env = env or LiberoEnv(task)
     try:
         parse_goal(env.inner, task.instruction)
-        grasp = scene_grasp(env, inits, task.step_budget)
+        grasp = task_grasp(env, task)
         for k in range(n):
             init_id, init = scene_of(inits, k)
             yield rollout(
@@ -57,6 +57,13 @@ def scene_of(inits: np.ndarray | None, k: int) -> tuple[int, np.ndarray | None]:
     if inits is None:
         return -1, None
     return k % len(inits), inits[k % len(inits)]
+
+
+def task_grasp(env: LiberoEnv, task: TaskSpec) -> SceneGrasp:
+    """The grasp of every demonstration of `task`: judged on its shipped scenes when it has them,
+    whatever placements a recording starts from, so that demos from sampled and shipped scenes
+    take one grasp, not two (a bimodal clone, results §8); else on sampled placements."""
+    return scene_grasp(env, load_init_states(task), task.step_budget)
 
 
 def scene_grasp(env: LiberoEnv, inits: np.ndarray | None, step_budget: int) -> SceneGrasp:
