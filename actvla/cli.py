@@ -71,6 +71,9 @@ def _parser() -> argparse.ArgumentParser:
     sy.add_argument("--checkpoint", type=Path, help="checkpoint directory; default: the newest in the manifest")
     sy.add_argument("--mode", choices=("add", "replace"), default="add")
     sy.add_argument("--lam", type=int, help="λ in policy queries for every composition; default: declared or searched")
+    sy.add_argument("--layer", dest="layers", type=int, action="append", default=None,
+                    help="steered layer (repeatable; 0 = the text embeddings); default: every layer but the first")
+    sy.add_argument("--scale", type=float, default=1.0, help="factor on the steering delta (mode add)")
     sy.add_argument("--max-attempts", type=int, default=400, help="attempt budget per composition")
     sy.add_argument("--workers", type=int, default=2)
     sy.add_argument("--no-cameras", action="store_true", help="record state-only episodes (for state-only originals)")
@@ -171,8 +174,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         from schemas.synthesis import SynthesisConfig
 
         recording = RecordingConfig(cameras=()) if args.no_cameras else RecordingConfig()
-        cfg = SynthesisConfig(mode=args.mode, lam=args.lam, max_attempts=args.max_attempts, workers=args.workers,
-                              recording=recording)
+        cfg = SynthesisConfig(mode=args.mode, scale=args.scale, layers=args.layers, lam=args.lam,
+                              max_attempts=args.max_attempts, workers=args.workers, recording=recording)
         suites = [composed_suite_name(args.workspace, s) for s in args.ood_suite]
         checkpoint = args.checkpoint or newest_checkpoint(args.workspace)
         report = synthesize(args.workspace, checkpoint, suites, cfg, tasks=args.task)
