@@ -85,6 +85,12 @@ class TrainPreset(BaseModel):
     loss: Literal["l1", "l2"] = "l1"
     obs_noise_std: float = Field(0.01, ge=0, description="Gaussian noise on normalised observations (robustness)")
     gripper_loss_weight: float = Field(1.0, ge=0, description="weight of the gripper cross-entropy (gripper='classify')")
+    scene_shift_m: float = Field(
+        0.0, ge=0,
+        description="move each training frame's hand and objects together by a uniform xy offset of up to this many "
+        "metres: relative geometry and action labels are unchanged, absolute positions stop predicting the action, "
+        "so the clone reaches for the object where it is, not where the task's object usually is; 0 = off",
+    )
     model: ModelConfig = ModelConfig()
 
 

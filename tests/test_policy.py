@@ -134,6 +134,11 @@ def test_trained_policy_follows_the_instruction(learned):
     assert median_cosine_to_named_object(policy) > 0.8
 
 
+def test_training_with_scene_shifts_still_follows_the_instruction(workspace, roots):
+    shifted = LEARN.model_copy(update={"name": "learn-shift", "scene_shift_m": 0.1})
+    assert median_cosine_to_named_object(load_policy(train(workspace, roots, shifted, seed=0, progress=False).path)) > 0.8
+
+
 def test_minilm_text_encoder_trains_follows_the_instruction_and_refuses_long_text(workspace, roots):
     minilm = LEARN.model_copy(update={
         "name": "learn-minilm", "model": LEARN.model.model_copy(update={"text_encoder": "minilm", "max_text_len": 8}),
@@ -285,6 +290,26 @@ def test_fourier_position_features_resolve_centimetres_and_are_zero_for_absent_o
     obs = policy.featurizer.observation(frame(eef, poses, SCENE_B, "reach the plate"))
     assert obs["objects"].shape == (1, len(SCENE_B), object_feature_count(4))
     assert not obs["object_mask"][0, 1] and float(obs["objects"][0, 1].abs().sum()) == 0.0
+
+
+def test_a_scene_shift_in_feature_space_is_the_featurized_moved_scene():
+    """Training's scene_shift_m moves hand and objects in the precomputed features: it must give what
+    featurizing the moved poses gives, and leave the hand-relative features as they were."""
+    base = untrained("text").config
+    policy = ActVlaPolicy(base.model_copy(update={"model": base.model.model_copy(update={"position_bands": 6})}))
+    eef, poses = random_scene(np.random.default_rng(2), SCENE_B)
+    poses[1] = 0.0  # absent: stays all zeros
+    delta = np.array([0.037, -0.052, 0.0], np.float32)
+    moved = poses.copy()
+    moved[[0, 2, 3], :3] += delta
+    f = policy.featurizer
+    here = f.observation(frame(eef, poses, SCENE_B, "reach the plate"))
+    there = f.observation(frame(eef + delta, moved, SCENE_B, "reach the plate"))
+    shifted = f.shifted(here, torch.from_numpy(delta)[None])
+    for key in ("proprio", "objects"):
+        assert torch.allclose(shifted[key], there[key], atol=1e-4), key
+        assert not torch.allclose(shifted[key], here[key], atol=1e-3), key
+    assert torch.equal(shifted["objects"][..., 7:10], here["objects"][..., 7:10])  # relative to the hand
 
 
 def test_gripper_is_a_logit_trained_by_cross_entropy_and_executed_as_open_or_close():

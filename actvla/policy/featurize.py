@@ -78,6 +78,26 @@ class Featurizer:
         self._pos = (np.asarray(s.object_pos_mean, np.float32), np.asarray(s.object_pos_std, np.float32))
         self._action = (np.asarray(s.action_mean, np.float32), np.asarray(s.action_std, np.float32))
 
+    def shifted(self, inputs: Mapping[str, torch.Tensor], delta: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The observation tensors of the same scenes moved by `delta` (B, 3) metres, hand and objects
+        together: what `observation` gives for the moved poses, computed from the features. Positions
+        relative to the hand are unchanged, so the delta actions that label a frame still hold."""
+        bands = self.config.model.position_bands
+        out = dict(inputs)
+        step = torch.from_numpy(self._proprio[1][:3])
+        out["proprio"] = torch.cat([inputs["proprio"][:, :3] + delta / step, inputs["proprio"][:, 3:]], dim=-1)
+        objects = inputs["objects"].clone()
+        objects[..., :3] += (delta / torch.from_numpy(self._pos[1]))[:, None, :]
+        if bands:  # sin/cos of the three absolute coordinates, [sin f_1..f_B, cos f_1..f_B] per coordinate
+            fourier = objects[..., BASE_OBJECT_FEATURES:BASE_OBJECT_FEATURES + 6 * bands].unflatten(-1, (3, 2, bands))
+            freqs = 2.0 ** torch.arange(1, bands + 1, dtype=torch.float32)
+            phase = 2 * torch.pi * delta[:, None, :, None] * freqs  # (B, 1, 3, bands)
+            sin, cos = fourier[..., 0, :], fourier[..., 1, :]
+            moved = torch.stack([sin * phase.cos() + cos * phase.sin(), cos * phase.cos() - sin * phase.sin()], dim=-2)
+            objects[..., BASE_OBJECT_FEATURES:BASE_OBJECT_FEATURES + 6 * bands] = moved.flatten(-3)
+        out["objects"] = objects * inputs["object_mask"][..., None]
+        return out
+
     def instructions(self, tasks: Sequence[str]) -> dict[str, torch.Tensor]:
         """Text inputs per task: 'text' ids or 'text_emb' states, and 'text_mask' (which slots are filled)."""
         return self.text.instructions(tasks)

@@ -132,6 +132,7 @@ class TrainingTensors:
     """
 
     def __init__(self, featurizer: Featurizer, datasets: list[DatasetFrames], chunk_len: int):
+        self.featurizer = featurizer
         n_max = max(len(d.instances) for d in datasets)
         frames, texts, identities = [], [], []
         text_row, dataset_row = [], []
@@ -253,6 +254,9 @@ def fit(
     for step in bar:
         idx = torch.randint(len(data), (preset.batch_size,), generator=gen)
         inputs, target, valid = data.batch(idx)
+        if preset.scene_shift_m > 0:
+            delta = (2 * torch.rand(len(idx), 3, generator=gen) - 1) * preset.scene_shift_m
+            inputs = data.featurizer.shifted(inputs, delta * torch.tensor([1.0, 1.0, 0.0]))
         if preset.obs_noise_std > 0:
             for key in ("proprio", "objects"):
                 inputs[key] = inputs[key] + preset.obs_noise_std * torch.randn(inputs[key].shape, generator=gen)
