@@ -88,8 +88,8 @@ class TrainPreset(BaseModel):
     scene_shift_m: float = Field(
         0.0, ge=0,
         description="move each training frame's hand and objects together by a uniform xy offset of up to this many "
-        "metres: relative geometry and action labels are unchanged, absolute positions stop predicting the action, "
-        "so the clone reaches for the object where it is, not where the task's object usually is; 0 = off",
+        "metres: relative geometry and action labels are unchanged, absolute positions stop predicting the action "
+        "(joint positions are not shifted); a probe, measured in docs/results.md §12; 0 = off",
     )
     model: ModelConfig = ModelConfig()
 

@@ -84,8 +84,8 @@ class Featurizer:
         relative to the hand are unchanged, so the delta actions that label a frame still hold."""
         bands = self.config.model.position_bands
         out = dict(inputs)
-        step = torch.from_numpy(self._proprio[1][:3])
-        out["proprio"] = torch.cat([inputs["proprio"][:, :3] + delta / step, inputs["proprio"][:, 3:]], dim=-1)
+        eef_std = torch.from_numpy(self._proprio[1][:3])
+        out["proprio"] = torch.cat([inputs["proprio"][:, :3] + delta / eef_std, inputs["proprio"][:, 3:]], dim=-1)
         objects = inputs["objects"].clone()
         objects[..., :3] += (delta / torch.from_numpy(self._pos[1]))[:, None, :]
         if bands:  # sin/cos of the three absolute coordinates, [sin f_1..f_B, cos f_1..f_B] per coordinate
