@@ -20,8 +20,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from actvla.evaluation.results import average, suite_results  # noqa: E402
-from actvla.manifest.db import open_manifest  # noqa: E402
 from actvla.files import write_atomic  # noqa: E402
+from actvla.manifest.db import open_manifest  # noqa: E402
 from actvla.manifest.evaluations import list_evaluations  # noqa: E402
 from bench.results import machine, this_command  # noqa: E402
 

@@ -36,7 +36,7 @@ def collect(
     env = env or LiberoEnv(task)
     try:
         parse_goal(env.inner, task.instruction)
-        grasp = task_grasp(env, task)
+        grasp = scene_grasp(env, inits, task.step_budget)  # = task_grasp: these are its scenes
         for k in range(n):
             init_id, init = scene_of(inits, k)
             yield rollout(

@@ -28,12 +28,16 @@ def object_feature_count(bands: int) -> int:
     return BASE_OBJECT_FEATURES + 12 * bands
 
 
+def band_frequencies(bands: int) -> np.ndarray:
+    """The Fourier bands' frequencies: 2, 4, ... 2^bands cycles per metre."""
+    return 2.0 ** np.arange(1, bands + 1, dtype=np.float32)
+
+
 def fourier_features(positions: np.ndarray, bands: int) -> np.ndarray:
-    """sin/cos of 2π·f·x for f = 2, 4, ... 2^bands cycles per metre; (..., P) metres -> (..., 2·P·bands)."""
+    """sin/cos of 2π·f·x for f in band_frequencies; (..., P) metres -> (..., 2·P·bands)."""
     if bands == 0:
         return positions[..., :0]
-    freqs = 2.0 ** np.arange(1, bands + 1, dtype=np.float32)
-    angles = 2 * np.pi * positions[..., :, None] * freqs
+    angles = 2 * np.pi * positions[..., :, None] * band_frequencies(bands)
     return np.concatenate([np.sin(angles), np.cos(angles)], axis=-1).reshape(*positions.shape[:-1], -1)
 
 
@@ -90,7 +94,7 @@ class Featurizer:
         objects[..., :3] += (delta / torch.from_numpy(self._pos[1]))[:, None, :]
         if bands:  # sin/cos of the three absolute coordinates, [sin f_1..f_B, cos f_1..f_B] per coordinate
             fourier = objects[..., BASE_OBJECT_FEATURES:BASE_OBJECT_FEATURES + 6 * bands].unflatten(-1, (3, 2, bands))
-            freqs = 2.0 ** torch.arange(1, bands + 1, dtype=torch.float32)
+            freqs = torch.from_numpy(band_frequencies(bands))
             phase = 2 * torch.pi * delta[:, None, :, None] * freqs  # (B, 1, 3, bands)
             sin, cos = fourier[..., 0, :], fourier[..., 1, :]
             moved = torch.stack([sin * phase.cos() + cos * phase.sin(), cos * phase.cos() - sin * phase.sin()], dim=-2)
