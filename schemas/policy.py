@@ -41,6 +41,13 @@ class ModelConfig(BaseModel):
         "state", description="'state': object-pose + proprio tokens (CPU); 'image': adds camera patch tokens"
     )
     use_joint_pos: bool = True
+    positions: Literal["absolute", "hand"] = Field(
+        "absolute",
+        description="'absolute': object tokens carry their table position and their position relative to the "
+        "hand, the proprio token the hand's position; 'hand': only positions relative to the hand (the hand's "
+        "own position and the joint positions left out), so the policy cannot key an action on where a scene "
+        "lies, only on where things are from the hand (docs/results.md §13)",
+    )
     position_bands: int = Field(
         6, ge=0, le=12,
         description="Fourier bands (2, 4, 8, ... cycles per metre) added to each object token's absolute and "
@@ -67,6 +74,9 @@ class ModelConfig(BaseModel):
             raise ValueError(f"d_model={self.d_model} must be divisible by n_heads={self.n_heads}")
         if self.n_execute > self.chunk_len:
             raise ValueError(f"n_execute={self.n_execute} cannot exceed chunk_len={self.chunk_len}")
+        if self.positions == "hand" and self.use_joint_pos:
+            raise ValueError("positions='hand' hides where the hand is, and joint positions tell it: "
+                             "set use_joint_pos=false with it")
         return self
 
 

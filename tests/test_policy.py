@@ -288,7 +288,7 @@ def test_fourier_position_features_resolve_centimetres_and_are_zero_for_absent_o
     eef, poses = random_scene(np.random.default_rng(1), SCENE_B)
     poses[1] = 0.0  # an instance absent from the scene is recorded as zeros
     obs = policy.featurizer.observation(frame(eef, poses, SCENE_B, "reach the plate"))
-    assert obs["objects"].shape == (1, len(SCENE_B), object_feature_count(4))
+    assert obs["objects"].shape == (1, len(SCENE_B), object_feature_count(policy.config.model))
     assert not obs["object_mask"][0, 1] and float(obs["objects"][0, 1].abs().sum()) == 0.0
 
 
@@ -310,6 +310,32 @@ def test_a_scene_shift_in_feature_space_is_the_featurized_moved_scene():
         assert torch.allclose(shifted[key], there[key], atol=1e-4), key
         assert not torch.allclose(shifted[key], here[key], atol=1e-3), key
     assert torch.equal(shifted["objects"][..., 7:10], here["objects"][..., 7:10])  # relative to the hand
+
+
+def test_hand_frame_features_are_those_of_the_moved_scene_and_need_joint_positions_off():
+    """positions='hand': moving hand and objects together changes nothing the policy sees."""
+    base = untrained("text").config
+    hand = ModelConfig(**{**base.model.model_dump(), "positions": "hand", "use_joint_pos": False})
+    stats = base.stats.model_copy(update={"proprio_mean": (0.0,) * 5, "proprio_std": (1.0,) * 5})
+    f = ActVlaPolicy(base.model_copy(update={"model": hand, "stats": stats})).featurizer
+    eef, poses = random_scene(np.random.default_rng(3), SCENE_B)
+    delta = np.array([0.21, -0.13, 0.0], np.float32)
+    here = frame(eef, poses, SCENE_B, "reach the plate")
+    there = frame(eef + delta, poses + np.r_[delta, np.zeros(4, np.float32)], SCENE_B, "reach the plate")
+    a, b = f.observation(here), f.observation(there)
+    assert a["proprio"].shape[-1] == 5 and a["objects"].shape[-1] == 4 + 3 + 6 * hand.position_bands
+    for key in ("proprio", "objects"):
+        assert torch.allclose(a[key], b[key], atol=1e-4), key
+    absolute = ActVlaPolicy(base).featurizer
+    assert not torch.allclose(absolute.observation(here)["objects"], absolute.observation(there)["objects"], atol=1e-3)
+    with pytest.raises(ValueError, match="positions='hand'.*set use_joint_pos=false"):
+        ModelConfig(positions="hand")
+
+
+def test_a_hand_frame_policy_trains_and_follows_the_instruction(workspace, roots):
+    model = ModelConfig(**{**LEARN.model.model_dump(), "positions": "hand", "use_joint_pos": False})
+    hand = LEARN.model_copy(update={"name": "learn-hand", "model": model})
+    assert median_cosine_to_named_object(load_policy(train(workspace, roots, hand, seed=0, progress=False).path)) > 0.8
 
 
 def test_gripper_is_a_logit_trained_by_cross_entropy_and_executed_as_open_or_close():

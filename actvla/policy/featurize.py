@@ -15,17 +15,25 @@ import numpy as np
 import torch
 
 from actvla.policy.text import text_inputs_for
-from schemas.policy import FeatureStats, PolicyConfig
+from schemas.policy import FeatureStats, ModelConfig, PolicyConfig
 
 POSE_DIM = 7  # x, y, z, qx, qy, qz, qw
 CAMERA_KEYS = ("observation.images.image", "observation.images.wrist_image")
 _STD_FLOOR = 1e-3
 BASE_OBJECT_FEATURES = 10  # normalised position 3 + quaternion 4 + position relative to the hand 3
+EEF_POS = slice(0, 3)  # the hand's position in observation.state
 
 
-def object_feature_count(bands: int) -> int:
-    """Width of an object token's features: the base ones plus sin/cos of 6 positions per band."""
-    return BASE_OBJECT_FEATURES + 12 * bands
+def object_feature_count(model: ModelConfig) -> int:
+    """Width of an object token's features: quaternion, position relative to the hand and sin/cos of it per
+    band, plus the normalised table position and its sin/cos unless positions='hand'."""
+    per_position = 3 + 6 * model.position_bands
+    return 4 + per_position * (2 if model.positions == "absolute" else 1)
+
+
+def proprio_feature_count(model: ModelConfig) -> int:
+    hand_pos = 3 if model.positions == "hand" else 0
+    return model.state_dim - hand_pos + (model.joint_dim if model.use_joint_pos else 0)
 
 
 def band_frequencies(bands: int) -> np.ndarray:
@@ -41,11 +49,12 @@ def fourier_features(positions: np.ndarray, bands: int) -> np.ndarray:
     return np.concatenate([np.sin(angles), np.cos(angles)], axis=-1).reshape(*positions.shape[:-1], -1)
 
 
-def proprio_array(batch: Mapping, use_joint_pos: bool) -> np.ndarray:
-    parts = [np.asarray(batch["observation.state"], dtype=np.float32)]
-    if use_joint_pos:
-        parts.append(np.asarray(batch["observation.joint_pos"], dtype=np.float32))
-    return np.concatenate([np.atleast_2d(p) for p in parts], axis=-1)
+def proprio_array(batch: Mapping, model: ModelConfig) -> np.ndarray:
+    state = np.atleast_2d(np.asarray(batch["observation.state"], dtype=np.float32))
+    parts = [np.delete(state, np.arange(state.shape[-1])[EEF_POS], axis=-1) if model.positions == "hand" else state]
+    if model.use_joint_pos:
+        parts.append(np.atleast_2d(np.asarray(batch["observation.joint_pos"], dtype=np.float32)))
+    return np.concatenate(parts, axis=-1)
 
 
 def object_poses(batch: Mapping) -> np.ndarray:
@@ -85,9 +94,12 @@ class Featurizer:
     def shifted(self, inputs: Mapping[str, torch.Tensor], delta: torch.Tensor) -> dict[str, torch.Tensor]:
         """The observation tensors of the same scenes moved by `delta` (B, 3) metres, hand and objects
         together: what `observation` gives for the moved poses, computed from the features. Positions
-        relative to the hand are unchanged, so the delta actions that label a frame still hold."""
+        relative to the hand are unchanged, so the delta actions that label a frame still hold; with
+        positions='hand' nothing else is seen, and the features are those of the unmoved scene."""
         bands = self.config.model.position_bands
         out = dict(inputs)
+        if self.config.model.positions == "hand":
+            return out
         eef_std = torch.from_numpy(self._proprio[1][:3])
         out["proprio"] = torch.cat([inputs["proprio"][:, :3] + delta / eef_std, inputs["proprio"][:, 3:]], dim=-1)
         objects = inputs["objects"].clone()
@@ -120,11 +132,12 @@ class Featurizer:
             missing.append("observation.joint_pos")
         if missing:
             raise ValueError(f"frame batch lacks {missing}; build it like PolicyController.frame_batch")
-        proprio = proprio_array(batch, m.use_joint_pos)
+        proprio = proprio_array(batch, m)
         if proprio.shape[-1] != len(self._proprio[0]):
             raise ValueError(
                 f"proprio has {proprio.shape[-1]} values but the checkpoint expects {len(self._proprio[0])} "
-                "(observation.state 8 + observation.joint_pos 7 when use_joint_pos)"
+                "(observation.state 8, less the hand's position 3 when positions='hand', + observation.joint_pos 7 "
+                "when use_joint_pos)"
             )
         poses = object_poses(batch)
         instances = list(batch["instances"])
@@ -135,8 +148,11 @@ class Featurizer:
         eef = np.asarray(batch["observation.state"], dtype=np.float32).reshape(poses.shape[0], -1)[:, None, :3]
         pos_n = (poses[..., :3] - self._pos[0]) / self._pos[1]
         rel = (poses[..., :3] - eef) / self._pos[1]
-        metres = np.concatenate([poses[..., :3], poses[..., :3] - eef], axis=-1)
-        objects = np.concatenate([pos_n, poses[..., 3:7], rel, fourier_features(metres, m.position_bands)], axis=-1)
+        if m.positions == "hand":
+            objects = np.concatenate([poses[..., 3:7], rel, fourier_features(poses[..., :3] - eef, m.position_bands)], -1)
+        else:
+            metres = np.concatenate([poses[..., :3], poses[..., :3] - eef], axis=-1)
+            objects = np.concatenate([pos_n, poses[..., 3:7], rel, fourier_features(metres, m.position_bands)], -1)
         objects = np.where(present[..., None], np.nan_to_num(objects), 0.0)
         b = poses.shape[0]
         out = {

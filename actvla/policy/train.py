@@ -99,7 +99,7 @@ def build_config(preset: TrainPreset, datasets: list[DatasetFrames]) -> PolicyCo
     tasks = sorted({t for d in datasets for t in d.tasks})
     instances = sorted({i for d in datasets for i in d.instances})
     vocab = WordTokenizer.build(tasks, instances, m.max_text_len).vocab
-    proprio = np.concatenate([proprio_array(_frame_batch(d), m.use_joint_pos) for d in datasets])
+    proprio = np.concatenate([proprio_array(_frame_batch(d), m) for d in datasets])
     poses = np.concatenate([_present_positions(d) for d in datasets])
     actions = np.concatenate([d.action for d in datasets])
     stats = compute_stats(proprio, poses, actions)

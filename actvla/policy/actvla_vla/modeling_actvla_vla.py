@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from actvla.policy.featurize import Featurizer, object_feature_count
+from actvla.policy.featurize import Featurizer, object_feature_count, proprio_feature_count
 from actvla.policy.text import MINILM_DIM
 from actvla.policy.tokenizer import PAD_ID
 from schemas.policy import ModelConfig, PolicyConfig
@@ -77,8 +77,8 @@ class ActVlaModel(nn.Module):
         self.text_in = nn.Linear(MINILM_DIM, d) if m.text_encoder == "minilm" else None
         self.text_pos = nn.Parameter(torch.randn(m.max_text_len, d) * 0.02)
         self.kind = nn.Embedding(5, d)
-        self.proprio_in = nn.Linear(m.state_dim + (m.joint_dim if m.use_joint_pos else 0), d)
-        self.object_in = nn.Sequential(nn.Linear(object_feature_count(m.position_bands), d), nn.GELU(), nn.Linear(d, d))
+        self.proprio_in = nn.Linear(proprio_feature_count(m), d)
+        self.object_in = nn.Sequential(nn.Linear(object_feature_count(m), d), nn.GELU(), nn.Linear(d, d))
         self.instance = nn.Embedding(n_instances + 1, d) if m.identity == "learned" else None
         self.images = ImageEncoder(m, n_cameras=2) if m.observation == "image" else None
         self.readout = nn.Parameter(torch.randn(1, d) * 0.02)
