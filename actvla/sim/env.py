@@ -139,9 +139,11 @@ class LiberoEnv:
 
     @cached_property
     def object_bodies(self) -> dict[str, int]:
-        """{name an object or fixture goes by (actvla.sim.naming): its MuJoCo body id}."""
-        inner = self.inner
-        return {key: inner.obj_body_id[instance] for instance, key in Scene(inner).names.items()}
+        """{name an object or fixture goes by (actvla.sim.naming): its MuJoCo body id}, for what the scene
+        holds: an object its BDDL file declares but never places is left out, so recordings write it as absent."""
+        scene = Scene(self.inner)
+        unplaced = scene.unplaced()
+        return {key: self.inner.obj_body_id[i] for i, key in scene.names.items() if i not in unplaced}
 
     def check_success(self) -> bool:
         return bool(self._env.check_success())

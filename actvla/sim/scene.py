@@ -14,6 +14,14 @@ import numpy as np
 from actvla.sim.naming import canonical_names
 
 
+def unplaced_objects(problem: dict) -> set[str]:
+    """Objects a parsed BDDL problem declares but no :init predicate puts on or in anything. LIBERO
+    samples no placement for them and leaves them at their default pose under the table, so they are
+    not part of the scene (every libero_spatial_ood scene declares a ramekin it never places)."""
+    placed = {state[1] for state in problem["initial_state"] if state[0] in ("on", "in")}
+    return {name for names in problem["objects"].values() for name in names if name not in placed}
+
+
 @dataclass(frozen=True)
 class Box:
     """An axis-aligned world box."""
@@ -78,6 +86,10 @@ class Scene:
     def bodies(self) -> list[str]:
         """Every movable object and fixture but the table (which is everything's floor)."""
         return [n for n in [*self.inner.objects_dict, *self.inner.fixtures_dict] if self.category(n) != "table"]
+
+    def unplaced(self) -> set[str]:
+        """The declared objects the scene never placed (see unplaced_objects)."""
+        return unplaced_objects(self.inner.parsed_problem)
 
     @cached_property
     def names(self) -> dict[str, str]:
