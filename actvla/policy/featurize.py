@@ -21,7 +21,6 @@ POSE_DIM = 7  # x, y, z, qx, qy, qz, qw
 CAMERA_KEYS = ("observation.images.image", "observation.images.wrist_image")
 _STD_FLOOR = 1e-3
 BASE_OBJECT_FEATURES = 10  # normalised position 3 + quaternion 4 + position relative to the hand 3
-EEF_POS = slice(0, 3)  # the hand's position in observation.state
 
 
 def object_feature_count(model: ModelConfig) -> int:
@@ -32,6 +31,7 @@ def object_feature_count(model: ModelConfig) -> int:
 
 
 def proprio_feature_count(model: ModelConfig) -> int:
+    """Width of the proprio token's features (see proprio_array)."""
     hand_pos = 3 if model.positions == "hand" else 0
     return model.state_dim - hand_pos + (model.joint_dim if model.use_joint_pos else 0)
 
@@ -50,8 +50,10 @@ def fourier_features(positions: np.ndarray, bands: int) -> np.ndarray:
 
 
 def proprio_array(batch: Mapping, model: ModelConfig) -> np.ndarray:
+    """observation.state (its first 3 values, the hand's position, dropped when positions='hand'), then
+    observation.joint_pos when use_joint_pos."""
     state = np.atleast_2d(np.asarray(batch["observation.state"], dtype=np.float32))
-    parts = [np.delete(state, np.arange(state.shape[-1])[EEF_POS], axis=-1) if model.positions == "hand" else state]
+    parts = [state[:, 3:] if model.positions == "hand" else state]
     if model.use_joint_pos:
         parts.append(np.atleast_2d(np.asarray(batch["observation.joint_pos"], dtype=np.float32)))
     return np.concatenate(parts, axis=-1)
@@ -146,11 +148,11 @@ class Featurizer:
         # the recorder writes an instance absent from the scene as zeros: quaternion (0, 0, 0, 0)
         present = np.isfinite(poses).all(axis=-1) & (np.abs(poses[..., 3:7]).sum(-1) > 0.5)
         eef = np.asarray(batch["observation.state"], dtype=np.float32).reshape(poses.shape[0], -1)[:, None, :3]
-        pos_n = (poses[..., :3] - self._pos[0]) / self._pos[1]
         rel = (poses[..., :3] - eef) / self._pos[1]
         if m.positions == "hand":
             objects = np.concatenate([poses[..., 3:7], rel, fourier_features(poses[..., :3] - eef, m.position_bands)], -1)
         else:
+            pos_n = (poses[..., :3] - self._pos[0]) / self._pos[1]
             metres = np.concatenate([poses[..., :3], poses[..., :3] - eef], axis=-1)
             objects = np.concatenate([pos_n, poses[..., 3:7], rel, fourier_features(metres, m.position_bands)], -1)
         objects = np.where(present[..., None], np.nan_to_num(objects), 0.0)
