@@ -76,7 +76,8 @@ class ModelConfig(BaseModel):
             raise ValueError(f"n_execute={self.n_execute} cannot exceed chunk_len={self.chunk_len}")
         if self.positions == "hand" and self.use_joint_pos:
             raise ValueError("positions='hand' hides where the hand is, and joint positions tell it: "
-                             "set use_joint_pos=false with it")
+                             "set use_joint_pos=false with it (or positions='absolute' to keep them: "
+                             "--set model.positions=absolute --set model.use_joint_pos=true)")
         return self
 
 
@@ -104,18 +105,27 @@ class TrainPreset(BaseModel):
     model: ModelConfig = ModelConfig()
 
 
+# Every preset sees positions only relative to the hand: on the same data and recipe it is the frame whose
+# steered rollouts compose (docs/results.md §13: 35/240 and 18/240 accepted on goal OOD, 0/240 absolute) at no
+# in-distribution cost. ModelConfig's own default stays "absolute", so checkpoints written before the field
+# existed load as what they are; `--set model.positions=absolute --set model.use_joint_pos=true` trains the
+# frame of §1–§12.
+HAND_FRAME = {"positions": "hand", "use_joint_pos": False}
+
 PRESETS: dict[str, TrainPreset] = {
     # seconds: for tests and wiring checks, not for a usable policy
     "smoke": TrainPreset(
         name="smoke", steps=30, batch_size=32, lr=1e-3, warmup_steps=5,
-        model=ModelConfig(d_model=32, n_layers=2, n_heads=2, ff_mult=2, chunk_len=4, n_execute=2),
+        model=ModelConfig(d_model=32, n_layers=2, n_heads=2, ff_mult=2, chunk_len=4, n_execute=2, **HAND_FRAME),
     ),
     # ~10 min on the 2-core CPU
-    "default": TrainPreset(name="default", steps=2500, batch_size=128, lr=5e-4, warmup_steps=200),
+    "default": TrainPreset(
+        name="default", steps=2500, batch_size=128, lr=5e-4, warmup_steps=200, model=ModelConfig(**HAND_FRAME),
+    ),
     # longer, wider; for a GPU or a patient CPU
     "paper": TrainPreset(
         name="paper", steps=30000, batch_size=256, lr=3e-4, warmup_steps=1000,
-        model=ModelConfig(d_model=256, n_layers=6, n_heads=8),
+        model=ModelConfig(d_model=256, n_layers=6, n_heads=8, **HAND_FRAME),
     ),
 }
 

@@ -61,8 +61,9 @@ def test_mean_over_first_frames_of_first_episodes_with_provenance(setup):
     frames = load_frames(ws / lat_a.dataset_root, policy.config.model)
     assert lat_a.dataset_fingerprint == frames.fingerprint
     rows = np.r_[0:4, 2 * FRAMES:2 * FRAMES + 4]  # episodes are in order: 0 -> rows 0..8, 2 -> rows 18..26
-    batch = {"observation.state": frames.state[rows], "observation.joint_pos": frames.joint_pos[rows],
-             "observation.objects": frames.objects[rows], "instances": frames.instances, "task": TASK_A}
+    # the smoke preset sees the hand frame: no joint positions
+    batch = {"observation.state": frames.state[rows], "observation.objects": frames.objects[rows],
+             "instances": frames.instances, "task": TASK_A}
     expected = policy.capture_text_latents(batch).mean(0)
     metadata, stored = read_latent_file(ws / lat_a.path)
     torch.testing.assert_close(stored, expected)

@@ -371,6 +371,19 @@ def test_preset_overrides_are_validated_and_name_the_bad_key():
         with_overrides(get_preset("default"), ["steps=-1"])
 
 
+def test_every_preset_trains_the_hand_frame_and_the_absolute_one_is_two_overrides_away():
+    from schemas.policy import with_overrides
+
+    for name in ("smoke", "default", "paper"):
+        model = get_preset(name).model
+        assert (model.positions, model.use_joint_pos) == ("hand", False), name
+    absolute = with_overrides(get_preset("default"), ["model.positions=absolute", "model.use_joint_pos=true"])
+    assert (absolute.model.positions, absolute.model.use_joint_pos) == ("absolute", True)
+    assert ModelConfig().positions == "absolute"  # what a checkpoint without the field was trained with
+    with pytest.raises(ValueError, match="model.positions=absolute --set model.use_joint_pos=true"):
+        with_overrides(get_preset("default"), ["model.use_joint_pos=true"])
+
+
 def test_training_refuses_synthetic_data_above_parity_or_without_its_originals(tmp_path):
     from actvla.manifest.episodes import insert_attempts
     from actvla.policy.train import check_parity
