@@ -44,7 +44,9 @@ def _parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="behaviour cloning on the workspace's datasets")
     t.add_argument("--preset", default="default", help="smoke | default | paper")
     t.add_argument("--dataset", action="append", type=Path, default=[],
-                   help="LeRobot dataset root (repeatable); default: every dataset under <workspace>/datasets")
+                   help="LeRobot dataset root (repeatable); default: the workspace's originals (scripted, ingested)")
+    t.add_argument("--with-synthetic", action="store_true",
+                   help="also train on the workspace's synthetic datasets (arm (c); kept at parity with their originals)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a preset field (repeatable), e.g. steps=5000, model.position_bands=0, name=wide")
@@ -135,12 +137,16 @@ def _dispatch(args: argparse.Namespace) -> int:
         return 0
     if args.command == "train":
         from actvla.policy.train import train
-        from actvla.workspace import dataset_roots
+        from actvla.workspace import ORIGINALS, dataset_roots
         from schemas.policy import get_preset, with_overrides
 
+        if args.dataset and args.with_synthetic:
+            raise ValueError("--with-synthetic adds the workspace's synthetic datasets to its originals; "
+                             "with --dataset, list the synthetic roots you want as --dataset too")
         preset = with_overrides(get_preset(args.preset), args.set) if args.set else args.preset
-        record = train(args.workspace, args.dataset or dataset_roots(args.workspace), preset, args.seed,
-                       allow_imbalance=args.allow_imbalance)
+        roots = args.dataset or dataset_roots(args.workspace, [*ORIGINALS, *(["synthetic"] if args.with_synthetic else [])])
+        print("training on " + ", ".join(str(r) for r in roots), flush=True)
+        record = train(args.workspace, roots, preset, args.seed, allow_imbalance=args.allow_imbalance)
         print(f"checkpoint {record.checkpoint_id} at {record.path} (sha256 {record.sha256[:12]}, loss {record.final_loss:.4f})")
         return 0
     if args.command == "evaluate":

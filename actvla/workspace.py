@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Sequence
 
 
 def dataset_root(workspace: Path, suite: str, origin: str) -> Path:
@@ -37,10 +38,19 @@ def runs_dir(workspace: Path) -> Path:
     return Path(workspace) / "runs"
 
 
-def dataset_roots(workspace: Path, origins: tuple[str, ...] = ("scripted", "ingested", "synthetic")) -> list[Path]:
-    """Every LeRobot dataset of the workspace (those with a meta/info.json), suite by suite."""
+ORIGINALS = ("scripted", "ingested")
+
+
+def dataset_roots(workspace: Path, origins: Sequence[str] = ORIGINALS) -> list[Path]:
+    """The workspace's LeRobot datasets of these origins (those with a meta/info.json), suite by suite.
+
+    Originals only unless `origins` names "synthetic": a policy trained on a workspace's synthetic
+    demos is arm (c), not (a), so they are never picked up by default."""
     base = Path(workspace) / "datasets"
     roots = sorted(p.parent.parent for p in base.glob("*/*/meta/info.json") if p.parent.parent.name in origins)
     if not roots:
-        raise FileNotFoundError(f"no datasets under {base}; record some first, e.g. `actvla originals --suite libero_goal`")
+        raise FileNotFoundError(
+            f"no {'/'.join(origins)} datasets under {base}; record originals first, e.g. "
+            "`actvla originals --suite libero_goal`"
+        )
     return roots

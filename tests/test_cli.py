@@ -28,6 +28,23 @@ def test_bad_input_is_a_clear_error(tmp_path, capsys, argv, message):
     assert message in line
 
 
+def test_train_takes_the_originals_unless_told_to_add_the_synthetic_demos(tmp_path, capsys):
+    from actvla.workspace import dataset_roots
+
+    ws = tmp_path / "ws"
+    for suite, origin in [("libero_goal", "scripted"), ("libero_goal_ood", "synthetic")]:
+        (ws / "datasets" / suite / origin / "meta").mkdir(parents=True)
+        (ws / "datasets" / suite / origin / "meta" / "info.json").write_text("{}")
+    assert dataset_roots(ws) == [ws / "datasets/libero_goal/scripted"]
+    assert dataset_roots(ws, ["scripted", "synthetic"]) == [ws / "datasets/libero_goal/scripted",
+                                                            ws / "datasets/libero_goal_ood/synthetic"]
+    (ws / "datasets/libero_goal/scripted/meta/info.json").unlink()  # synthetic demos alone are not originals
+    assert main(["--workspace", str(ws), "train", "--preset", "smoke"]) == 2
+    assert "no scripted/ingested datasets under" in capsys.readouterr().err
+    assert main(["--workspace", str(ws), "train", "--with-synthetic", "--dataset", str(ws)]) == 2
+    assert "list the synthetic roots you want as --dataset" in capsys.readouterr().err
+
+
 def test_audit_of_a_fresh_workspace_reports_nothing_recorded(tmp_path, capsys):
     from actvla.manifest import open_manifest
 
