@@ -106,7 +106,8 @@ class TrainPreset(BaseModel):
 
 
 # Every preset sees positions only relative to the hand: on the same data and recipe it is the frame whose
-# steered rollouts compose (docs/results.md §13: 35/240 and 18/240 accepted on goal OOD, 0/240 absolute) at no
+# steered rollouts compose (docs/results.md §13–§14: 35/240 accepted on goal OOD against 4/240 with absolute
+# positions, both trained with the same 5 steered demos; from originals only both yield ~0) at no
 # in-distribution cost. ModelConfig's own default stays "absolute", so checkpoints written before the field
 # existed load as what they are; `--set model.positions=absolute --set model.use_joint_pos=true` trains the
 # frame of §1–§12.
