@@ -137,14 +137,15 @@ def _dispatch(args: argparse.Namespace) -> int:
         return 0
     if args.command == "train":
         from actvla.policy.train import train
-        from actvla.workspace import ORIGINALS, dataset_roots
+        from actvla.workspace import dataset_roots
+        from schemas.pipeline import ORIGINAL_ORIGINS, WITH_SYNTHETIC
         from schemas.policy import get_preset, with_overrides
 
         if args.dataset and args.with_synthetic:
             raise ValueError("--with-synthetic adds the workspace's synthetic datasets to its originals; "
                              "with --dataset, list the synthetic roots you want as --dataset too")
         preset = with_overrides(get_preset(args.preset), args.set) if args.set else args.preset
-        roots = args.dataset or dataset_roots(args.workspace, [*ORIGINALS, *(["synthetic"] if args.with_synthetic else [])])
+        roots = args.dataset or dataset_roots(args.workspace, WITH_SYNTHETIC if args.with_synthetic else ORIGINAL_ORIGINS)
         print("training on " + ", ".join(str(r) for r in roots), flush=True)
         record = train(args.workspace, roots, preset, args.seed, allow_imbalance=args.allow_imbalance)
         print(f"checkpoint {record.checkpoint_id} at {record.path} (sha256 {record.sha256[:12]}, loss {record.final_loss:.4f})")

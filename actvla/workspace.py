@@ -4,6 +4,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Sequence
 
+from schemas.pipeline import ORIGINAL_ORIGINS
+
 
 def dataset_root(workspace: Path, suite: str, origin: str) -> Path:
     """LeRobot dataset of one suite and origin: `<workspace>/datasets/<suite>/<origin>`."""
@@ -38,10 +40,7 @@ def runs_dir(workspace: Path) -> Path:
     return Path(workspace) / "runs"
 
 
-ORIGINALS = ("scripted", "ingested")
-
-
-def dataset_roots(workspace: Path, origins: Sequence[str] = ORIGINALS) -> list[Path]:
+def dataset_roots(workspace: Path, origins: Sequence[str] = tuple(ORIGINAL_ORIGINS)) -> list[Path]:
     """The workspace's LeRobot datasets of these origins (those with a meta/info.json), suite by suite.
 
     Originals only unless `origins` names "synthetic": a policy trained on a workspace's synthetic
