@@ -67,7 +67,19 @@ def _parser() -> argparse.ArgumentParser:
     lt.add_argument("--task", action="append", default=None, help="composed instruction (repeatable); default: all")
     lt.add_argument("--checkpoint", type=Path, help="checkpoint directory; default: the newest in the manifest")
 
-    sy = sub.add_parser("synthesize", help="steered rollouts on composed tasks, filtered and recorded at parity")
+    _synthesis_arguments(sub.add_parser("synthesize", help="steered rollouts on composed tasks, filtered and recorded at parity"))
+    it = sub.add_parser("iterate", help="synthesize, retrain the checkpoint's recipe on the accepted rollouts, "
+                        "synthesize with the retrained one, ... until parity")
+    _synthesis_arguments(it)
+    it.add_argument("--iterations", type=int, default=3, help="passes at most (each: latents, synthesize, retrain)")
+
+    a = sub.add_parser("audit", help="parity and per-task episode counts from the manifest")
+    a.add_argument("--json", action="store_true", help="machine-readable output")
+
+    return p
+
+
+def _synthesis_arguments(sy: argparse.ArgumentParser) -> None:
     sy.add_argument("--ood-suite", action="append", required=True, help="composed suite by name, e.g. libero_goal_ood (repeatable)")
     sy.add_argument("--task", action="append", default=None, help="composed instruction (repeatable); default: all")
     sy.add_argument("--checkpoint", type=Path, help="checkpoint directory; default: the newest in the manifest")
@@ -76,14 +88,9 @@ def _parser() -> argparse.ArgumentParser:
     sy.add_argument("--layer", dest="layers", type=int, action="append", default=None,
                     help="steered layer (repeatable; 0 = the text embeddings); default: every layer but the first")
     sy.add_argument("--scale", type=float, default=1.0, help="factor on the steering delta (mode add)")
-    sy.add_argument("--max-attempts", type=int, default=400, help="attempt budget per composition")
+    sy.add_argument("--max-attempts", type=int, default=400, help="attempt budget per composition and checkpoint")
     sy.add_argument("--workers", type=int, default=2)
     sy.add_argument("--no-cameras", action="store_true", help="record state-only episodes (for state-only originals)")
-
-    a = sub.add_parser("audit", help="parity and per-task episode counts from the manifest")
-    a.add_argument("--json", action="store_true", help="machine-readable output")
-
-    return p
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -173,9 +180,10 @@ def _dispatch(args: argparse.Namespace) -> int:
         for r in extract_latents(args.workspace, checkpoint, bases):
             print(f"{r.latent_id}  {r.suite}: {r.instruction}  ({len(r.episodes)} episodes, {r.frames} frames) → {r.path}")
         return 0
-    if args.command == "synthesize":
+    if args.command in ("synthesize", "iterate"):
         from actvla.manifest.checkpoints import newest_checkpoint
         from actvla.synthesis import synthesize
+        from actvla.synthesis.iterate import synthesize_iterations
         from actvla.workspace import composed_suite_name
         from schemas.recording import RecordingConfig
         from schemas.synthesis import SynthesisConfig
@@ -185,7 +193,10 @@ def _dispatch(args: argparse.Namespace) -> int:
                               max_attempts=args.max_attempts, workers=args.workers, recording=recording)
         suites = [composed_suite_name(args.workspace, s) for s in args.ood_suite]
         checkpoint = args.checkpoint or newest_checkpoint(args.workspace)
-        report = synthesize(args.workspace, checkpoint, suites, cfg, tasks=args.task)
+        if args.command == "synthesize":
+            report = synthesize(args.workspace, checkpoint, suites, cfg, tasks=args.task)
+        else:
+            report = synthesize_iterations(args.workspace, checkpoint, suites, cfg, args.iterations, tasks=args.task)
         print(report.as_table())
         return 0
     if args.command == "audit":

@@ -1,12 +1,15 @@
 """Flow `act-pipeline`: the stages of the method in order, each a subflow.
 
     originals -> compose -> train -> evaluate
-                                  -> latents -> synthesize -> retrain -> evaluate (retrained)
+                                  -> [latents -> synthesize -> retrain] x iterations -> evaluate (retrained)
 
 train/evaluate give the original-only arm; latents of that checkpoint steer the synthesis of
 the composed tasks; retrain is the same recipe on originals + synthetic, evaluated with the
-same protocol. Every stage is idempotent through the manifest (uids, checkpoint ids, cached
-verdicts, reused evaluations and latents, attempt tallies), so a rerun repeats no work.
+same protocol. With iterations > 1, each further pass steers the previous pass's retrained
+checkpoint (docs/results.md §14: a policy retrained on a few accepted rollouts composes far
+more often), until the compositions are at parity or a retraining adds no episode. Every
+stage is idempotent through the manifest (uids, checkpoint ids, cached verdicts, reused
+evaluations and latents, attempt tallies), so a rerun repeats no work.
 Adding a stage is adding its line below (and its section to `schemas.pipeline.PipelineConfig`).
 Without a server: `python -m flows.pipeline --preset smoke` (what `make pipeline` runs).
 """
@@ -47,19 +50,27 @@ def act_pipeline(config: PipelineConfig = PipelineConfig()) -> PipelineReport:
     stages["train"] = checkpoint_summary(checkpoint)
     if config.evaluate is not None:
         stages["evaluate"] = evaluation_summary(evaluate_flow(workspace, config.evaluate, Path(checkpoint.path)))
-    if config.latents is not None:
-        records = latents_flow(workspace, latents_stage(config), Path(checkpoint.path))
-        stages["latents"] = f"{len(records)} base tasks of checkpoint {checkpoint.checkpoint_id}"
-    if config.synthesize is not None:
-        synthesized = synthesize_flow(workspace, config.synthesize, Path(checkpoint.path), config.runner)
-        stages["synthesize"] = synthesis_summary(synthesized)
-    if config.retrain is not None:
+    retrained = None
+    for i in range(1, config.iterations + 1):
+        steered = checkpoint if retrained is None else retrained
+        suffix = "" if config.iterations == 1 else f" {i}"
+        if config.latents is not None:
+            records = latents_flow(workspace, latents_stage(config), Path(steered.path))
+            stages["latents" + suffix] = f"{len(records)} base tasks of checkpoint {steered.checkpoint_id}"
+        synthesized = None
+        if config.synthesize is not None:
+            synthesized = synthesize_flow(workspace, config.synthesize, Path(steered.path), config.runner)
+            stages["synthesize" + suffix] = synthesis_summary(synthesized)
+        if config.retrain is None:
+            break
         retrained = train_flow(workspace, config.retrain)
-        same = " (= train: no synthetic episodes to add)" if retrained.checkpoint_id == checkpoint.checkpoint_id else ""
-        stages["retrain"] = checkpoint_summary(retrained) + same
-        if config.evaluate is not None:
-            evaluated = evaluate_flow(workspace, config.evaluate, Path(retrained.path))
-            stages["evaluate retrained"] = evaluation_summary(evaluated)
+        same = retrained.checkpoint_id == steered.checkpoint_id
+        stages["retrain" + suffix] = checkpoint_summary(retrained) + (" (no new synthetic episodes)" if same else "")
+        if same or (synthesized is not None and all(c.in_dataset >= c.target for c in synthesized.compositions)):
+            break
+    if retrained is not None and config.evaluate is not None:
+        evaluated = evaluate_flow(workspace, config.evaluate, Path(retrained.path))
+        stages["evaluate retrained"] = evaluation_summary(evaluated)
     return _report(config, workspace, stages)
 
 

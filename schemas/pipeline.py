@@ -147,6 +147,12 @@ class PipelineConfig(BaseModel):
         description="the same recipe on originals + synthetic (origins must name 'synthetic'); null = skip "
         "(needs synthesize)",
     )
+    iterations: int = Field(
+        default=1, ge=1,
+        description="latents -> synthesize -> retrain passes: each pass after the first steers the previous pass's "
+        "retrained checkpoint (with its own latents) and tops the compositions up to parity; they stop early at "
+        "parity or when a retraining adds no episode (> 1 needs retrain)",
+    )
     runner: RunnerConfig = Field(
         default_factory=RunnerConfig, description="task runner of the mapped stages (the steered shards)"
     )
@@ -185,6 +191,9 @@ class PipelineConfig(BaseModel):
         for stage, before in needs:
             if getattr(self, stage) is not None and getattr(self, before) is None:
                 raise ValueError(f"{stage} needs {before}: set {before}, or set {stage} to null")
+        if self.iterations > 1 and self.retrain is None:
+            raise ValueError(f"iterations is {self.iterations}: a pass after the first steers the retrained checkpoint, "
+                             "so set retrain (or iterations=1)")
         if self.retrain is not None and "synthetic" not in self.retrain.origins:
             raise ValueError(
                 f"retrain.origins is {list(self.retrain.origins)}: it must name 'synthetic' (else it is train again)"

@@ -184,6 +184,10 @@ class CheckpointRecord(BaseModel):
     samples_per_s: float
     datasets: tuple[DatasetSlice, ...]
     code_version: str
+    recipe: TrainPreset | None = Field(
+        None, description="the whole recipe it was trained with, so that a retraining can repeat it unchanged "
+        "(None in checkpoints written before it was recorded)",
+    )
     created_at: datetime = Field(default_factory=lambda: datetime.now(timezone.utc))
 
     @property

@@ -181,7 +181,9 @@ class CompositionOutcome(BaseModel):
     lam_source: Literal["declared", "config", "search"]
     probes: tuple[LambdaProbe, ...] = ()
     target: int
-    accepted: int
+    accepted: int = Field(description="accepted attempts of this checkpoint and steering")
+    in_dataset: int = Field(description="accepted episodes of the composition in its dataset, every checkpoint's: "
+                            "what the target counts")
     attempts: int
     new_attempts: int = Field(0, description="attempts this call made; the others were in the manifest before it")
     stopped: Literal["target", "budget"]
@@ -198,11 +200,11 @@ class SynthesisReport(BaseModel):
     parity: dict[str, float | None] = Field(description="OOD suite -> synthetic / original accepted of its base suite")
 
     def as_table(self) -> str:
-        lines = ["| OOD suite | composition | λ | accepted | attempts | target | stopped | rejected by failure mode |",
-                 "|---|---|---:|---:|---:|---:|---|---|"]
+        lines = ["| OOD suite | composition | λ | accepted | attempts | in dataset | target | stopped | "
+                 "rejected by failure mode |", "|---|---|---:|---:|---:|---:|---:|---|---|"]
         lines += [
             f"| {c.ood_suite} | {c.instruction} | {c.lam} ({c.lam_source}) | {c.accepted} | {c.attempts} | "
-            f"{c.target} | {c.stopped} | {', '.join(f'{m} {n}' for m, n in c.failures.items())} |"
+            f"{c.in_dataset} | {c.target} | {c.stopped} | {', '.join(f'{m} {n}' for m, n in c.failures.items())} |"
             for c in self.compositions
         ]
         spent = [c for c in self.compositions if c.stopped == "budget" and c.new_attempts == 0]
@@ -231,3 +233,41 @@ class SynthesizeStage(BaseModel):
     ood_suites: tuple[str, ...] = Field(("libero_goal_ood",), min_length=1, description="composed suites")
     tasks: tuple[str, ...] | None = Field(None, description="composed instructions; null = every valid composition")
     config: SynthesisConfig = SynthesisConfig()
+
+
+class SynthesisIteration(BaseModel):
+    """One pass of `actvla.synthesis.iterate`: a checkpoint's steered rollouts, and the checkpoint retrained on them."""
+
+    iteration: int = Field(ge=1)
+    checkpoint_id: str = Field(description="the steered policy")
+    synthesis: SynthesisReport
+    retrained: str | None = Field(description="checkpoint id of the recipe retrained on the data after this pass; "
+                                  "None when the pass accepted nothing (the next one would steer the same policy)")
+
+
+class IterationsReport(BaseModel):
+    """Synthesis iterations from one checkpoint, and why they stopped."""
+
+    iterations: tuple[SynthesisIteration, ...]
+    stopped: Literal["parity", "no_yield", "iterations"] = Field(
+        description="parity: every composition reached its target; no_yield: an iteration accepted nothing; "
+        "iterations: the number asked for ran")
+    final_checkpoint: str = Field(description="directory of the last retrained checkpoint (arm (c)), or of the "
+                                  "starting one when no iteration accepted anything")
+
+    def as_table(self) -> str:
+        """Accepted / attempts per composition and iteration, then what the dataset holds against the target."""
+        heads = [f"iteration {it.iteration} (`{it.checkpoint_id}`)" for it in self.iterations]
+        lines = ["| OOD suite | composition | " + " | ".join(heads) + " | in dataset | target |",
+                 "|---|---|" + "---:|" * (len(heads) + 2)]
+        last = {c.composition_id: c for c in self.iterations[-1].synthesis.compositions}
+        for cid, c in last.items():
+            cells = []
+            for it in self.iterations:
+                o = next((x for x in it.synthesis.compositions if x.composition_id == cid), None)
+                cells.append("—" if o is None else f"{o.accepted}/{o.attempts}")
+            lines.append(f"| {c.ood_suite} | {c.instruction} | " + " | ".join(cells) + f" | {c.in_dataset} | {c.target} |")
+        why = {"parity": "every composition is at its target", "no_yield": "the last iteration accepted nothing",
+               "iterations": "the iterations asked for ran"}[self.stopped]
+        lines += ["", f"Stopped: {why}. Final checkpoint: {self.final_checkpoint}"]
+        return "\n".join(lines)

@@ -20,7 +20,7 @@ from prefect.cache_policies import NO_CACHE
 from prefect.futures import as_completed
 
 from actvla.manifest.db import open_manifest
-from actvla.manifest.synthesis import attempt_tallies
+from actvla.manifest.synthesis import accepted_in_dataset
 from actvla.policy.checkpoint import read_record
 from actvla.synthesis import record_synthetic, run_shard, synthesize
 from actvla.synthesis.plan import plan_compositions
@@ -54,10 +54,10 @@ def synthetic_episodes(workspace: Path, ood_suite: str, recording: RecordingConf
 
 
 class SynthesisProgress:
-    """A progress artifact: accepted episodes toward the targets of the compositions synthesized (in %)."""
+    """A progress artifact: accepted episodes in the dataset toward the targets of the compositions synthesized (in %)."""
 
-    def __init__(self, workspace: Path, plans: list[CompositionPlan], sha256: str, steering: str):
-        self.workspace, self.sha256, self.steering = workspace, sha256, steering
+    def __init__(self, workspace: Path, plans: list[CompositionPlan]):
+        self.workspace = workspace
         self.targets = {p.composition_id: p.target for p in plans}
         self.accepted = self._recount()
         self.rounds = 0
@@ -67,8 +67,7 @@ class SynthesisProgress:
 
     def _recount(self) -> dict[str, int]:
         with open_manifest(self.workspace) as m:
-            return {cid: sum(ok for _, ok in attempt_tallies(m, cid, self.sha256, self.steering).values())
-                    for cid in self.targets}
+            return {cid: accepted_in_dataset(m, cid) for cid in self.targets}
 
     def percent(self) -> float:
         done = sum(min(self.accepted[c], t) for c, t in self.targets.items())
@@ -116,7 +115,7 @@ def synthesize_with_shards(workspace: Path, checkpoint_dir: Path, stage: Synthes
     """synthesize() with its shards mapped as Prefect tasks; call it from a flow (it maps on that flow's runner)."""
     sha = read_record(checkpoint_dir).sha256
     plans = plan_compositions(workspace, sha, stage.ood_suites, stage.config, None, stage.tasks)
-    progress = SynthesisProgress(workspace, plans, sha, stage.config.steering_key())
+    progress = SynthesisProgress(workspace, plans)
     report = synthesize(workspace, checkpoint_dir, stage.ood_suites, stage.config, tasks=stage.tasks, progress=False,
                         map_shards=ShardFanOut(progress), recorder=synthetic_episodes)
     progress.finished()
@@ -130,7 +129,7 @@ def publish_synthesis(workspace: Path, report: SynthesisReport) -> None:
         key="synthesis-yield", description=f"steered rollouts of checkpoint {report.checkpoint_sha256[:12]}",
         table=[{"OOD suite": c.ood_suite, "composition": c.instruction, "λ": c.lam, "λ from": c.lam_source,
                 "accepted": c.accepted, "attempts": c.attempts, "yield": round(c.accepted / c.attempts, 3) if c.attempts
-                else None, "target": c.target, "stopped": c.stopped} for c in report.compositions],
+                else None, "in dataset": c.in_dataset, "target": c.target, "stopped": c.stopped} for c in report.compositions],
     )
     create_table_artifact(key="parity", table=parity_rows(workspace),
                           description="manifest parity view: accepted synthetic / original episodes per original suite")

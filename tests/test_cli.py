@@ -20,6 +20,8 @@ from actvla.cli import main
         (["latents"], "no checkpoint in"),
         (["latents", "--ood-suite", "/tmp"], "'/tmp' is a directory, not a composed suite of this workspace"),
         (["synthesize", "--ood-suite", "/tmp"], "give the suite's name as `actvla compose` wrote it"),
+        (["iterate", "--ood-suite", "libero_goal_ood"], "no checkpoint in"),
+        (["iterate", "--ood-suite", "libero_goal_ood", "--checkpoint", "/tmp", "--iterations", "0"], "iterations is 0: ask for at least 1"),
     ],
 )
 def test_bad_input_is_a_clear_error(tmp_path, capsys, argv, message):

@@ -76,6 +76,8 @@ def test_presets_fill_what_the_caller_leaves_out():
         ),
         ({"preset": "smoke", "latents": None}, "synthesize needs latents: set latents, or set synthesize to null"),
         ({"preset": "smoke", "retrain": {"origins": ["scripted"]}}, "retrain.origins .* must name 'synthetic'"),
+        ({"preset": "smoke", "iterations": 2, "retrain": None}, "iterations is 2: a pass after the first steers the retrained"),
+        ({"preset": "smoke", "iterations": 0}, "iterations\n  Input should be greater than or equal to 1"),
         ({"preset": "smoke", "runner": {"kind": "threads", "address": "tcp://h:8786"}}, "it needs kind 'dask'"),
         ({"preset": "smoke", "synthesize": {"config": {"driver": "magic"}}}, "driver\n  Input should be 'policy'"),
     ],
@@ -172,6 +174,26 @@ def test_smoke_pipeline_runs_every_stage_and_a_rerun_repeats_no_work(prefect_har
     progress = _artifacts("evaluation-progress", "synthesis-progress")
     assert [a.description for a in progress["evaluation-progress"][2:]] == ["done: 0 episodes run, the rest reused"] * 2
     assert progress["synthesis-progress"][1].description.endswith("(finished after 0 rounds)")
+
+
+def test_iterations_steer_each_retrained_checkpoint_until_parity(prefect_harness, tmp_path):
+    workspace = tmp_path / "ws"
+    # target 2, one attempt per checkpoint: iteration 1 accepts 1, iteration 2 (the retrained policy) the second
+    synthesize = {"config": {"target_per_composition": 2, "max_attempts": 1, "envs_per_worker": 1}}
+    report = act_pipeline(config={"preset": "smoke", "workspace": str(workspace), "evaluate": None, "iterations": 3,
+                                  "synthesize": synthesize})
+    assert list(report.stages) == ["originals libero_goal", "compose", "train", "latents 1", "synthesize 1", "retrain 1",
+                                   "latents 2", "synthesize 2", "retrain 2"]  # at parity after the second: no third
+    with open_manifest(workspace, read_only=True) as m:
+        ids = [r[0] for r in m.fetchall("SELECT checkpoint_id FROM checkpoints ORDER BY created_at")]
+        steered = m.fetchall("""SELECT c.checkpoint_id, count(*), count(*) FILTER (WHERE e.verdict = 'accepted')
+                                FROM synthetic_episodes s JOIN episodes e USING (episode_uid)
+                                JOIN checkpoints c ON c.sha256 = s.checkpoint_sha256 GROUP BY 1""")
+        latents = m.fetchall("SELECT DISTINCT c.checkpoint_id FROM latents l JOIN checkpoints c ON c.sha256 = l.checkpoint_sha256")
+    original, first, second = ids
+    assert sorted(steered) == sorted([(original, 1, 1), (first, 1, 1)])  # each pass steers the previous retraining
+    assert sorted(r[0] for r in latents) == sorted([original, first])
+    assert report.stages["latents 2"].endswith(f"of checkpoint {first}") and second in report.stages["retrain 2"]
 
 
 def test_flow_refuses_parameters_that_do_not_validate(prefect_harness):

@@ -33,6 +33,7 @@ from actvla.sim.env import LiberoEnv
 from actvla.sim.rollout import rollout, verify_replay
 from actvla.sim.suites import load_suite
 from actvla.synthesis import synthesize
+from actvla.synthesis.iterate import synthesize_iterations
 from actvla.synthesis.lam import best_lambda
 from actvla.synthesis.lockstep import Start, SteeredPolicyBatch, lockstep_rollouts
 from actvla.synthesis.run import next_round_size
@@ -165,6 +166,37 @@ def test_scripted_driver_accepts_and_records_at_parity(ws):
 
     again = synthesize(ws, checkpoint, ["libero_goal_ood"], SynthesisConfig(max_attempts=6, **SCRIPTED), progress=False)
     assert again.compositions[0].attempts == 2 and len(sql(ws, "SELECT * FROM episodes WHERE origin = 'synthetic'")) == 2
+
+
+@needs_reference
+def test_iterations_retrain_the_recipe_on_the_accepted_rollouts_and_steer_the_new_checkpoint_to_parity(ws):
+    # the fixture's checkpoint names the datasets of the workspace ws was copied from: train one on ws's own
+    start = train(ws, [ws / "datasets" / "libero_goal" / "scripted"], "smoke", seed=2, progress=False)
+    # target 2, one attempt per checkpoint: iteration 1 accepts 1, iteration 2 (the retrained checkpoint) the second
+    cfg = SynthesisConfig(target_per_composition=2, max_attempts=1, **{**SCRIPTED, "envs_per_worker": 1})
+    report = synthesize_iterations(ws, Path(start.path), ["libero_goal_ood"], cfg, iterations=3, progress=False)
+    first, second = report.iterations
+    assert (first.checkpoint_id, second.checkpoint_id) == (start.checkpoint_id, first.retrained)
+    outcomes = [r.synthesis.compositions[0] for r in report.iterations]
+    assert [(o.accepted, o.attempts, o.in_dataset, o.stopped) for o in outcomes] == [(1, 1, 1, "budget"), (1, 1, 2, "target")]
+    assert report.stopped == "parity" and report.final_checkpoint == str(ws / "checkpoints" / second.retrained)
+    assert f"| {OOD_TASK} | 1/1 | 1/1 | 2 | 2 |" in report.as_table() and "every composition is at its target" in report.as_table()
+    scripted, synthetic = ws / "datasets" / "libero_goal" / "scripted", ws / "datasets" / "libero_goal_ood" / "synthetic"
+    for name, n_synthetic in ((first.retrained, 1), (second.retrained, 2)):
+        record = read_record(ws / "checkpoints" / name)  # the unchanged recipe and seed, on the start's data + synthetic
+        assert (record.recipe, record.seed) == (start.recipe, start.seed) and start.recipe.name == "smoke"
+        assert [(Path(d.root), len(d.episodes)) for d in record.datasets] == [(scripted.resolve(), 2), (synthetic.resolve(), n_synthetic)]
+    steered = sql(ws, """SELECT c.checkpoint_id, count(*) FROM synthetic_episodes s JOIN checkpoints c
+                         ON s.checkpoint_sha256 = c.sha256 GROUP BY 1 ORDER BY 1""")
+    assert sorted(steered) == sorted([(start.checkpoint_id, 1), (first.retrained, 1)])
+    assert sql(ws, "SELECT count(*) FROM latents l JOIN checkpoints c ON l.checkpoint_sha256 = c.sha256 "
+                   "WHERE c.checkpoint_id = ?", [first.retrained]) == [(2,)]  # the second iteration steers with its own T
+    # a rerun finds every attempt recorded and the composition at parity: no rollout, no new training
+    again = synthesize_iterations(ws, Path(start.path), ["libero_goal_ood"], cfg, iterations=3, progress=False)
+    assert again.stopped == "parity" and again.final_checkpoint == report.final_checkpoint
+    assert sql(ws, "SELECT count(*) FROM synthetic_episodes") == [(2,)] and len(list((ws / "checkpoints").iterdir())) == 4
+    with pytest.raises(ValueError, match="iterations is 0: ask for at least 1"):
+        synthesize_iterations(ws, Path(start.path), ["libero_goal_ood"], cfg, iterations=0, progress=False)
 
 
 @needs_reference

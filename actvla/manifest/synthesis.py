@@ -89,6 +89,16 @@ def attempt_tallies(
     return {int(lam): (int(n), int(ok)) for lam, n, ok in rows}
 
 
+def accepted_in_dataset(manifest: Manifest, composition_id: str) -> int:
+    """Accepted synthetic episodes of one composition, whichever checkpoint and steering made them:
+    what its dataset holds, the count parity is measured on."""
+    return int(manifest.fetchone(
+        """SELECT count(*) FROM synthetic_episodes s JOIN episodes e USING (episode_uid)
+           WHERE s.composition_id = ? AND e.verdict = 'accepted'""",
+        [composition_id],
+    )[0])
+
+
 def rejected_reasons(
     manifest: Manifest, composition_id: str, checkpoint_sha256: str, steering: str
 ) -> list[tuple[str, str]]:

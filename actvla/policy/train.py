@@ -297,6 +297,7 @@ def _fit_and_save(
         samples_per_s=preset.steps * preset.batch_size / wall,
         datasets=tuple(d.describe() for d in datasets),
         code_version=code_version(),
+        recipe=preset,
     )
     with tempfile.TemporaryDirectory() as tmp:
         curve_csv, curve_png = Path(tmp) / "loss.csv", Path(tmp) / "loss.png"

@@ -9,7 +9,10 @@ over_budget, exception, replay_mismatch, with the reason) and the accepted ones,
 with cameras, to `<workspace>/datasets/<ood-suite>/synthetic`. A composition stops at its
 target (parity: the base suite's originals per task, unless configured) or its budget; once
 it has a yield, a round asks for no more attempts than that yield says reach the target,
-so the first round (yield unknown) is the only one that can overshoot it.
+so the first round (yield unknown) is the only one that can overshoot it. The budget
+counts this checkpoint's attempts; the target counts the composition's accepted episodes
+in the dataset, whichever checkpoint made them, so a later checkpoint (an iteration of
+`actvla.synthesis.iterate`) tops a composition up to parity instead of adding a target's worth.
 """
 from __future__ import annotations
 
@@ -25,8 +28,8 @@ from tqdm import tqdm
 
 from actvla.manifest.db import open_manifest
 from actvla.manifest.synthesis import (
-    attempt_tallies, insert_synthetic_attempts, probe_tally, record_probes, recorded_attempts, rejected_reasons,
-    synthetic_share,
+    accepted_in_dataset, attempt_tallies, insert_synthetic_attempts, probe_tally, record_probes, recorded_attempts,
+    rejected_reasons, synthetic_share,
 )
 from actvla.policy.checkpoint import load_policy, read_record
 from actvla.recording.staged import record_staged
@@ -154,18 +157,19 @@ class _Run:
                 if p.composition_id in done:
                     continue
                 attempts, accepted = self.tally(p)
+                in_dataset = self.in_dataset(p)
                 left = self.cfg.max_attempts - attempts
-                if accepted >= p.target or left <= 0:
+                if in_dataset >= p.target or left <= 0:
                     done[p.composition_id] = CompositionOutcome(
                         composition_id=p.composition_id, ood_suite=p.ood_suite, instruction=p.instruction,
                         lam=lams[p.composition_id][0], lam_source=lams[p.composition_id][1],
                         probes=probes.get(p.composition_id, ()), target=p.target, accepted=accepted,
-                        attempts=attempts, new_attempts=attempts - before[p.composition_id],
-                        stopped="target" if accepted >= p.target else "budget",
+                        in_dataset=in_dataset, attempts=attempts, new_attempts=attempts - before[p.composition_id],
+                        stopped="target" if in_dataset >= p.target else "budget",
                         failures=self._failures(p),
                     )
                     continue
-                n = next_round_size(p.target - accepted, attempts, accepted, left, per_round)
+                n = next_round_size(p.target - in_dataset, attempts, accepted, left, per_round)
                 jobs += self._jobs(p, lams[p.composition_id][0], "main", n)
             if not jobs:
                 return [done[p.composition_id] for p in plans]
@@ -176,6 +180,12 @@ class _Run:
         with open_manifest(self.workspace) as m:
             tallies = attempt_tallies(m, plan.composition_id, self.sha, self.steering)
         return sum(n for n, _ in tallies.values()), sum(ok for _, ok in tallies.values())
+
+    def in_dataset(self, plan: CompositionPlan) -> int:
+        """Accepted episodes of the composition in its dataset, this checkpoint's and earlier ones': the
+        target counts these, so a later checkpoint tops a composition up to parity instead of adding to it."""
+        with open_manifest(self.workspace) as m:
+            return accepted_in_dataset(m, plan.composition_id)
 
     def _failures(self, plan: CompositionPlan) -> dict[str, int]:
         """{failure mode: rejected attempts} (actvla.sim.outcome), most frequent first."""

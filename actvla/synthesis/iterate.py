@@ -1,0 +1,72 @@
+"""Iterated synthesis: steer a checkpoint, retrain its recipe on its data plus the accepted rollouts, steer the new one.
+
+The paper synthesizes once. On our CPU policy one pass from originals yields a handful of
+accepted rollouts, and a policy retrained on them composes what they show far more often
+(docs/results.md §14: 2 demos of a composition -> 15 of 24 accepted at the next pass). An
+iteration is: latents of its checkpoint, `synthesize` up to parity (the target counts the
+accepted episodes of every iteration, the budget this checkpoint's attempts), then the
+starting checkpoint's recipe and seed retrained on its datasets plus the OOD suites'
+synthetic ones. Iterations stop at parity, after one that accepts nothing, or when they run
+out. Every stage is idempotent: a rerun from the same checkpoint finds its attempts recorded
+and retrains on everything accepted so far, so it resumes instead of repeating.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+from actvla.latents import composition_base_tasks, extract_latents
+from actvla.policy.checkpoint import read_record
+from actvla.policy.train import train
+from actvla.synthesis.run import synthesize
+from actvla.synthesis.worker import ORIGIN
+from actvla.workspace import dataset_root
+from schemas.policy import CheckpointRecord, TrainPreset
+from schemas.synthesis import IterationsReport, LatentConfig, SynthesisConfig, SynthesisIteration
+
+
+def synthesize_iterations(
+    workspace: Path, checkpoint_dir: Path, ood_suites: Sequence[str], cfg: SynthesisConfig, iterations: int,
+    *, tasks: Sequence[str] | None = None, latents: LatentConfig = LatentConfig(), progress: bool = True,
+) -> IterationsReport:
+    """Up to `iterations` passes of synthesize -> retrain, starting from the checkpoint at `checkpoint_dir`."""
+    if iterations < 1:
+        raise ValueError(f"iterations is {iterations}: ask for at least 1 (one synthesis, one retraining)")
+    workspace = Path(workspace)
+    start = read_record(checkpoint_dir)
+    recipe = recipe_of(start)
+    current, done = Path(checkpoint_dir), []
+    for i in range(1, iterations + 1):
+        record = read_record(current)
+        if progress:
+            print(f"iteration {i} of {iterations}: steering checkpoint {record.checkpoint_id}", flush=True)
+        extract_latents(workspace, current, composition_base_tasks(workspace, ood_suites, tasks), latents)
+        report = synthesize(workspace, current, ood_suites, cfg, tasks=tasks, progress=progress)
+        if sum(c.accepted for c in report.compositions) == 0:
+            done.append(SynthesisIteration(iteration=i, checkpoint_id=record.checkpoint_id, synthesis=report, retrained=None))
+            return IterationsReport(iterations=tuple(done), stopped="no_yield", final_checkpoint=str(current))
+        data = iteration_datasets(workspace, start, ood_suites)
+        retrained = train(workspace, data, recipe, start.seed, progress=progress)
+        done.append(SynthesisIteration(iteration=i, checkpoint_id=record.checkpoint_id, synthesis=report,
+                                       retrained=retrained.checkpoint_id))
+        current = Path(retrained.path)
+        if all(c.in_dataset >= c.target for c in report.compositions):
+            return IterationsReport(iterations=tuple(done), stopped="parity", final_checkpoint=str(current))
+    return IterationsReport(iterations=tuple(done), stopped="iterations", final_checkpoint=str(current))
+
+
+def recipe_of(record: CheckpointRecord) -> TrainPreset:
+    """The recipe a checkpoint was trained with, which every iteration repeats unchanged."""
+    if record.recipe is None:
+        raise ValueError(
+            f"checkpoint {record.checkpoint_id} does not record its recipe (written before checkpoints did): "
+            f"retrain it with `actvla train` (preset {record.preset!r}, the same --set overrides) and start from that one"
+        )
+    return record.recipe
+
+
+def iteration_datasets(workspace: Path, start: CheckpointRecord, ood_suites: Sequence[str]) -> list[Path]:
+    """The starting checkpoint's datasets plus the synthetic dataset of each OOD suite that has one."""
+    roots = [Path(d.root) for d in start.datasets]
+    roots += [root.resolve() for s in ood_suites if (root := dataset_root(workspace, s, ORIGIN)).is_dir()]
+    return list(dict.fromkeys(roots))
