@@ -42,6 +42,8 @@ def synthesize_iterations(
             print(f"iteration {i} of {iterations}: steering checkpoint {record.checkpoint_id}", flush=True)
         extract_latents(workspace, current, composition_base_tasks(workspace, ood_suites, tasks), latents)
         report = synthesize(workspace, current, ood_suites, cfg, tasks=tasks, progress=progress)
+        if progress:
+            print(report.as_table(), flush=True)  # this iteration's yield and failure modes, before the retraining
         if sum(c.accepted for c in report.compositions) == 0:
             done.append(SynthesisIteration(iteration=i, checkpoint_id=record.checkpoint_id, synthesis=report, retrained=None))
             return IterationsReport(iterations=tuple(done), stopped="no_yield", final_checkpoint=str(current))
