@@ -66,7 +66,7 @@ def act_pipeline(config: PipelineConfig = PipelineConfig()) -> PipelineReport:
         retrained = train_flow(workspace, config.retrain)
         same = retrained.checkpoint_id == steered.checkpoint_id
         stages["retrain" + suffix] = checkpoint_summary(retrained) + (" (no new synthetic episodes)" if same else "")
-        if same or (synthesized is not None and all(c.in_dataset >= c.target for c in synthesized.compositions)):
+        if same or (synthesized is not None and synthesized.at_target):
             break
     if retrained is not None and config.evaluate is not None:
         evaluated = evaluate_flow(workspace, config.evaluate, Path(retrained.path))

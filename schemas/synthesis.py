@@ -199,6 +199,11 @@ class SynthesisReport(BaseModel):
     compositions: tuple[CompositionOutcome, ...]
     parity: dict[str, float | None] = Field(description="OOD suite -> synthetic / original accepted of its base suite")
 
+    @property
+    def at_target(self) -> bool:
+        """Every composition's dataset holds its target: a further pass of synthesis would add nothing."""
+        return all(c.in_dataset >= c.target for c in self.compositions)
+
     def as_table(self) -> str:
         lines = ["| OOD suite | composition | λ | accepted | attempts | in dataset | target | stopped | "
                  "rejected by failure mode |", "|---|---|---:|---:|---:|---:|---:|---|---|"]

@@ -52,7 +52,7 @@ def synthesize_iterations(
         done.append(SynthesisIteration(iteration=i, checkpoint_id=record.checkpoint_id, synthesis=report,
                                        retrained=retrained.checkpoint_id))
         current = Path(retrained.path)
-        if all(c.in_dataset >= c.target for c in report.compositions):
+        if report.at_target:
             return IterationsReport(iterations=tuple(done), stopped="parity", final_checkpoint=str(current))
     return IterationsReport(iterations=tuple(done), stopped="iterations", final_checkpoint=str(current))
 
