@@ -8,6 +8,10 @@ from pathlib import Path
 from actvla.manifest.db import ManifestBusy
 
 
+THREADS_HELP = ("torch threads {what}: 1 (default) leaves a core to other work; 2 trains ~1.5x faster on an "
+                "otherwise idle 2-core machine and far slower beside other work (docs/benchmarks.md, train_samples_per_s)")
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="actvla", description=__doc__)
     p.add_argument("--workspace", type=Path, default=Path("workspace"), help="where datasets, manifest and runs live")
@@ -52,6 +56,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="override a preset field (repeatable), e.g. steps=5000, model.position_bands=0, name=wide")
     t.add_argument("--allow-imbalance", action="store_true",
                    help="mix in synthetic data above parity with (or without) its base suite's originals")
+    t.add_argument("--threads", type=int, default=1, help=THREADS_HELP.format(what="while training"))
 
     e = sub.add_parser("evaluate", help="LIBERO-protocol evaluation of a checkpoint")
     e.add_argument("--suite", action="append", required=True, help="suite name or BDDL directory (repeatable)")
@@ -72,6 +77,7 @@ def _parser() -> argparse.ArgumentParser:
                         "synthesize with the retrained one, ... until parity")
     _synthesis_arguments(it)
     it.add_argument("--iterations", type=int, default=3, help="passes at most (each: latents, synthesize, retrain)")
+    it.add_argument("--threads", type=int, default=1, help=THREADS_HELP.format(what="of each retraining"))
 
     a = sub.add_parser("audit", help="parity and per-task episode counts from the manifest")
     a.add_argument("--json", action="store_true", help="machine-readable output")
@@ -154,7 +160,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         preset = with_overrides(get_preset(args.preset), args.set) if args.set else args.preset
         roots = args.dataset or dataset_roots(args.workspace, WITH_SYNTHETIC if args.with_synthetic else ORIGINAL_ORIGINS)
         print("training on " + ", ".join(str(r) for r in roots), flush=True)
-        record = train(args.workspace, roots, preset, args.seed, allow_imbalance=args.allow_imbalance)
+        record = train(args.workspace, roots, preset, args.seed, allow_imbalance=args.allow_imbalance,
+                       num_threads=args.threads)
         print(f"checkpoint {record.checkpoint_id} at {record.path} (sha256 {record.sha256[:12]}, loss {record.final_loss:.4f})")
         return 0
     if args.command == "evaluate":
@@ -196,7 +203,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         if args.command == "synthesize":
             report = synthesize(args.workspace, checkpoint, suites, cfg, tasks=args.task)
         else:
-            report = synthesize_iterations(args.workspace, checkpoint, suites, cfg, args.iterations, tasks=args.task)
+            report = synthesize_iterations(args.workspace, checkpoint, suites, cfg, args.iterations, tasks=args.task,
+                                           train_threads=args.threads)
         print(report.as_table())
         return 0
     if args.command == "audit":

@@ -1,7 +1,7 @@
 """The headline comparison (the paper's Table 2 on our policy): three arms on one backbone.
 
     .venv/bin/python bench/headline.py WORKSPACE [--train-preset default] [--set KEY=VALUE ...]
-        [--mix SUITE ...] [--episodes 5] [--max-attempts 24] [--workers 2] [--out docs]
+        [--mix SUITE ...] [--iterations 1] [--episodes 5] [--max-attempts 24] [--workers 2] [--out docs]
 
 WORKSPACE must hold scripted originals of libero_goal and libero_spatial and the reference
 compositions (`actvla compose --suite libero_goal --suite libero_spatial --from-table
@@ -10,11 +10,14 @@ demonstrator covers), libero_spatial and the two reference OOD suites:
 (a) `original`: trained on the originals; (b) `inference_tli`: the same checkpoint with
 text-latent steering at inference on the OOD suites (in distribution there is nothing to
 steer, so (b) = (a) there); (c) `synthetic`: retrained with the unchanged recipe on
-originals + the accepted steered rollouts of (a). Writes OUT/results.json (the format of the
+originals + the accepted steered rollouts of (a); with `--iterations N`, `actvla iterate`'s
+final checkpoint instead (each pass steers the previous retraining, the recipe unchanged, until
+parity). Writes OUT/results.json (the format of the
 synthesis issue) and OUT/headline.md; every stage is the library's own, so a rerun reuses
 every checkpoint, latent, synthetic episode and evaluation already recorded. Arm (c) trains on
 the workspace's whole synthetic datasets, so a workspace whose synthetic episodes were steered
-by another checkpoint is refused (before arm (a)'s training): use a fresh workspace, e.g.
+by a checkpoint other than (a) and its retrainings is refused (before arm (a)'s training): use a
+fresh workspace, e.g.
 `actvla --workspace NEW copy-originals --from OLD` and `actvla --workspace NEW compose ...`.
 
 `--mix SUITE` adds that suite's scripted originals to the training data of every arm (a
@@ -33,13 +36,13 @@ from pathlib import Path
 from actvla.evaluation import evaluate
 from actvla.evaluation.results import failure_counts
 from actvla.files import write_atomic
-from actvla.latents import composition_base_tasks, extract_latents, latents_dir
+from actvla.latents import latents_dir
 from actvla.manifest.checkpoints import list_checkpoints
 from actvla.manifest.db import open_manifest
 from actvla.manifest.synthesis import accepted_by_checkpoint
 from actvla.policy.train import train
 from actvla.sim.suites import load_suite
-from actvla.synthesis import synthesize
+from actvla.synthesis.iterate import retrainings_of, synthesize_iterations
 from actvla.workspace import dataset_root
 from schemas.evaluation import EvalPreset, SteeringSpec
 from schemas.policy import PRESETS, with_overrides
@@ -87,11 +90,15 @@ def main(argv: list[str]) -> int:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="training preset override")
     p.add_argument("--mix", action="append", default=[], metavar="SUITE",
                    help="also train every arm on this suite's scripted originals, or on a dataset root (repeatable)")
+    p.add_argument("--iterations", type=int, default=1,
+                   help="synthesis passes for arm (c), each steering the previous retraining (actvla iterate)")
     p.add_argument("--episodes", type=int, default=5, help="evaluation episodes per task (one seed)")
     p.add_argument("--max-attempts", type=int, default=24, help="synthesis attempt budget per composition")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", type=Path, default=Path("docs"))
     args = p.parse_args(argv)
+    if args.iterations < 1:
+        raise SystemExit(f"--iterations {args.iterations}: arm (c) needs at least 1 synthesis pass")
     ws = args.workspace
     eval_preset = EvalPreset(name=f"headline-{args.episodes}", seeds=1, episodes=args.episodes, videos_per_suite=1)
     if args.train_preset not in PRESETS:
@@ -112,12 +119,13 @@ def main(argv: list[str]) -> int:
     results = {
         "command": "python bench/headline.py " + " ".join(argv),
         "preset": {"train": args.train_preset, "train_overrides": args.set, "mix": args.mix, "evaluate": eval_preset.model_dump(), "synthesis": synth_cfg.model_dump(
-            include={"mode", "scale", "max_attempts", "workers", "envs_per_worker"})},
+            include={"mode", "scale", "max_attempts", "workers", "envs_per_worker"}), "iterations": args.iterations},
         "date": date.today().isoformat(),
         "checkpoints": {},
         "arms": {"original": {}, "inference_tli": {}, "synthetic": {}},
         "yield": {},
         "yield_counts": {},
+        "iterations": [],
         "failures": {"original": {}, "inference_tli": {}, "synthetic": {}},
     }
 
@@ -125,7 +133,7 @@ def main(argv: list[str]) -> int:
     refuse_foreign_synthetic(ws, {c.sha256 for c in same_recipe_checkpoints(ws, train_preset.name)})  # before ~35 min
     record_a = train(ws, originals, train_preset)
     ckpt_a = Path(record_a.path)
-    refuse_foreign_synthetic(ws, {record_a.sha256})
+    refuse_foreign_synthetic(ws, {c.sha256 for c in [record_a, *retrainings_of(ws, record_a, OOD_SUITES)]})
     results["checkpoints"]["original"] = ckpt_a.name
     in_a, ood_a = run_eval(ckpt_a, list(BASE_SUITES), in_dist), run_eval(ckpt_a, ood_dirs, ood_tasks)
     arm_a = {**success(in_a), **success(ood_a)}
@@ -133,12 +141,17 @@ def main(argv: list[str]) -> int:
     results["failures"]["original"] = failures(in_a, ood_a)
     write_results(args.out, results)
 
-    print("== latents + synthesis with (a)", flush=True)
-    extract_latents(ws, ckpt_a, composition_base_tasks(ws, list(OOD_SUITES), ood_tasks))
-    synthesis = synthesize(ws, ckpt_a, list(OOD_SUITES), synth_cfg, tasks=ood_tasks)
-    print(synthesis.as_table(), flush=True)
-    results["yield"] = {c.instruction: c.accepted / c.attempts if c.attempts else 0.0 for c in synthesis.compositions}
-    results["yield_counts"] = {c.instruction: [c.accepted, c.attempts] for c in synthesis.compositions}
+    print(f"== latents + synthesis with (a), then retraining the recipe ({args.iterations} iteration(s))", flush=True)
+    passes = synthesize_iterations(ws, ckpt_a, list(OOD_SUITES), synth_cfg, args.iterations, tasks=ood_tasks)
+    print(passes.as_table(), flush=True)
+    first = passes.iterations[0].synthesis  # the paper's yield: steering the original-only policy
+    results["yield"] = {c.instruction: c.accepted / c.attempts if c.attempts else 0.0 for c in first.compositions}
+    results["yield_counts"] = {c.instruction: [c.accepted, c.attempts] for c in first.compositions}
+    results["iterations"] = [
+        {"steered": it.checkpoint_id, "retrained": it.retrained,
+         "yield_counts": {c.instruction: [c.accepted, c.attempts] for c in it.synthesis.compositions}}
+        for it in passes.iterations
+    ]
     write_results(args.out, results)
 
     print("== arm (b): original + steering at inference", flush=True)
@@ -149,11 +162,10 @@ def main(argv: list[str]) -> int:
     write_results(args.out, results)
 
     print("== arm (c): original + synthetic, same recipe", flush=True)
-    synthetic = [r for r in (dataset_root(ws, s, "synthetic") for s in OOD_SUITES) if (r / "meta" / "info.json").exists()]
-    if not synthetic:
+    if passes.iterations[0].retrained is None:
         print("no synthetic episode was accepted: arm (c) would be arm (a) retrained on the same data; not run")
         return 0
-    ckpt_c = Path(train(ws, originals + synthetic, train_preset).path)
+    ckpt_c = Path(passes.final_checkpoint)
     results["checkpoints"]["synthetic"] = ckpt_c.name
     in_c, ood_c = run_eval(ckpt_c, list(BASE_SUITES), in_dist), run_eval(ckpt_c, ood_dirs, ood_tasks)
     results["arms"]["synthetic"] = {**success(in_c), **success(ood_c)}
@@ -207,8 +219,12 @@ def headline_markdown(results: dict) -> str:
                   "| arm | suite | " + " | ".join(modes) + " |", "|---|---" + "|---:" * len(modes) + "|"]
         lines += [f"| {arm} | {suite} | " + " | ".join(str(c.get(m, 0)) for m in modes) + " |"
                   for arm, per_suite in results["failures"].items() for suite, c in sorted(per_suite.items())]
-    lines += ["", "| composition | accepted / attempts |", "|---|---:|"]
-    lines += [f"| {k} | {a}/{n} |" for k, (a, n) in results["yield_counts"].items()]
+    passes = results.get("iterations") or [{"yield_counts": results["yield_counts"]}]
+    lines += ["", "| composition | " + " | ".join(f"accepted / attempts, pass {i}" for i in range(1, len(passes) + 1)) + " |",
+              "|---" + "|---:" * len(passes) + "|"]
+    for k in results["yield_counts"]:
+        cells = ["{}/{}".format(*p["yield_counts"][k]) if k in p["yield_counts"] else "—" for p in passes]
+        lines.append(f"| {k} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

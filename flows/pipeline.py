@@ -23,6 +23,7 @@ from prefect import flow
 from prefect.artifacts import create_markdown_artifact
 
 from actvla.originals import OriginalsReport
+from actvla.synthesis.iterate import iteration_config
 from flows._runtime import ephemeral_settings
 from flows.compose import compose_flow
 from flows.latents import latents_flow
@@ -32,7 +33,7 @@ from flows.train import evaluate_flow, train_flow
 from schemas.evaluation import EvaluationReport
 from schemas.pipeline import PRESETS, PipelineConfig, PipelineReport
 from schemas.policy import CheckpointRecord
-from schemas.synthesis import LatentsStage
+from schemas.synthesis import LatentsStage, SynthesizeStage
 
 
 @flow(name="act-pipeline")
@@ -59,7 +60,7 @@ def act_pipeline(config: PipelineConfig = PipelineConfig()) -> PipelineReport:
             stages["latents" + suffix] = f"{len(records)} base tasks of checkpoint {steered.checkpoint_id}"
         synthesized = None
         if config.synthesize is not None:
-            synthesized = synthesize_flow(workspace, config.synthesize, Path(steered.path), config.runner)
+            synthesized = synthesize_flow(workspace, iteration_stage(config.synthesize, i), Path(steered.path), config.runner)
             stages["synthesize" + suffix] = synthesis_summary(synthesized)
         if config.retrain is None:
             break
@@ -78,6 +79,11 @@ def _report(config: PipelineConfig, workspace: Path, stages: dict[str, str]) -> 
     report = PipelineReport(preset=config.preset, workspace=workspace, stages=stages)
     create_markdown_artifact(key="act-pipeline", markdown=report.as_markdown(), description=f"preset {config.preset}")
     return report
+
+
+def iteration_stage(stage: SynthesizeStage, i: int) -> SynthesizeStage:
+    """Pass i steers from starts no earlier pass used (actvla.synthesis.iterate.iteration_config)."""
+    return stage.model_copy(update={"config": iteration_config(stage.config, i)})
 
 
 def latents_stage(config: PipelineConfig) -> LatentsStage:

@@ -74,7 +74,8 @@ class SynthesisConfig(BaseModel):
     max_attempts: int = Field(400, gt=0, description="attempt budget per composition, probes included")
     workers: int = Field(2, ge=1, description="local worker processes (1 = in this process)")
     envs_per_worker: int = Field(4, ge=1, description="envs one worker steps in lockstep, one batched forward per query")
-    seed: int = Field(0, ge=0, description="attempt k of a (composition, λ) uses env seed seed + k")
+    seed: int = Field(0, ge=0, description="attempt k of a (composition, λ) uses env seed seed + k and init "
+                      "state (seed + k) mod N")
     step_budget: int | None = Field(None, gt=0, description="override of the suites' budgets; for tests only")
     driver: Driver = Field(
         "policy",

@@ -15,6 +15,7 @@ from actvla.cli import main
         (["originals", "--suite", "libero_goal", "--task", "juggle the plates"], "unknown task 'juggle the plates'"),
         (["originals", "--suite", "libero_goal", "--task", "turn on the stove"], "cannot record 'turn on the stove': the scripted demonstrator cannot do it"),
         (["compose"], "give at least one --suite"),
+        (["train", "--dataset", "/tmp", "--threads", "0"], "num_threads is 0: torch needs at least 1 thread"),
         (["audit"], "no manifest at"),
         (["evaluate", "--suite", "libero_goal"], "no checkpoint in"),
         (["latents"], "no checkpoint in"),

@@ -186,12 +186,13 @@ def test_iterations_steer_each_retrained_checkpoint_until_parity(prefect_harness
                                    "latents 2", "synthesize 2", "retrain 2"]  # at parity after the second: no third
     with open_manifest(workspace, read_only=True) as m:
         ids = [r[0] for r in m.fetchall("SELECT checkpoint_id FROM checkpoints ORDER BY created_at")]
-        steered = m.fetchall("""SELECT c.checkpoint_id, count(*), count(*) FILTER (WHERE e.verdict = 'accepted')
+        steered = m.fetchall("""SELECT c.checkpoint_id, min(s.seed), count(*), count(*) FILTER (WHERE e.verdict = 'accepted')
                                 FROM synthetic_episodes s JOIN episodes e USING (episode_uid)
                                 JOIN checkpoints c ON c.sha256 = s.checkpoint_sha256 GROUP BY 1""")
         latents = m.fetchall("SELECT DISTINCT c.checkpoint_id FROM latents l JOIN checkpoints c ON c.sha256 = l.checkpoint_sha256")
     original, first, second = ids
-    assert sorted(steered) == sorted([(original, 1, 1), (first, 1, 1)])  # each pass steers the previous retraining
+    # each pass steers the previous retraining, from a start the pass before did not use (seed + max_attempts)
+    assert sorted(steered) == sorted([(original, 0, 1, 1), (first, 1, 1, 1)])
     assert sorted(r[0] for r in latents) == sorted([original, first])
     assert report.stages["latents 2"].endswith(f"of checkpoint {first}") and second in report.stages["retrain 2"]
 

@@ -33,7 +33,7 @@ from actvla.sim.env import LiberoEnv
 from actvla.sim.rollout import rollout, verify_replay
 from actvla.sim.suites import load_suite
 from actvla.synthesis import synthesize
-from actvla.synthesis.iterate import synthesize_iterations
+from actvla.synthesis.iterate import retrainings_of, synthesize_iterations
 from actvla.synthesis.lam import best_lambda
 from actvla.synthesis.lockstep import Start, SteeredPolicyBatch, lockstep_rollouts
 from actvla.synthesis.run import next_round_size
@@ -186,9 +186,11 @@ def test_iterations_retrain_the_recipe_on_the_accepted_rollouts_and_steer_the_ne
         record = read_record(ws / "checkpoints" / name)  # the unchanged recipe and seed, on the start's data + synthetic
         assert (record.recipe, record.seed) == (start.recipe, start.seed) and start.recipe.name == "smoke"
         assert [(Path(d.root), len(d.episodes)) for d in record.datasets] == [(scripted.resolve(), 2), (synthetic.resolve(), n_synthetic)]
-    steered = sql(ws, """SELECT c.checkpoint_id, count(*) FROM synthetic_episodes s JOIN checkpoints c
-                         ON s.checkpoint_sha256 = c.sha256 GROUP BY 1 ORDER BY 1""")
-    assert sorted(steered) == sorted([(start.checkpoint_id, 1), (first.retrained, 1)])
+    # what bench/headline.py accepts as "steered by this run": the retrainings, not the fixture's other checkpoint
+    assert sorted(c.checkpoint_id for c in retrainings_of(ws, start, ["libero_goal_ood"])) == sorted([first.retrained, second.retrained])
+    steered = sql(ws, """SELECT c.checkpoint_id, s.seed FROM synthetic_episodes s JOIN checkpoints c
+                         ON s.checkpoint_sha256 = c.sha256""")  # one attempt each; iteration 2 from the next start
+    assert sorted(steered) == sorted([(start.checkpoint_id, 0), (first.retrained, 1)])
     assert sql(ws, "SELECT count(*) FROM latents l JOIN checkpoints c ON l.checkpoint_sha256 = c.sha256 "
                    "WHERE c.checkpoint_id = ?", [first.retrained]) == [(2,)]  # the second iteration steers with its own T
     # a rerun finds every attempt recorded and the composition at parity: no rollout, no new training

@@ -59,6 +59,8 @@ def train(
             "this trainer reads state features only (observation='state'); training the image encoder "
             "needs decoded camera frames, which it does not load yet"
         )
+    if num_threads < 1:
+        raise ValueError(f"num_threads is {num_threads}: torch needs at least 1 thread to train (--threads 1 or 2)")
     roots = [Path(r).resolve() for r in dataset_roots]
     if not roots:
         raise ValueError("no datasets to train on: pass at least one LeRobot dataset root")

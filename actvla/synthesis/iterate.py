@@ -4,7 +4,8 @@ The paper synthesizes once. On our CPU policy one pass from originals yields a h
 accepted rollouts, and a policy retrained on them composes what they show far more often
 (docs/results.md §14: 2 demos of a composition -> 15 of 24 accepted at the next pass). An
 iteration is: latents of its checkpoint, `synthesize` up to parity (the target counts the
-accepted episodes of every iteration, the budget this checkpoint's attempts), then the
+accepted episodes of every iteration, the budget this checkpoint's attempts, from starts no
+earlier iteration used), then the
 starting checkpoint's recipe and seed retrained on its datasets plus the OOD suites'
 synthetic ones. Iterations stop at parity, after one that accepts nothing, or when they run
 out. Every stage is idempotent: a rerun from the same checkpoint finds its attempts recorded
@@ -16,6 +17,8 @@ from pathlib import Path
 from typing import Sequence
 
 from actvla.latents import composition_base_tasks, extract_latents
+from actvla.manifest.checkpoints import list_checkpoints
+from actvla.manifest.db import open_manifest
 from actvla.policy.checkpoint import read_record
 from actvla.policy.train import train
 from actvla.synthesis.run import synthesize
@@ -28,8 +31,11 @@ from schemas.synthesis import IterationsReport, LatentConfig, SynthesisConfig, S
 def synthesize_iterations(
     workspace: Path, checkpoint_dir: Path, ood_suites: Sequence[str], cfg: SynthesisConfig, iterations: int,
     *, tasks: Sequence[str] | None = None, latents: LatentConfig = LatentConfig(), progress: bool = True,
+    train_threads: int = 1,
 ) -> IterationsReport:
-    """Up to `iterations` passes of synthesize -> retrain, starting from the checkpoint at `checkpoint_dir`."""
+    """Up to `iterations` passes of synthesize -> retrain, starting from the checkpoint at `checkpoint_dir`.
+
+    `train_threads`: torch threads of each retraining (`actvla.policy.train.train`'s num_threads)."""
     if iterations < 1:
         raise ValueError(f"iterations is {iterations}: ask for at least 1 (one synthesis, one retraining)")
     workspace = Path(workspace)
@@ -41,20 +47,29 @@ def synthesize_iterations(
         if progress:
             print(f"iteration {i} of {iterations}: steering checkpoint {record.checkpoint_id}", flush=True)
         extract_latents(workspace, current, composition_base_tasks(workspace, ood_suites, tasks), latents)
-        report = synthesize(workspace, current, ood_suites, cfg, tasks=tasks, progress=progress)
+        report = synthesize(workspace, current, ood_suites, iteration_config(cfg, i), tasks=tasks, progress=progress)
         if progress:
             print(report.as_table(), flush=True)  # this iteration's yield and failure modes, before the retraining
         if sum(c.accepted for c in report.compositions) == 0:
             done.append(SynthesisIteration(iteration=i, checkpoint_id=record.checkpoint_id, synthesis=report, retrained=None))
             return IterationsReport(iterations=tuple(done), stopped="no_yield", final_checkpoint=str(current))
         data = iteration_datasets(workspace, start, ood_suites)
-        retrained = train(workspace, data, recipe, start.seed, progress=progress)
+        retrained = train(workspace, data, recipe, start.seed, progress=progress, num_threads=train_threads)
         done.append(SynthesisIteration(iteration=i, checkpoint_id=record.checkpoint_id, synthesis=report,
                                        retrained=retrained.checkpoint_id))
         current = Path(retrained.path)
         if report.at_target:
             return IterationsReport(iterations=tuple(done), stopped="parity", final_checkpoint=str(current))
     return IterationsReport(iterations=tuple(done), stopped="iterations", final_checkpoint=str(current))
+
+
+def iteration_config(cfg: SynthesisConfig, iteration: int) -> SynthesisConfig:
+    """Iteration i's attempts start where iteration i-1's budget ended (seed + (i-1) * max_attempts).
+
+    A checkpoint's attempts k < max_attempts, so no two iterations roll out from the same env seed
+    and init state: a policy retrained on iteration 1's accepted rollouts is not steered again from
+    the very starts it was trained on, and the dataset gains new starts rather than near-copies."""
+    return cfg.model_copy(update={"seed": cfg.seed + (iteration - 1) * cfg.max_attempts})
 
 
 def recipe_of(record: CheckpointRecord) -> TrainPreset:
@@ -72,3 +87,21 @@ def iteration_datasets(workspace: Path, start: CheckpointRecord, ood_suites: Seq
     roots = [Path(d.root) for d in start.datasets]
     roots += [root.resolve() for s in ood_suites if (root := dataset_root(workspace, s, ORIGIN)).is_dir()]
     return list(dict.fromkeys(roots))
+
+
+def retrainings_of(workspace: Path, start: CheckpointRecord, ood_suites: Sequence[str]) -> list[CheckpointRecord]:
+    """Checkpoints here that iterations from `start` trained: its recipe and seed on its datasets plus
+    synthetic ones of `ood_suites` (what a check for "steered by this run only" must accept)."""
+    own = {Path(d.root) for d in start.datasets}
+    allowed = own | {dataset_root(workspace, s, ORIGIN).resolve() for s in ood_suites}
+    with open_manifest(workspace) as m:
+        rows = list_checkpoints(m)
+    found = []
+    for row in rows:
+        roots = {Path(d.root) for d in row.datasets}
+        if row.checkpoint_id == start.checkpoint_id or row.seed != start.seed or not own < roots <= allowed:
+            continue
+        if not Path(row.path).is_dir() or read_record(Path(row.path)).recipe != start.recipe:
+            continue
+        found.append(row)
+    return found

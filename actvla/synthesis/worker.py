@@ -47,8 +47,11 @@ def staging_root(workspace: Path, ood_suite: str) -> Path:
 
 
 def attempt_start(cfg: SynthesisConfig, k: int, n_init: int | None) -> tuple[int, int]:
-    """(env seed, init_state_id) of attempt k (init state k mod N, or -1 = sampled from the seed)."""
-    return cfg.seed + k, (k % n_init if n_init else -1)
+    """(env seed, init_state_id) of attempt k: start index j = cfg.seed + k gives env seed j and init
+    state j mod N (-1 = placements sampled from the seed), so a config that starts at another seed
+    also starts from other init states."""
+    j = cfg.seed + k
+    return j, (j % n_init if n_init else -1)
 
 
 def attempt_uid(
