@@ -9,7 +9,9 @@ earlier iteration used), then the
 starting checkpoint's recipe and seed retrained on its datasets plus the OOD suites'
 synthetic ones. Iterations stop at parity, after one that accepts nothing, or when they run
 out. Every stage is idempotent: a rerun from the same checkpoint finds its attempts recorded
-and retrains on everything accepted so far, so it resumes instead of repeating.
+and retrains on everything accepted so far, so it repeats no rollout. It does not replay an
+interrupted chain exactly: iteration 1's retraining then takes later iterations' demos too, and
+its new checkpoint is steered from iteration 2's starts again (docs/results.md §16).
 """
 from __future__ import annotations
 
