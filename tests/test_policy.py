@@ -97,6 +97,15 @@ def test_load_frames_reads_every_frame_in_episode_order(roots):
     assert set(frames.tasks) == set(TASKS)
 
 
+def test_load_frames_takes_only_the_episodes_asked_for_and_names_a_missing_one(roots):
+    every = load_frames(roots[0], ModelConfig())
+    some = load_frames(roots[0], ModelConfig(), episodes=[5, 2])
+    assert some.describe().episodes == (2, 5) and len(some) == 20 and some.fingerprint == every.fingerprint
+    assert (some.action == every.action[np.isin(every.episode_index, [2, 5])]).all()
+    with pytest.raises(ValueError, match=r"has no episode \[32, 40\]: ask only for episodes it holds"):
+        load_frames(roots[0], ModelConfig(), episodes=[1, 32, 40])
+
+
 # -- training stage and checkpoints --------------------------------------------------------
 def test_smoke_training_writes_a_recorded_checkpoint_and_reruns_idempotently(workspace, roots):
     record = train(workspace, roots, "smoke", seed=3, progress=False)
@@ -114,6 +123,11 @@ def test_smoke_training_writes_a_recorded_checkpoint_and_reruns_idempotently(wor
         assert [r.checkpoint_id for r in list_checkpoints(m)].count(record.checkpoint_id) == 1
     other_seed = train(workspace, roots, "smoke", seed=4, progress=False)
     assert other_seed.checkpoint_id != record.checkpoint_id
+    subset = train(workspace, roots, "smoke", seed=3, progress=False, episodes={roots[1]: range(8)})
+    assert subset.checkpoint_id != record.checkpoint_id
+    assert [d.episodes for d in subset.datasets] == [tuple(range(32)), tuple(range(8))]
+    with pytest.raises(ValueError, match="not among the datasets to train on"):
+        train(workspace, roots[:1], "smoke", seed=3, progress=False, episodes={roots[1]: [0]})
 
 
 def median_cosine_to_named_object(policy) -> float:

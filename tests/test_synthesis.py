@@ -197,6 +197,16 @@ def test_iterations_retrain_the_recipe_on_the_accepted_rollouts_and_steer_the_ne
     again = synthesize_iterations(ws, Path(start.path), ["libero_goal_ood"], cfg, iterations=3, progress=False)
     assert again.stopped == "parity" and again.final_checkpoint == report.final_checkpoint
     assert sql(ws, "SELECT count(*) FROM synthetic_episodes") == [(2,)] and len(list((ws / "checkpoints").iterdir())) == 4
+    # a rerun replays the chain as it ran: iteration 1's retraining is the one on iteration 1's rollout
+    # alone, though the synthetic dataset now holds iteration 2's too (its content and id have changed)
+    once = synthesize_iterations(ws, Path(start.path), ["libero_goal_ood"], cfg, iterations=1, progress=False)
+    assert (once.stopped, once.iterations[0].retrained) == ("iterations", first.retrained)
+    # with that checkpoint gone, iteration 1 retrains on its own rollout only: a subset of the grown dataset
+    shutil.rmtree(ws / "checkpoints" / first.retrained)
+    redo = synthesize_iterations(ws, Path(start.path), ["libero_goal_ood"], cfg, iterations=1, progress=False)
+    assert redo.iterations[0].retrained not in (first.retrained, second.retrained)
+    record = read_record(ws / "checkpoints" / redo.iterations[0].retrained)
+    assert [(Path(d.root), d.episodes) for d in record.datasets] == [(scripted.resolve(), (0, 1)), (synthetic.resolve(), (0,))]
     with pytest.raises(ValueError, match="iterations is 0: ask for at least 1"):
         synthesize_iterations(ws, Path(start.path), ["libero_goal_ood"], cfg, iterations=0, progress=False)
 

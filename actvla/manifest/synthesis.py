@@ -174,3 +174,18 @@ def synthetic_share(manifest: Manifest, ood_suite: str, base_suite: str) -> floa
         [ood_suite, base_suite],
     )
     return synthetic / original if original else None
+
+
+def steered_episodes(
+    manifest: Manifest, ood_suites: Sequence[str], checkpoint_sha256s: Sequence[str]
+) -> list[tuple[str, str, int]]:
+    """(composition id, dataset root (workspace-relative), episode index) of the OOD suites' accepted
+    rollouts that these checkpoints steered: one chain of iterations' synthetic data, nobody else's."""
+    rows = manifest.fetchall(
+        """SELECT s.composition_id, e.dataset_root, e.dataset_episode_index
+           FROM synthetic_episodes s JOIN episodes e USING (episode_uid)
+           WHERE e.verdict = 'accepted' AND list_contains(?, s.ood_suite) AND list_contains(?, s.checkpoint_sha256)
+           ORDER BY 2, 3""",
+        [list(ood_suites), list(checkpoint_sha256s)],
+    )
+    return [(str(c), str(root), int(index)) for c, root, index in rows]

@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
@@ -124,7 +126,8 @@ def fingerprint(root: Path) -> str:
     return h.hexdigest()
 
 
-def load_frames(root: Path, model: ModelConfig) -> DatasetFrames:
+def load_frames(root: Path, model: ModelConfig, episodes: Iterable[int] | None = None) -> DatasetFrames:
+    """A dataset's frames, or only those of `episodes` (its episode indices; each must be present)."""
     root = Path(root).resolve()
     info = read_info(root)
     instances = check_features(root, info, model)
@@ -134,6 +137,8 @@ def load_frames(root: Path, model: ModelConfig) -> DatasetFrames:
     table = pq.ParquetDataset([str(f) for f in data_files(root)]).read(columns=columns)
     order = pc.sort_indices(table, [("episode_index", "ascending"), ("frame_index", "ascending")])
     table = table.take(order)
+    if episodes is not None:
+        table = _only_episodes(root, table, episodes)
     tasks_table = pq.read_table(root / "meta" / "tasks.parquet").to_pandas()
     task_by_index = {int(i): str(t) for t, i in zip(tasks_table.index, tasks_table["task_index"])}
 
@@ -153,3 +158,13 @@ def load_frames(root: Path, model: ModelConfig) -> DatasetFrames:
         episode_index=table.column("episode_index").to_numpy(),
         tasks=[task_by_index[int(i)] for i in task_ids],
     )
+
+
+def _only_episodes(root: Path, table: pa.Table, episodes: Iterable[int]) -> pa.Table:
+    wanted = sorted({int(e) for e in episodes})
+    missing = sorted(set(wanted) - set(pc.unique(table.column("episode_index")).to_pylist()))
+    if missing:
+        raise ValueError(f"dataset {root} has no episode {missing[:10]}: ask only for episodes it holds "
+                         "(meta/episodes, or the manifest's dataset_episode_index)")
+    value_set = pa.array(wanted, table.schema.field("episode_index").type)
+    return table.filter(pc.is_in(table.column("episode_index"), value_set=value_set))

@@ -12,6 +12,7 @@ import hashlib
 import math
 import tempfile
 import time
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Sequence
 
@@ -44,8 +45,12 @@ def train(
     progress: bool = True,
     num_threads: int = 1,
     allow_imbalance: bool = False,
+    episodes: Mapping[Path, Iterable[int]] | None = None,
 ) -> CheckpointRecord:
     """Train (or find the already trained) checkpoint of `preset` + `seed` on these datasets.
+
+    `episodes`: for some of the roots, the only episodes to train on (the others train on all);
+    the checkpoint id and record name the episodes taken.
 
     A synthetic dataset is only mixed in at parity with its base suite's originals (see
     `check_parity`) unless `allow_imbalance`.
@@ -66,8 +71,12 @@ def train(
         raise ValueError("no datasets to train on: pass at least one LeRobot dataset root")
     if len(set(roots)) != len(roots):
         raise ValueError(f"a dataset root is listed twice: {[str(r) for r in roots]}")
+    subsets = {Path(r).resolve(): e for r, e in (episodes or {}).items()}
+    if unknown := sorted(str(r) for r in set(subsets) - set(roots)):
+        raise ValueError(f"episodes are given for {unknown}, which are not among the datasets to train on: "
+                         "list those roots as datasets too, or drop their episodes")
     check_parity(workspace, roots, allow_imbalance)
-    datasets = [load_frames(r, preset.model) for r in roots]  # validates features before any work
+    datasets = [load_frames(r, preset.model, subsets.get(r)) for r in roots]  # validates features before any work
     for d in datasets:
         if len(d) == 0:
             raise ValueError(f"dataset {d.root} has no frames")

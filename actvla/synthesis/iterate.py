@@ -6,28 +6,30 @@ accepted rollouts, and a policy retrained on them composes what they show far mo
 iteration is: latents of its checkpoint, `synthesize` up to parity (the target counts the
 accepted episodes of every iteration, the budget this checkpoint's attempts, from starts no
 earlier iteration used), then the
-starting checkpoint's recipe and seed retrained on its datasets plus the OOD suites'
-synthetic ones. Iterations stop at parity, after one that accepts nothing, or when they run
-out. Every stage is idempotent: a rerun from the same checkpoint finds its attempts recorded
-and retrains on everything accepted so far, so it repeats no rollout. It does not replay an
-interrupted chain exactly: iteration 1's retraining then takes later iterations' demos too, and
-its new checkpoint is steered from iteration 2's starts again (docs/results.md §16).
+starting checkpoint's recipe and seed retrained on its datasets plus the rollouts accepted
+from the checkpoints this chain steered so far (iterations 1..i, nobody else's). Iterations stop
+at parity, after one that accepts nothing, or when they run out. A rerun from the same
+checkpoint replays the chain: each iteration finds its attempts recorded and its retraining
+trained (matched by the episodes it took, since later iterations have grown the synthetic
+dataset), so it repeats no rollout and no training, and goes on where the chain stopped.
 """
 from __future__ import annotations
 
+from collections import Counter
 from pathlib import Path
 from typing import Sequence
 
 from actvla.latents import composition_base_tasks, extract_latents
 from actvla.manifest.checkpoints import list_checkpoints
 from actvla.manifest.db import open_manifest
+from actvla.manifest.synthesis import steered_episodes
 from actvla.policy.checkpoint import read_record
 from actvla.policy.train import train
 from actvla.synthesis.run import synthesize
 from actvla.synthesis.worker import ORIGIN
 from actvla.workspace import dataset_root
 from schemas.policy import CheckpointRecord, TrainPreset
-from schemas.synthesis import IterationsReport, LatentConfig, SynthesisConfig, SynthesisIteration
+from schemas.synthesis import IterationsReport, LatentConfig, SynthesisConfig, SynthesisIteration, SynthesisReport
 
 
 def synthesize_iterations(
@@ -43,9 +45,10 @@ def synthesize_iterations(
     workspace = Path(workspace)
     start = read_record(checkpoint_dir)
     recipe = recipe_of(start)
-    current, done = Path(checkpoint_dir), []
+    current, done, steered = Path(checkpoint_dir), [], []
     for i in range(1, iterations + 1):
         record = read_record(current)
+        steered.append(record.sha256)
         if progress:
             print(f"iteration {i} of {iterations}: steering checkpoint {record.checkpoint_id}", flush=True)
         extract_latents(workspace, current, composition_base_tasks(workspace, ood_suites, tasks), latents)
@@ -55,12 +58,19 @@ def synthesize_iterations(
         if sum(c.accepted for c in report.compositions) == 0:
             done.append(SynthesisIteration(iteration=i, checkpoint_id=record.checkpoint_id, synthesis=report, retrained=None))
             return IterationsReport(iterations=tuple(done), stopped="no_yield", final_checkpoint=str(current))
-        data = iteration_datasets(workspace, start, ood_suites)
-        retrained = train(workspace, data, recipe, start.seed, progress=progress, num_threads=train_threads)
+        with open_manifest(workspace) as m:
+            chain = steered_episodes(m, ood_suites, steered)
+        data, episodes = iteration_data(workspace, start, chain)
+        retrained = recorded_retraining(workspace, start, ood_suites, episodes)
+        if retrained is None:
+            retrained = train(workspace, data, recipe, start.seed, progress=progress, num_threads=train_threads,
+                              episodes=episodes)
+        elif progress:
+            print(f"iteration {i}: its retraining is recorded, {retrained.checkpoint_id}", flush=True)
         done.append(SynthesisIteration(iteration=i, checkpoint_id=record.checkpoint_id, synthesis=report,
                                        retrained=retrained.checkpoint_id))
         current = Path(retrained.path)
-        if report.at_target:
+        if chain_at_target(report, chain):
             return IterationsReport(iterations=tuple(done), stopped="parity", final_checkpoint=str(current))
     return IterationsReport(iterations=tuple(done), stopped="iterations", final_checkpoint=str(current))
 
@@ -84,11 +94,42 @@ def recipe_of(record: CheckpointRecord) -> TrainPreset:
     return record.recipe
 
 
-def iteration_datasets(workspace: Path, start: CheckpointRecord, ood_suites: Sequence[str]) -> list[Path]:
-    """The starting checkpoint's datasets plus the synthetic dataset of each OOD suite that has one."""
+def iteration_data(
+    workspace: Path, start: CheckpointRecord, chain: Sequence[tuple[str, str, int]]
+) -> tuple[list[Path], dict[Path, list[int]]]:
+    """(dataset roots, their synthetic episodes) of a retraining: the starting checkpoint's datasets plus
+    the chain's accepted rollouts so far (`steered_episodes` of the checkpoints it steered)."""
+    episodes: dict[Path, list[int]] = {}
+    for _, root, index in chain:
+        episodes.setdefault((Path(workspace) / root).resolve(), []).append(index)
     roots = [Path(d.root) for d in start.datasets]
-    roots += [root.resolve() for s in ood_suites if (root := dataset_root(workspace, s, ORIGIN)).is_dir()]
-    return list(dict.fromkeys(roots))
+    return list(dict.fromkeys(roots + sorted(episodes))), episodes
+
+
+def chain_at_target(report: SynthesisReport, chain: Sequence[tuple[str, str, int]]) -> bool:
+    """Every composition of the report holds its target among the chain's own accepted rollouts.
+
+    Not `report.at_target`, which counts the whole dataset: on a rerun that dataset already holds
+    later iterations' rollouts, and the chain would stop before replaying them."""
+    held = Counter(composition for composition, _, _ in chain)
+    return all(held[c.composition_id] >= c.target for c in report.compositions)
+
+
+def recorded_retraining(
+    workspace: Path, start: CheckpointRecord, ood_suites: Sequence[str], episodes: dict[Path, list[int]]
+) -> CheckpointRecord | None:
+    """The retraining of `start` on its datasets plus exactly these synthetic episodes, if one was trained.
+
+    Matched by episode indices, not by id: the id hashes the synthetic dataset's content, which
+    grows as later iterations record (its episodes are appended, never rewritten)."""
+    own = {Path(d.root): d for d in start.datasets}
+    for row in retrainings_of(workspace, start, ood_suites):
+        slices = {Path(d.root): d for d in row.datasets}
+        if set(slices) != set(own) | set(episodes) or any(slices[r] != d for r, d in own.items()):
+            continue
+        if all(sorted(slices[r].episodes) == sorted(e) for r, e in episodes.items()):
+            return row
+    return None
 
 
 def retrainings_of(workspace: Path, start: CheckpointRecord, ood_suites: Sequence[str]) -> list[CheckpointRecord]:
