@@ -7,9 +7,11 @@ train/evaluate give the original-only arm; latents of that checkpoint steer the 
 the composed tasks; retrain is the same recipe on originals + synthetic, evaluated with the
 same protocol. With iterations > 1, each further pass steers the previous pass's retrained
 checkpoint (docs/results.md §14: a policy retrained on a few accepted rollouts composes far
-more often), until the compositions are at parity or a retraining adds no episode. Every
-stage is idempotent through the manifest (uids, checkpoint ids, cached verdicts, reused
-evaluations and latents, attempt tallies), so a rerun repeats no work.
+more often), until the compositions are at parity or a retraining adds no episode. Each
+retraining takes train's datasets plus the rollouts this run's passes accepted (as `actvla
+iterate` does), so a rerun replays the passes exactly. Every stage is idempotent through the
+manifest (uids, checkpoint ids, cached verdicts, reused evaluations and latents, attempt
+tallies), so a rerun repeats no work.
 Adding a stage is adding its line below (and its section to `schemas.pipeline.PipelineConfig`).
 Without a server: `python -m flows.pipeline --preset smoke` (what `make pipeline` runs).
 """
@@ -29,7 +31,7 @@ from flows.compose import compose_flow
 from flows.latents import latents_flow
 from flows.originals import originals
 from flows.synthesize import synthesis_summary, synthesize_flow
-from flows.train import evaluate_flow, train_flow
+from flows.train import evaluate_flow, retrain_flow, train_flow
 from schemas.evaluation import EvaluationReport
 from schemas.pipeline import PRESETS, PipelineConfig, PipelineReport
 from schemas.policy import CheckpointRecord
@@ -51,9 +53,10 @@ def act_pipeline(config: PipelineConfig = PipelineConfig()) -> PipelineReport:
     stages["train"] = checkpoint_summary(checkpoint)
     if config.evaluate is not None:
         stages["evaluate"] = evaluation_summary(evaluate_flow(workspace, config.evaluate, Path(checkpoint.path)))
-    retrained = None
+    retrained, chain = None, []
     for i in range(1, config.iterations + 1):
         steered = checkpoint if retrained is None else retrained
+        chain.append(steered.sha256)
         suffix = "" if config.iterations == 1 else f" {i}"
         if config.latents is not None:
             records = latents_flow(workspace, latents_stage(config), Path(steered.path))
@@ -64,10 +67,12 @@ def act_pipeline(config: PipelineConfig = PipelineConfig()) -> PipelineReport:
             stages["synthesize" + suffix] = synthesis_summary(synthesized)
         if config.retrain is None:
             break
-        retrained = train_flow(workspace, config.retrain)
+        retraining = retrain_flow(workspace, checkpoint, synthesized, list(config.synthesize.ood_suites), chain,
+                                  config.retrain)
+        retrained = retraining.checkpoint
         same = retrained.checkpoint_id == steered.checkpoint_id
         stages["retrain" + suffix] = checkpoint_summary(retrained) + (" (no new synthetic episodes)" if same else "")
-        if same or (synthesized is not None and synthesized.at_target):
+        if same or retraining.at_target:
             break
     if retrained is not None and config.evaluate is not None:
         evaluated = evaluate_flow(workspace, config.evaluate, Path(retrained.path))

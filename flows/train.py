@@ -1,4 +1,5 @@
-"""Flows `train` and `evaluate`: one stage each (deployments `train/default`, `evaluate/default`)."""
+"""Flows `train` and `evaluate`: one stage each (deployments `train/default`, `evaluate/default`), and
+`retrain`, act-pipeline's retraining of its own chain (no deployment: it takes the run's records)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -9,13 +10,25 @@ from actvla.manifest.checkpoints import newest_checkpoint
 from schemas.config import EvaluateConfig, TrainConfig
 from schemas.evaluation import EvaluationReport
 from schemas.policy import CheckpointRecord
+from schemas.synthesis import ChainRetraining, SynthesisReport
 from tasks.evaluate import evaluation
+from tasks.retrain import retrained_checkpoint
 from tasks.train import trained_checkpoint
 
 
 @flow(name="train")
 def train_flow(workspace: Path = Path("workspace"), cfg: TrainConfig = TrainConfig()) -> CheckpointRecord:
     return trained_checkpoint(workspace, cfg)
+
+
+@flow(name="retrain")
+def retrain_flow(
+    workspace: Path, start: CheckpointRecord, synthesis: SynthesisReport, ood_suites: list[str], steered: list[str],
+    cfg: TrainConfig,
+) -> ChainRetraining:
+    """`start`'s recipe and seed on its datasets plus the rollouts accepted from the `steered` checkpoints
+    (sha256s of this run's passes so far); `synthesis` is the pass just run, whose targets decide parity."""
+    return retrained_checkpoint(workspace, start, synthesis, ood_suites, steered, cfg)
 
 
 @flow(name="evaluate")

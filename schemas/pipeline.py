@@ -144,8 +144,8 @@ class PipelineConfig(BaseModel):
     )
     retrain: TrainConfig | None = Field(
         default=None,
-        description="the same recipe on originals + synthetic (origins must name 'synthetic'); null = skip "
-        "(needs synthesize)",
+        description="the same recipe on originals + synthetic: train's preset, seed and origins plus 'synthetic' "
+        "(it trains on train's datasets plus the rollouts this run's passes accepted); null = skip (needs synthesize)",
     )
     iterations: int = Field(
         default=1, ge=1,
@@ -197,6 +197,21 @@ class PipelineConfig(BaseModel):
         if self.retrain is not None and "synthetic" not in self.retrain.origins:
             raise ValueError(
                 f"retrain.origins is {list(self.retrain.origins)}: it must name 'synthetic' (else it is train again)"
+            )
+        return self
+
+    @model_validator(mode="after")
+    def _retrain_repeats_train(self) -> PipelineConfig:
+        """The method's unchanged recipe: retrain is train's preset and seed on train's origins + 'synthetic'."""
+        if self.retrain is None or self.train is None:
+            return self
+        r, t = self.retrain, self.train
+        if (r.preset, r.seed) != (t.preset, t.seed) or set(r.origins) != {*t.origins, "synthetic"}:
+            raise ValueError(
+                f"retrain is preset {r.preset!r}, seed {r.seed} on {list(r.origins)}; train is preset {t.preset!r}, "
+                f"seed {t.seed} on {list(t.origins)}: the retraining repeats train's recipe on its data plus the "
+                f"synthetic rollouts, so give retrain preset {t.preset!r}, seed {t.seed} and origins "
+                f"{[*t.origins, 'synthetic']}"
             )
         return self
 

@@ -13,6 +13,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from schemas.policy import CheckpointRecord
 from schemas.recording import RecordingConfig
 
 
@@ -239,6 +240,15 @@ class SynthesizeStage(BaseModel):
     ood_suites: tuple[str, ...] = Field(("libero_goal_ood",), min_length=1, description="composed suites")
     tasks: tuple[str, ...] | None = Field(None, description="composed instructions; null = every valid composition")
     config: SynthesisConfig = SynthesisConfig()
+
+
+class ChainRetraining(BaseModel):
+    """One iteration's retraining (`actvla.synthesis.iterate.retrain_chain`): the starting checkpoint's recipe
+    and seed on its datasets plus the rollouts its chain's checkpoints accepted."""
+
+    checkpoint: CheckpointRecord
+    recorded: bool = Field(description="a run before trained it (matched by the episodes it took): nothing trained")
+    at_target: bool = Field(description="every composition of the pass holds its target among the chain's own rollouts")
 
 
 class SynthesisIteration(BaseModel):

@@ -78,6 +78,12 @@ def test_presets_fill_what_the_caller_leaves_out():
         ({"preset": "smoke", "retrain": {"origins": ["scripted"]}}, "retrain.origins .* must name 'synthetic'"),
         ({"preset": "smoke", "iterations": 2, "retrain": None}, "iterations is 2: a pass after the first steers the retrained"),
         ({"preset": "smoke", "iterations": 0}, "iterations\n  Input should be greater than or equal to 1"),
+        ({"preset": "smoke", "retrain": {"preset": "default"}},
+         r"retrain is preset 'default', seed 0 .* train is preset 'smoke', seed 0 .* give retrain preset 'smoke'"),
+        ({"preset": "smoke", "retrain": {"seed": 3}},
+         "retrain is preset 'smoke', seed 3 .* give retrain preset 'smoke', seed 0"),
+        ({"preset": "smoke", "retrain": {"origins": ["synthetic"]}},
+         r"on \['synthetic'\]; .* origins \['scripted', 'ingested', 'synthetic'\]"),
         ({"preset": "smoke", "runner": {"kind": "threads", "address": "tcp://h:8786"}}, "it needs kind 'dask'"),
         ({"preset": "smoke", "synthesize": {"config": {"driver": "magic"}}}, "driver\n  Input should be 'policy'"),
     ],
@@ -195,6 +201,19 @@ def test_iterations_steer_each_retrained_checkpoint_until_parity(prefect_harness
     assert sorted(steered) == sorted([(original, 0, 1, 1), (first, 1, 1, 1)])
     assert sorted(r[0] for r in latents) == sorted([original, first])
     assert report.stages["latents 2"].endswith(f"of checkpoint {first}") and second in report.stages["retrain 2"]
+
+    # a rerun replays the passes: retrain 1 takes pass 1's rollout only, although the dataset now holds both
+    counts = _counts(workspace)
+    again = act_pipeline(config={"preset": "smoke", "workspace": str(workspace), "evaluate": None, "iterations": 3,
+                                 "synthesize": synthesize})
+    assert list(again.stages) == list(report.stages) and _counts(workspace) == counts  # stopped at parity again
+    # the same checkpoints (the parity column of synthesize 1 now counts the dataset's second rollout)
+    same = [s for s in report.stages if s.startswith(("train", "latents", "retrain"))]
+    assert [again.stages[s] for s in same] == [report.stages[s] for s in same]
+    once = act_pipeline(config={"preset": "smoke", "workspace": str(workspace), "evaluate": None, "iterations": 1,
+                                "synthesize": synthesize})
+    assert once.stages["retrain"] == report.stages["retrain 1"]  # checkpoint `first`, not one on both rollouts
+    assert _counts(workspace) == counts
 
 
 def test_flow_refuses_parameters_that_do_not_validate(prefect_harness):

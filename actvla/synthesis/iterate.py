@@ -29,7 +29,9 @@ from actvla.synthesis.run import synthesize
 from actvla.synthesis.worker import ORIGIN
 from actvla.workspace import dataset_root
 from schemas.policy import CheckpointRecord, TrainPreset
-from schemas.synthesis import IterationsReport, LatentConfig, SynthesisConfig, SynthesisIteration, SynthesisReport
+from schemas.synthesis import (
+    ChainRetraining, IterationsReport, LatentConfig, SynthesisConfig, SynthesisIteration, SynthesisReport,
+)
 
 
 def synthesize_iterations(
@@ -44,7 +46,7 @@ def synthesize_iterations(
         raise ValueError(f"iterations is {iterations}: ask for at least 1 (one synthesis, one retraining)")
     workspace = Path(workspace)
     start = read_record(checkpoint_dir)
-    recipe = recipe_of(start)
+    recipe_of(start)  # refuse a start that cannot be retrained before any rollout
     current, done, steered = Path(checkpoint_dir), [], []
     for i in range(1, iterations + 1):
         record = read_record(current)
@@ -58,19 +60,14 @@ def synthesize_iterations(
         if sum(c.accepted for c in report.compositions) == 0:
             done.append(SynthesisIteration(iteration=i, checkpoint_id=record.checkpoint_id, synthesis=report, retrained=None))
             return IterationsReport(iterations=tuple(done), stopped="no_yield", final_checkpoint=str(current))
-        with open_manifest(workspace) as m:
-            chain = steered_episodes(m, ood_suites, steered)
-        data, episodes = iteration_data(workspace, start, chain)
-        retrained = recorded_retraining(workspace, start, ood_suites, episodes)
-        if retrained is None:
-            retrained = train(workspace, data, recipe, start.seed, progress=progress, num_threads=train_threads,
-                              episodes=episodes)
-        elif progress:
-            print(f"iteration {i}: its retraining is recorded, {retrained.checkpoint_id}", flush=True)
+        retraining = retrain_chain(workspace, start, ood_suites, steered, report, progress=progress,
+                                   num_threads=train_threads)
+        if retraining.recorded and progress:
+            print(f"iteration {i}: its retraining is recorded, {retraining.checkpoint.checkpoint_id}", flush=True)
         done.append(SynthesisIteration(iteration=i, checkpoint_id=record.checkpoint_id, synthesis=report,
-                                       retrained=retrained.checkpoint_id))
-        current = Path(retrained.path)
-        if chain_at_target(report, chain):
+                                       retrained=retraining.checkpoint.checkpoint_id))
+        current = Path(retraining.checkpoint.path)
+        if retraining.at_target:
             return IterationsReport(iterations=tuple(done), stopped="parity", final_checkpoint=str(current))
     return IterationsReport(iterations=tuple(done), stopped="iterations", final_checkpoint=str(current))
 
@@ -82,6 +79,23 @@ def iteration_config(cfg: SynthesisConfig, iteration: int) -> SynthesisConfig:
     and init state: a policy retrained on iteration 1's accepted rollouts is not steered again from
     the very starts it was trained on, and the dataset gains new starts rather than near-copies."""
     return cfg.model_copy(update={"seed": cfg.seed + (iteration - 1) * cfg.max_attempts})
+
+
+def retrain_chain(
+    workspace: Path, start: CheckpointRecord, ood_suites: Sequence[str], steered: Sequence[str],
+    synthesis: SynthesisReport, *, progress: bool = True, num_threads: int = 1, allow_imbalance: bool = False,
+) -> ChainRetraining:
+    """`start`'s recipe and seed on its datasets plus the OOD suites' rollouts accepted from the `steered`
+    checkpoints (sha256s: this chain's, nobody else's), or that retraining found when a rerun trained it.
+
+    `synthesis`: the pass just run, whose compositions' targets decide whether the chain is at parity."""
+    with open_manifest(workspace) as m:
+        chain = steered_episodes(m, ood_suites, steered)
+    data, episodes = iteration_data(workspace, start, chain)
+    found = recorded_retraining(workspace, start, ood_suites, episodes)
+    checkpoint = found or train(workspace, data, recipe_of(start), start.seed, progress=progress,
+                                num_threads=num_threads, allow_imbalance=allow_imbalance, episodes=episodes)
+    return ChainRetraining(checkpoint=checkpoint, recorded=found is not None, at_target=chain_at_target(synthesis, chain))
 
 
 def recipe_of(record: CheckpointRecord) -> TrainPreset:

@@ -1,0 +1,22 @@
+"""Prefect task of the retraining stage (thin wrapper over actvla.synthesis.iterate.retrain_chain)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from prefect import task
+from prefect.cache_policies import NO_CACHE
+
+from actvla.synthesis.iterate import retrain_chain
+from schemas.config import TrainConfig
+from schemas.policy import CheckpointRecord
+from schemas.synthesis import ChainRetraining, SynthesisReport
+
+
+@task(name="retrained-checkpoint", cache_policy=NO_CACHE)  # the checkpoints and the manifest are the cache
+def retrained_checkpoint(
+    workspace: Path, start: CheckpointRecord, synthesis: SynthesisReport, ood_suites: list[str], steered: list[str],
+    cfg: TrainConfig,
+) -> ChainRetraining:
+    """Retrain `start` on its datasets plus the rollouts the `steered` checkpoints accepted (or find it trained)."""
+    return retrain_chain(workspace, start, ood_suites, steered, synthesis, progress=False,
+                         allow_imbalance=cfg.allow_imbalance)
