@@ -53,10 +53,10 @@ def act_pipeline(config: PipelineConfig = PipelineConfig()) -> PipelineReport:
     stages["train"] = checkpoint_summary(checkpoint)
     if config.evaluate is not None:
         stages["evaluate"] = evaluation_summary(evaluate_flow(workspace, config.evaluate, Path(checkpoint.path)))
-    retrained, chain = None, []
+    retrained, steered_shas = None, []
     for i in range(1, config.iterations + 1):
         steered = checkpoint if retrained is None else retrained
-        chain.append(steered.sha256)
+        steered_shas.append(steered.sha256)
         suffix = "" if config.iterations == 1 else f" {i}"
         if config.latents is not None:
             records = latents_flow(workspace, latents_stage(config), Path(steered.path))
@@ -67,7 +67,7 @@ def act_pipeline(config: PipelineConfig = PipelineConfig()) -> PipelineReport:
             stages["synthesize" + suffix] = synthesis_summary(synthesized)
         if config.retrain is None:
             break
-        retraining = retrain_flow(workspace, checkpoint, synthesized, list(config.synthesize.ood_suites), chain,
+        retraining = retrain_flow(workspace, checkpoint, synthesized, list(config.synthesize.ood_suites), steered_shas,
                                   config.retrain)
         retrained = retraining.checkpoint
         same = retrained.checkpoint_id == steered.checkpoint_id
