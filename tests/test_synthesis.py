@@ -33,7 +33,7 @@ from actvla.sim.env import LiberoEnv
 from actvla.sim.rollout import rollout, verify_replay
 from actvla.sim.suites import load_suite
 from actvla.synthesis import synthesize
-from actvla.synthesis.iterate import retrainings_of, synthesize_iterations
+from actvla.synthesis.iterate import iteration_data, recorded_retraining, retrainings_of, synthesize_iterations
 from actvla.synthesis.lam import best_lambda
 from actvla.synthesis.lockstep import Start, SteeredPolicyBatch, lockstep_rollouts
 from actvla.synthesis.run import next_round_size
@@ -207,6 +207,14 @@ def test_iterations_retrain_the_recipe_on_the_accepted_rollouts_and_steer_the_ne
     assert redo.iterations[0].retrained not in (first.retrained, second.retrained)
     record = read_record(ws / "checkpoints" / redo.iterations[0].retrained)
     assert [(Path(d.root), d.episodes) for d in record.datasets] == [(scripted.resolve(), (0, 1)), (synthetic.resolve(), (0,))]
+    # a chain from a retrained checkpoint keeps the synthetic episodes that checkpoint took and adds its own
+    redone = read_record(ws / "checkpoints" / redo.iterations[0].retrained)  # took episode 0
+    roots, episodes = iteration_data(ws, redone, [("cmp-libero_goal_ood", "datasets/libero_goal_ood/synthetic", 1)])
+    assert roots == [scripted.resolve(), synthetic.resolve()] and episodes == {synthetic.resolve(): [0, 1]}
+    # second's checkpoint took those episodes with the same recipe and seed: by its data, it is that retraining
+    assert [c.checkpoint_id for c in retrainings_of(ws, redone, ["libero_goal_ood"])] == [second.retrained]
+    assert recorded_retraining(ws, redone, ["libero_goal_ood"], episodes).checkpoint_id == second.retrained
+    assert recorded_retraining(ws, redone, ["libero_goal_ood"], {synthetic.resolve(): [0]}) is None
     with pytest.raises(ValueError, match="iterations is 0: ask for at least 1"):
         synthesize_iterations(ws, Path(start.path), ["libero_goal_ood"], cfg, iterations=0, progress=False)
 

@@ -112,12 +112,16 @@ def iteration_data(
     workspace: Path, start: CheckpointRecord, chain: Sequence[tuple[str, str, int]]
 ) -> tuple[list[Path], dict[Path, list[int]]]:
     """(dataset roots, their synthetic episodes) of a retraining: the starting checkpoint's datasets plus
-    the chain's accepted rollouts so far (`steered_episodes` of the checkpoints it steered)."""
-    episodes: dict[Path, list[int]] = {}
+    the chain's accepted rollouts so far (`steered_episodes` of the checkpoints it steered).
+
+    A start that is itself a retraining already took episodes of a synthetic dataset the chain
+    records into: the retraining takes those and the chain's, not the chain's alone."""
+    own = {Path(d.root): d.episodes for d in start.datasets}
+    added: dict[Path, set[int]] = {}
     for _, root, index in chain:
-        episodes.setdefault((Path(workspace) / root).resolve(), []).append(index)
-    roots = [Path(d.root) for d in start.datasets]
-    return list(dict.fromkeys(roots + sorted(episodes))), episodes
+        added.setdefault((Path(workspace) / root).resolve(), set()).add(index)
+    episodes = {root: sorted(set(own.get(root, ())) | indices) for root, indices in added.items()}
+    return list(dict.fromkeys(list(own) + sorted(episodes))), episodes
 
 
 def chain_at_target(report: SynthesisReport, chain: Sequence[tuple[str, str, int]]) -> bool:
@@ -139,7 +143,7 @@ def recorded_retraining(
     own = {Path(d.root): d for d in start.datasets}
     for row in retrainings_of(workspace, start, ood_suites):
         slices = {Path(d.root): d for d in row.datasets}
-        if set(slices) != set(own) | set(episodes) or any(slices[r] != d for r, d in own.items()):
+        if set(slices) != set(own) | set(episodes) or any(slices[r] != d for r, d in own.items() if r not in episodes):
             continue
         if all(sorted(slices[r].episodes) == sorted(e) for r, e in episodes.items()):
             return row
@@ -148,15 +152,22 @@ def recorded_retraining(
 
 def retrainings_of(workspace: Path, start: CheckpointRecord, ood_suites: Sequence[str]) -> list[CheckpointRecord]:
     """Checkpoints here that iterations from `start` trained: its recipe and seed on its datasets plus
-    synthetic ones of `ood_suites` (what a check for "steered by this run only" must accept)."""
-    own = {Path(d.root) for d in start.datasets}
-    allowed = own | {dataset_root(workspace, s, ORIGIN).resolve() for s in ood_suites}
+    synthetic ones of `ood_suites` (what a check for "steered by this run only" must accept).
+
+    A start that is itself a retraining holds a synthetic dataset already, so a retraining of it
+    may add episodes to one of its roots rather than a root: it takes at least the start's episodes
+    of every root, and more only of those synthetic datasets."""
+    own = {Path(d.root): set(d.episodes) for d in start.datasets}
+    synthetic = {dataset_root(workspace, s, ORIGIN).resolve() for s in ood_suites}
     with open_manifest(workspace) as m:
         rows = list_checkpoints(m)
     found = []
     for row in rows:
-        roots = {Path(d.root) for d in row.datasets}
-        if row.checkpoint_id == start.checkpoint_id or row.seed != start.seed or not own < roots <= allowed:
+        taken = {Path(d.root): set(d.episodes) for d in row.datasets}
+        grown = {root for root, episodes in taken.items() if episodes != own.get(root)}
+        if row.checkpoint_id == start.checkpoint_id or row.seed != start.seed or not grown or not grown <= synthetic:
+            continue
+        if not set(own) <= set(taken) or any(not episodes <= taken[root] for root, episodes in own.items()):
             continue
         if not Path(row.path).is_dir() or read_record(Path(row.path)).recipe != start.recipe:
             continue
