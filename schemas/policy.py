@@ -102,6 +102,12 @@ class TrainPreset(BaseModel):
         "metres: relative geometry and action labels are unchanged, absolute positions stop predicting the action "
         "(joint positions are not shifted); a probe, measured in docs/results.md §12; 0 = off",
     )
+    distractors: int = Field(
+        0, ge=0,
+        description="up to this many phantom objects per training frame: tokens of objects of other scenes, where "
+        "those scenes placed them, so that which objects are present stops naming the scene and its target "
+        "(actvla.policy.distractors, docs/results.md §19); 0 = off",
+    )
     model: ModelConfig = ModelConfig()
 
 

@@ -420,3 +420,47 @@ def test_training_refuses_synthetic_data_above_parity_or_without_its_originals(t
     with pytest.raises(ValueError, match="1.00 synthetic episodes per original.*above parity"):
         check_parity(ws, [original.resolve(), synthetic.resolve()], allow_imbalance=False, limit=0.5)
     check_parity(ws, [synthetic.resolve()], allow_imbalance=True)
+
+
+# -- phantom distractors -------------------------------------------------------------
+def test_phantoms_are_other_scenes_objects_of_categories_the_frame_lacks_at_their_initial_poses(roots):
+    from actvla.policy.distractors import DistractorBank
+    from actvla.policy.featurize import Featurizer, object_poses
+    from actvla.policy.train import TrainingTensors, build_config
+
+    hand = LEARN.model_copy(update={"model": LEARN.model.model_copy(update={"positions": "hand", "use_joint_pos": False})})
+    datasets = [load_frames(r, hand.model) for r in roots]  # scene_a, scene_b
+    featurizer = Featurizer(build_config(hand, datasets))
+    data = TrainingTensors(featurizer, datasets, hand.model.chunk_len)
+    bank = DistractorBank(featurizer, datasets, per_frame=2, seed=0)
+    # scene_a (bowl, plate, cabinet) lacks only the cookies; scene_b (two bowls, plate, cookies) only the cabinet
+    assert bank.names == ["akita_black_bowl_1", "akita_black_bowl_2", "cookies_1", "plate_1", "wooden_cabinet_1"]
+    assert bank.allowed.tolist() == [[False, False, True, False, False], [False, False, False, False, True]]
+    gen = torch.Generator().manual_seed(0)
+    idx = torch.arange(len(data))
+    inputs, _, _ = data.batch(idx)
+    out = bank.add(inputs, data.eef[idx], data.dataset_row[idx], gen)
+    n = inputs["objects"].shape[1]
+    assert out["objects"].shape[1] == n + 2 and torch.equal(out["objects"][:, :n], inputs["objects"])
+    on = out["object_mask"][:, n:]
+    assert on[:, 1].sum() == 0  # one candidate per scene: the second slot never holds a phantom
+    assert 0.3 < on[:, 0].float().mean() < 0.7  # 0..per_frame phantoms, uniform over the ones available
+    words = out["object_words"][:, n]
+    cookies, cabinet = (featurizer.instance_tensors([name])["object_words"][0] for name in ("cookies_1", "wooden_cabinet_1"))
+    in_a = data.dataset_row[idx] == 0
+    assert (words[in_a & on[:, 0]] == cookies).all() and (words[~in_a & on[:, 0]] == cabinet).all()
+    assert not out["objects"][:, n:][~on].any()  # an empty slot is a masked zero token
+    # a phantom sits where its own scene placed it at an episode's start, seen from this frame's hand
+    rel = out["objects"][:, n, 4:7] * torch.tensor(featurizer.config.stats.object_pos_std) + data.eef[idx]
+    d_b = datasets[1]
+    starts = object_poses({"observation.objects": d_b.objects[np.r_[True, np.diff(d_b.episode_index) != 0]]})
+    cookie_starts = torch.from_numpy(starts[:, d_b.instances.index("cookies_1"), :3])
+    gap = torch.cdist(rel[in_a & on[:, 0]], cookie_starts).min(1).values
+    assert gap.max() < 1e-3  # metres (float32 normalisation); another pose would be centimetres off
+
+
+def test_training_with_phantoms_still_follows_the_instruction_and_names_its_own_checkpoint(workspace, roots, learned):
+    haunted = LEARN.model_copy(update={"name": "learn", "distractors": 2})
+    record = train(workspace, roots, haunted, seed=0, progress=False)
+    assert record.checkpoint_id != learned.checkpoint_id and record.recipe.distractors == 2
+    assert median_cosine_to_named_object(load_policy(record.path)) > 0.8

@@ -145,21 +145,12 @@ class Featurizer:
         instances = list(batch["instances"])
         if poses.shape[1] != len(instances):
             raise ValueError(f"observation.objects holds {poses.shape[1]} poses but {len(instances)} instance names")
-        # the recorder writes an instance absent from the scene as zeros: quaternion (0, 0, 0, 0)
-        present = np.isfinite(poses).all(axis=-1) & (np.abs(poses[..., 3:7]).sum(-1) > 0.5)
-        eef = np.asarray(batch["observation.state"], dtype=np.float32).reshape(poses.shape[0], -1)[:, None, :3]
-        rel = (poses[..., :3] - eef) / self._pos[1]
-        if m.positions == "hand":
-            objects = np.concatenate([poses[..., 3:7], rel, fourier_features(poses[..., :3] - eef, m.position_bands)], -1)
-        else:
-            pos_n = (poses[..., :3] - self._pos[0]) / self._pos[1]
-            metres = np.concatenate([poses[..., :3], poses[..., :3] - eef], axis=-1)
-            objects = np.concatenate([pos_n, poses[..., 3:7], rel, fourier_features(metres, m.position_bands)], -1)
-        objects = np.where(present[..., None], np.nan_to_num(objects), 0.0)
+        eef = np.asarray(batch["observation.state"], dtype=np.float32).reshape(poses.shape[0], -1)[:, :3]
+        objects, present = self.object_tokens(poses, eef)
         b = poses.shape[0]
         out = {
             "proprio": torch.from_numpy((proprio - self._proprio[0]) / self._proprio[1]),
-            "objects": torch.from_numpy(objects.astype(np.float32)),
+            "objects": torch.from_numpy(objects),
             "object_mask": torch.from_numpy(present),
             **{k: v.expand(b, *v.shape) for k, v in self.instance_tensors(instances).items()},
         }
@@ -169,6 +160,22 @@ class Featurizer:
                 raise ValueError(f"image model needs {missing} in the batch; record datasets with cameras")
             out["images"] = torch.stack([torch.as_tensor(batch[k], dtype=torch.float32) for k in CAMERA_KEYS], 1)
         return out
+
+    def object_tokens(self, poses: np.ndarray, eef: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(features (B, N, object_feature_count) float32, present (B, N)) of world poses (B, N, 7) seen
+        from the hand at `eef` (B, 3) metres; an absent instance's features are zeros."""
+        m = self.config.model
+        # the recorder writes an instance absent from the scene as zeros: quaternion (0, 0, 0, 0)
+        present = np.isfinite(poses).all(axis=-1) & (np.abs(poses[..., 3:7]).sum(-1) > 0.5)
+        eef = eef[:, None, :]
+        rel = (poses[..., :3] - eef) / self._pos[1]
+        if m.positions == "hand":
+            objects = np.concatenate([poses[..., 3:7], rel, fourier_features(poses[..., :3] - eef, m.position_bands)], -1)
+        else:
+            pos_n = (poses[..., :3] - self._pos[0]) / self._pos[1]
+            metres = np.concatenate([poses[..., :3], poses[..., :3] - eef], axis=-1)
+            objects = np.concatenate([pos_n, poses[..., 3:7], rel, fourier_features(metres, m.position_bands)], -1)
+        return np.where(present[..., None], np.nan_to_num(objects), 0.0).astype(np.float32), present
 
     def __call__(self, batch: Mapping) -> dict[str, torch.Tensor]:
         tasks = batch["task"]

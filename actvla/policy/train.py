@@ -27,6 +27,7 @@ from actvla.manifest.episodes import ORIGINAL_ORIGINS, code_version
 from actvla.policy.actvla_vla.modeling_actvla_vla import ActVlaModel, ActVlaPolicy
 from actvla.policy.checkpoint import read_record, write_checkpoint
 from actvla.policy.data import DatasetFrames, load_frames
+from actvla.policy.distractors import DistractorBank
 from actvla.policy.featurize import Featurizer, compute_stats, object_poses, proprio_array
 from actvla.policy.text import text_inputs_for
 from actvla.policy.tokenizer import WordTokenizer
@@ -97,7 +98,8 @@ def train(
 
 
 def _checkpoint_id(preset: TrainPreset, seed: int, datasets: list[DatasetFrames]) -> str:
-    h = hashlib.sha256(preset.model_dump_json().encode())
+    # a recipe field added later is hashed only when set, so checkpoints trained before it keep their ids
+    h = hashlib.sha256(preset.model_dump_json(exclude={"distractors"} if preset.distractors == 0 else None).encode())
     h.update(str(seed).encode())
     for d in datasets:
         h.update(d.describe().model_dump_json(include={"fingerprint", "episodes"}).encode())
@@ -169,6 +171,7 @@ class TrainingTensors:
         self.identities = {k: torch.stack([t[k] for t in identities]) for k in identities[0]}
         self.text_row = torch.from_numpy(np.concatenate(text_row))
         self.dataset_row = torch.from_numpy(np.concatenate(dataset_row))
+        self.eef = torch.from_numpy(np.concatenate([d.state[:, :3] for d in datasets]).astype(np.float32))
         self.actions = torch.from_numpy(np.concatenate(actions).astype(np.float32))
         self.chunk_idx = torch.from_numpy(np.concatenate(chunk_idx))
         self.chunk_valid = torch.from_numpy(~np.concatenate(chunk_pad))
@@ -254,9 +257,10 @@ def chunk_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, pr
 
 
 def fit(
-    model: ActVlaModel, data: TrainingTensors, preset: TrainPreset, seed: int, progress: bool = True
+    model: ActVlaModel, data: TrainingTensors, preset: TrainPreset, seed: int, progress: bool = True,
+    distractors: DistractorBank | None = None,
 ) -> list[float]:
-    """The optimisation loop; returns the per-step loss."""
+    """The optimisation loop; returns the per-step loss. `distractors`: phantoms added to every batch."""
     gen = torch.Generator().manual_seed(seed)
     opt = torch.optim.AdamW(model.parameters(), lr=preset.lr, weight_decay=preset.weight_decay)
     model.train()
@@ -265,6 +269,8 @@ def fit(
     for step in bar:
         idx = torch.randint(len(data), (preset.batch_size,), generator=gen)
         inputs, target, valid = data.batch(idx)
+        if distractors is not None:
+            inputs = distractors.add(inputs, data.eef[idx], data.dataset_row[idx], gen)
         if preset.scene_shift_m > 0:
             delta = (2 * torch.rand(len(idx), 3, generator=gen) - 1) * preset.scene_shift_m
             inputs = data.featurizer.shifted(inputs, delta * torch.tensor([1.0, 1.0, 0.0]))
@@ -293,8 +299,9 @@ def _fit_and_save(
     featurizer = Featurizer(config)
     data = TrainingTensors(featurizer, datasets, preset.model.chunk_len)
     model = ActVlaModel(config.model, len(config.vocab), len(config.instances))
+    bank = DistractorBank(featurizer, datasets, preset.distractors, seed) if preset.distractors else None
     start = time.perf_counter()
-    losses = fit(model, data, preset, seed, progress)
+    losses = fit(model, data, preset, seed, progress, distractors=bank)
     wall = time.perf_counter() - start
     record = CheckpointRecord(
         checkpoint_id=checkpoint_id,
