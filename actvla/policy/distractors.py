@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from actvla.policy.data import DatasetFrames
-from actvla.policy.featurize import Featurizer, object_poses
+from actvla.policy.featurize import Featurizer, object_poses, placed
 from actvla.policy.tokenizer import instance_words
 
 POSES_PER_INSTANCE = 1024  # initial poses kept per instance to draw phantoms from
@@ -34,9 +34,9 @@ class DistractorBank:
             first = np.flatnonzero(np.r_[True, np.diff(d.episode_index) != 0])
             poses = object_poses({"observation.objects": d.objects[first]})
             for j, name in enumerate(d.instances):
-                placed = poses[:, j][np.abs(poses[:, j, 3:7]).sum(-1) > 0.5]
-                if len(placed):
-                    recorded.setdefault(name, []).append(placed)
+                there = poses[:, j][placed(poses[:, j])]
+                if len(there):
+                    recorded.setdefault(name, []).append(there)
         self.names = sorted(recorded)
         banks = []
         for name in self.names:
@@ -50,7 +50,7 @@ class DistractorBank:
         self.allowed = torch.tensor(  # (datasets, instances): a category the dataset lacks
             [[_category(n) not in {_category(m) for m in d.instances} for n in self.names] for d in datasets],
             dtype=torch.bool,
-        ).reshape(len(datasets), len(self.names))
+        )
         self.per_frame = min(per_frame, len(self.names))
         self.featurizer = featurizer
 

@@ -68,6 +68,12 @@ def object_poses(batch: Mapping) -> np.ndarray:
     return poses
 
 
+def placed(poses: np.ndarray) -> np.ndarray:
+    """(...) mask of the poses (..., 7) of instances in the scene: the recorder writes an absent one as
+    zeros, quaternion (0, 0, 0, 0)."""
+    return np.isfinite(poses).all(axis=-1) & (np.abs(poses[..., 3:7]).sum(-1) > 0.5)
+
+
 def compute_stats(proprio: np.ndarray, positions: np.ndarray, actions: np.ndarray) -> FeatureStats:
     """proprio (F, P), positions (M, 3) of present instances, actions (F, 7)."""
     pos = positions[np.isfinite(positions).all(axis=1)]
@@ -165,8 +171,7 @@ class Featurizer:
         """(features (B, N, object_feature_count) float32, present (B, N)) of world poses (B, N, 7) seen
         from the hand at `eef` (B, 3) metres; an absent instance's features are zeros."""
         m = self.config.model
-        # the recorder writes an instance absent from the scene as zeros: quaternion (0, 0, 0, 0)
-        present = np.isfinite(poses).all(axis=-1) & (np.abs(poses[..., 3:7]).sum(-1) > 0.5)
+        present = placed(poses)
         eef = eef[:, None, :]
         rel = (poses[..., :3] - eef) / self._pos[1]
         if m.positions == "hand":

@@ -28,7 +28,7 @@ from actvla.policy.actvla_vla.modeling_actvla_vla import ActVlaModel, ActVlaPoli
 from actvla.policy.checkpoint import read_record, write_checkpoint
 from actvla.policy.data import DatasetFrames, load_frames
 from actvla.policy.distractors import DistractorBank
-from actvla.policy.featurize import Featurizer, compute_stats, object_poses, proprio_array
+from actvla.policy.featurize import Featurizer, compute_stats, object_poses, placed, proprio_array
 from actvla.policy.text import text_inputs_for
 from actvla.policy.tokenizer import WordTokenizer
 from actvla.manifest.synthesis import synthetic_share
@@ -126,7 +126,7 @@ def build_config(preset: TrainPreset, datasets: list[DatasetFrames]) -> PolicyCo
 def _present_positions(d: DatasetFrames) -> np.ndarray:
     """(M, 3) positions of the instances present in their frames (absent ones are written as zeros)."""
     poses = object_poses(_frame_batch(d))
-    return poses[np.abs(poses[..., 3:7]).sum(-1) > 0.5][:, :3]
+    return poses[placed(poses)][:, :3]
 
 
 def _frame_batch(d: DatasetFrames) -> dict:

@@ -167,7 +167,7 @@ def retrainings_of(workspace: Path, start: CheckpointRecord, ood_suites: Sequenc
         grown = {root for root, episodes in taken.items() if episodes != own.get(root)}
         if row.checkpoint_id == start.checkpoint_id or row.seed != start.seed or not grown or not grown <= synthetic:
             continue
-        if not set(own) <= set(taken) or any(not episodes <= taken[root] for root, episodes in own.items()):
+        if any(not episodes <= taken.get(root, set()) for root, episodes in own.items()):
             continue
         if not Path(row.path).is_dir() or read_record(Path(row.path)).recipe != start.recipe:
             continue
