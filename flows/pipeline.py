@@ -25,7 +25,7 @@ from prefect import flow
 from prefect.artifacts import create_markdown_artifact
 
 from actvla.originals import OriginalsReport
-from actvla.synthesis.iterate import iteration_config
+from actvla.synthesis.iterate import chain_scope, iteration_config
 from flows._runtime import ephemeral_settings
 from flows.compose import compose_flow
 from flows.latents import latents_flow
@@ -35,7 +35,7 @@ from flows.train import evaluate_flow, retrain_flow, train_flow
 from schemas.evaluation import EvaluationReport
 from schemas.pipeline import PRESETS, PipelineConfig, PipelineReport
 from schemas.policy import CheckpointRecord
-from schemas.synthesis import LatentsStage, SynthesizeStage
+from schemas.synthesis import LatentsStage, SynthesizeStage, TargetScope
 
 
 @flow(name="act-pipeline")
@@ -63,7 +63,10 @@ def act_pipeline(config: PipelineConfig = PipelineConfig()) -> PipelineReport:
             stages["latents" + suffix] = f"{len(records)} base tasks of checkpoint {steered.checkpoint_id}"
         synthesized = None
         if config.synthesize is not None:
-            synthesized = synthesize_flow(workspace, iteration_stage(config.synthesize, i), Path(steered.path), config.runner)
+            scope = None if config.retrain is None else chain_scope(workspace, checkpoint, config.synthesize.ood_suites,
+                                                                    steered_shas)
+            synthesized = synthesize_flow(workspace, iteration_stage(config.synthesize, i, scope), Path(steered.path),
+                                          config.runner)
             stages["synthesize" + suffix] = synthesis_summary(synthesized)
         if config.retrain is None:
             break
@@ -86,9 +89,10 @@ def _report(config: PipelineConfig, workspace: Path, stages: dict[str, str]) -> 
     return report
 
 
-def iteration_stage(stage: SynthesizeStage, i: int) -> SynthesizeStage:
-    """Pass i steers from starts no earlier pass used (actvla.synthesis.iterate.iteration_config)."""
-    return stage.model_copy(update={"config": iteration_config(stage.config, i)})
+def iteration_stage(stage: SynthesizeStage, i: int, scope: TargetScope | None) -> SynthesizeStage:
+    """Pass i steers from starts no earlier pass used, toward targets counted on this run's chain when it
+    retrains (`scope`; None: on the whole dataset) (actvla.synthesis.iterate.iteration_config)."""
+    return stage.model_copy(update={"config": iteration_config(stage.config, i, scope)})
 
 
 def latents_stage(config: PipelineConfig) -> LatentsStage:

@@ -56,6 +56,18 @@ class LatentRecord(BaseModel):
 Driver = Literal["policy", "scripted"]
 
 
+class TargetScope(BaseModel):
+    """The accepted rollouts a composition's target counts: one iteration chain's, not every chain's of the
+    workspace (two chains from different starts record into the same synthetic dataset)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    checkpoints: tuple[str, ...] = Field(description="sha256s of the checkpoints the chain steered, this one included")
+    episodes: tuple[tuple[str, int], ...] = Field(
+        (), description="(dataset root relative to the workspace, episode index): synthetic episodes the chain's "
+        "start was trained on")
+
+
 class SynthesisConfig(BaseModel):
     """How steered rollouts are generated, filtered and how many are wanted."""
 
@@ -85,6 +97,8 @@ class SynthesisConfig(BaseModel):
     )
     recording: RecordingConfig = RecordingConfig()
     torch_threads: int = Field(1, ge=1)
+    target_scope: TargetScope | None = Field(
+        None, description="the rollouts the target counts; None = every accepted episode of the composition's dataset")
 
     @field_validator("lam_candidates")
     @classmethod
@@ -184,8 +198,8 @@ class CompositionOutcome(BaseModel):
     probes: tuple[LambdaProbe, ...] = ()
     target: int
     accepted: int = Field(description="accepted attempts of this checkpoint and steering")
-    in_dataset: int = Field(description="accepted episodes of the composition in its dataset, every checkpoint's: "
-                            "what the target counts")
+    in_dataset: int = Field(description="accepted episodes of the composition in its dataset that the target counts: "
+                            "every checkpoint's, or those of the config's target_scope")
     attempts: int
     new_attempts: int = Field(0, description="attempts this call made; the others were in the manifest before it")
     stopped: Literal["target", "budget"]

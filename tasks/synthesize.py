@@ -26,7 +26,7 @@ from actvla.synthesis import record_synthetic, run_shard, synthesize
 from actvla.synthesis.plan import plan_compositions
 from actvla.synthesis.worker import ShardResult
 from schemas.recording import RecordingConfig
-from schemas.synthesis import CompositionPlan, ShardJob, SynthesisReport, SynthesizeStage
+from schemas.synthesis import CompositionPlan, ShardJob, SynthesisReport, SynthesizeStage, TargetScope
 
 _ONE_SHARD_AT_A_TIME = threading.Lock()
 
@@ -56,8 +56,8 @@ def synthetic_episodes(workspace: Path, ood_suite: str, recording: RecordingConf
 class SynthesisProgress:
     """A progress artifact: accepted episodes in the dataset toward the targets of the compositions synthesized (in %)."""
 
-    def __init__(self, workspace: Path, plans: list[CompositionPlan]):
-        self.workspace = workspace
+    def __init__(self, workspace: Path, plans: list[CompositionPlan], scope: TargetScope | None = None):
+        self.workspace, self.scope = workspace, scope
         self.targets = {p.composition_id: p.target for p in plans}
         self.accepted = self._recount()
         self.rounds = 0
@@ -67,7 +67,7 @@ class SynthesisProgress:
 
     def _recount(self) -> dict[str, int]:
         with open_manifest(self.workspace) as m:
-            return {cid: accepted_in_dataset(m, cid) for cid in self.targets}
+            return {cid: accepted_in_dataset(m, cid, self.scope) for cid in self.targets}
 
     def percent(self) -> float:
         done = sum(min(self.accepted[c], t) for c, t in self.targets.items())
@@ -115,7 +115,7 @@ def synthesize_with_shards(workspace: Path, checkpoint_dir: Path, stage: Synthes
     """synthesize() with its shards mapped as Prefect tasks; call it from a flow (it maps on that flow's runner)."""
     sha = read_record(checkpoint_dir).sha256
     plans = plan_compositions(workspace, sha, stage.ood_suites, stage.config, None, stage.tasks)
-    progress = SynthesisProgress(workspace, plans)
+    progress = SynthesisProgress(workspace, plans, stage.config.target_scope)
     report = synthesize(workspace, checkpoint_dir, stage.ood_suites, stage.config, tasks=stage.tasks, progress=False,
                         map_shards=ShardFanOut(progress), recorder=synthetic_episodes)
     progress.finished()

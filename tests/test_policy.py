@@ -419,6 +419,12 @@ def test_training_refuses_synthetic_data_above_parity_or_without_its_originals(t
         check_parity(ws, [synthetic.resolve()], allow_imbalance=False)
     with pytest.raises(ValueError, match="1.00 synthetic episodes per original.*above parity"):
         check_parity(ws, [original.resolve(), synthetic.resolve()], allow_imbalance=False, limit=0.5)
+    # a mix that takes 2 of the 4 (one chain's slice of a dataset another chain records into too) is at 0.50
+    check_parity(ws, [original.resolve(), synthetic.resolve()], allow_imbalance=False, limit=0.5,
+                 episodes={synthetic.resolve(): [0, 1]})
+    with pytest.raises(ValueError, match="0.75 synthetic episodes per original"):
+        check_parity(ws, [original.resolve(), synthetic.resolve()], allow_imbalance=False, limit=0.5,
+                     episodes={synthetic.resolve(): [0, 1, 3]})
     check_parity(ws, [synthetic.resolve()], allow_imbalance=True)
 
 

@@ -23,7 +23,7 @@ import pytest
 from actvla.latents import composition_base_tasks, extract_latents, latents_for
 from actvla.manifest.compositions import upsert_compositions
 from actvla.manifest.db import open_manifest
-from actvla.manifest.synthesis import accepted_by_checkpoint, composition_yields
+from actvla.manifest.synthesis import accepted_by_checkpoint, accepted_in_dataset, composition_yields
 from actvla.originals import run_originals
 from actvla.policy.checkpoint import load_policy, read_record
 from actvla.policy.controller import PolicyController
@@ -33,7 +33,9 @@ from actvla.sim.env import LiberoEnv
 from actvla.sim.rollout import rollout, verify_replay
 from actvla.sim.suites import load_suite
 from actvla.synthesis import synthesize
-from actvla.synthesis.iterate import iteration_data, recorded_retraining, retrainings_of, synthesize_iterations
+from actvla.synthesis.iterate import (
+    chain_scope, iteration_data, recorded_retraining, retrainings_of, synthesize_iterations,
+)
 from actvla.synthesis.lam import best_lambda
 from actvla.synthesis.lockstep import Start, SteeredPolicyBatch, lockstep_rollouts
 from actvla.synthesis.run import next_round_size
@@ -215,6 +217,19 @@ def test_iterations_retrain_the_recipe_on_the_accepted_rollouts_and_steer_the_ne
     assert [c.checkpoint_id for c in retrainings_of(ws, redone, ["libero_goal_ood"])] == [second.retrained]
     assert recorded_retraining(ws, redone, ["libero_goal_ood"], episodes).checkpoint_id == second.retrained
     assert recorded_retraining(ws, redone, ["libero_goal_ood"], {synthetic.resolve(): [0]}) is None
+    # its targets count the episode it took (1 of 2), not the dataset's 2
+    cid = outcomes[0].composition_id
+    with open_manifest(ws, read_only=True) as m:
+        assert accepted_in_dataset(m, cid, chain_scope(ws, redone, ["libero_goal_ood"], [])) == 1
+        assert accepted_in_dataset(m, cid) == 2
+    # another start's chain records into the same dataset, which already holds the target (2): its targets
+    # count its own rollouts, so it steers instead of stopping at a target none of its rollouts reached
+    other = train(ws, [scripted], "smoke", seed=3, progress=False)
+    mine = synthesize_iterations(ws, Path(other.path), ["libero_goal_ood"], cfg, iterations=1, progress=False)
+    o = mine.iterations[0].synthesis.compositions[0]
+    assert (o.accepted, o.attempts, o.in_dataset, o.stopped, mine.stopped) == (1, 1, 1, "budget", "iterations")
+    record = read_record(ws / "checkpoints" / mine.iterations[0].retrained)
+    assert [(Path(d.root), d.episodes) for d in record.datasets] == [(scripted.resolve(), (0, 1)), (synthetic.resolve(), (2,))]
     with pytest.raises(ValueError, match="iterations is 0: ask for at least 1"):
         synthesize_iterations(ws, Path(start.path), ["libero_goal_ood"], cfg, iterations=0, progress=False)
 

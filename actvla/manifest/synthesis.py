@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from actvla.manifest.db import Manifest, register_migration
-from schemas.synthesis import LambdaProbe, SyntheticAttempt
+from schemas.synthesis import LambdaProbe, SyntheticAttempt, TargetScope
 
 register_migration(
     41,
@@ -89,14 +89,19 @@ def attempt_tallies(
     return {int(lam): (int(n), int(ok)) for lam, n, ok in rows}
 
 
-def accepted_in_dataset(manifest: Manifest, composition_id: str) -> int:
-    """Accepted synthetic episodes of one composition, whichever checkpoint and steering made them:
-    what its dataset holds, the count parity is measured on."""
-    return int(manifest.fetchone(
-        """SELECT count(*) FROM synthetic_episodes s JOIN episodes e USING (episode_uid)
+def accepted_in_dataset(manifest: Manifest, composition_id: str, scope: TargetScope | None = None) -> int:
+    """Accepted synthetic episodes of one composition, the count parity is measured on: whichever
+    checkpoint and steering made them (what its dataset holds), or only those of `scope` (one chain's)."""
+    rows = manifest.fetchall(
+        """SELECT s.checkpoint_sha256, e.dataset_root, e.dataset_episode_index
+           FROM synthetic_episodes s JOIN episodes e USING (episode_uid)
            WHERE s.composition_id = ? AND e.verdict = 'accepted'""",
         [composition_id],
-    )[0])
+    )
+    if scope is None:
+        return len(rows)
+    steered, held = set(scope.checkpoints), set(scope.episodes)
+    return sum(sha in steered or (str(root), int(index)) in held for sha, root, index in rows)
 
 
 def rejected_reasons(
@@ -165,15 +170,16 @@ def accepted_by_checkpoint(manifest: Manifest, ood_suites: Sequence[str]) -> dic
     return {sha: int(n) for sha, n in rows}
 
 
-def synthetic_share(manifest: Manifest, ood_suite: str, base_suite: str) -> float | None:
-    """Accepted synthetic episodes of an OOD suite over accepted originals of its base suite."""
+def synthetic_share(manifest: Manifest, ood_suite: str, base_suite: str, taken: int | None = None) -> float | None:
+    """Accepted synthetic episodes of an OOD suite (or `taken`: those a training mix takes) over accepted
+    originals of its base suite."""
     synthetic, original = manifest.fetchone(
         """SELECT count(*) FILTER (WHERE suite = ? AND origin = 'synthetic'),
                   count(*) FILTER (WHERE suite = ? AND origin IN ('scripted', 'ingested'))
            FROM episodes WHERE verdict = 'accepted'""",
         [ood_suite, base_suite],
     )
-    return synthetic / original if original else None
+    return (synthetic if taken is None else taken) / original if original else None
 
 
 def steered_episodes(

@@ -72,11 +72,11 @@ def train(
         raise ValueError("no datasets to train on: pass at least one LeRobot dataset root")
     if len(set(roots)) != len(roots):
         raise ValueError(f"a dataset root is listed twice: {[str(r) for r in roots]}")
-    subsets = {Path(r).resolve(): e for r, e in (episodes or {}).items()}
+    subsets = {Path(r).resolve(): list(e) for r, e in (episodes or {}).items()}
     if unknown := sorted(str(r) for r in set(subsets) - set(roots)):
         raise ValueError(f"episodes are given for {unknown}, which are not among the datasets to train on: "
                          "list those roots as datasets too, or drop their episodes")
-    check_parity(workspace, roots, allow_imbalance)
+    check_parity(workspace, roots, allow_imbalance, subsets)
     datasets = [load_frames(r, preset.model, subsets.get(r)) for r in roots]  # validates features before any work
     for d in datasets:
         if len(d) == 0:
@@ -217,9 +217,16 @@ def _lr_at(step: int, preset: TrainPreset) -> float:
 PARITY_LIMIT = 1.25  # synthetic episodes per original episode of the base suite a mix may hold
 
 
-def check_parity(workspace: Path, roots: Sequence[Path], allow_imbalance: bool, limit: float = PARITY_LIMIT) -> None:
+def check_parity(
+    workspace: Path, roots: Sequence[Path], allow_imbalance: bool,
+    episodes: Mapping[Path, Iterable[int]] | None = None, limit: float = PARITY_LIMIT,
+) -> None:
     """Refuse original + synthetic mixes the method did not validate: synthetic volume above parity
-    with its base suite's originals, or synthetic data without those originals in the mix."""
+    with its base suite's originals, or synthetic data without those originals in the mix.
+
+    `episodes`: the only episodes the mix takes of some roots (an iteration chain's slice of a synthetic
+    dataset that other chains record into too): those count, not the whole dataset."""
+    episodes = episodes or {}
     synthetic = [r for r in roots if r.name == "synthetic"]
     if not synthetic or allow_imbalance:
         return
@@ -234,7 +241,8 @@ def check_parity(workspace: Path, roots: Sequence[Path], allow_imbalance: bool, 
                     f"({base or 'unknown base suite'}): add {originals[0] if originals else 'them'} or pass "
                     "allow_imbalance=True (--allow-imbalance)"
                 )
-            share = synthetic_share(manifest, ood, base)
+            taken = episodes.get(root)
+            share = synthetic_share(manifest, ood, base, None if taken is None else len(list(taken)))
             if share is not None and share > limit:
                 raise ValueError(
                     f"{ood} holds {share:.2f} synthetic episodes per original episode of {base}, above parity "

@@ -4,9 +4,9 @@ The paper synthesizes once. On our CPU policy one pass from originals yields a h
 accepted rollouts, and a policy retrained on them composes what they show far more often
 (docs/results.md §14: 2 demos of a composition -> 15 of 24 accepted at the next pass). An
 iteration is: latents of its checkpoint, `synthesize` up to parity (the target counts the
-accepted episodes of every iteration, the budget this checkpoint's attempts, from starts no
-earlier iteration used), then the
-starting checkpoint's recipe and seed retrained on its datasets plus the rollouts accepted
+chain's accepted episodes: its start's and iterations 1..i's, not another chain's in the same
+dataset; the budget counts this checkpoint's attempts, from starts no earlier iteration used),
+then the starting checkpoint's recipe and seed retrained on its datasets plus the rollouts accepted
 from the checkpoints this chain steered so far (iterations 1..i, nobody else's). Iterations stop
 at parity, after one that accepts nothing, or when they run out. A rerun from the same
 checkpoint replays the chain: each iteration finds its attempts recorded and its retraining
@@ -15,14 +15,13 @@ dataset), so it repeats no rollout and no training, and goes on where the chain 
 """
 from __future__ import annotations
 
-from collections import Counter
 from pathlib import Path
 from typing import Sequence
 
 from actvla.latents import composition_base_tasks, extract_latents
 from actvla.manifest.checkpoints import list_checkpoints
 from actvla.manifest.db import open_manifest
-from actvla.manifest.synthesis import steered_episodes
+from actvla.manifest.synthesis import accepted_in_dataset, steered_episodes
 from actvla.policy.checkpoint import read_record
 from actvla.policy.train import train
 from actvla.synthesis.run import synthesize
@@ -30,7 +29,7 @@ from actvla.synthesis.worker import ORIGIN
 from actvla.workspace import dataset_root
 from schemas.policy import CheckpointRecord, TrainPreset
 from schemas.synthesis import (
-    ChainRetraining, IterationsReport, LatentConfig, SynthesisConfig, SynthesisIteration, SynthesisReport,
+    ChainRetraining, IterationsReport, LatentConfig, SynthesisConfig, SynthesisIteration, SynthesisReport, TargetScope,
 )
 
 
@@ -54,7 +53,9 @@ def synthesize_iterations(
         if progress:
             print(f"iteration {i} of {iterations}: steering checkpoint {record.checkpoint_id}", flush=True)
         extract_latents(workspace, current, composition_base_tasks(workspace, ood_suites, tasks), latents)
-        report = synthesize(workspace, current, ood_suites, iteration_config(cfg, i), tasks=tasks, progress=progress)
+        scope = chain_scope(workspace, start, ood_suites, steered)
+        report = synthesize(workspace, current, ood_suites, iteration_config(cfg, i, scope), tasks=tasks,
+                            progress=progress)
         if progress:
             print(report.as_table(), flush=True)  # this iteration's yield and failure modes, before the retraining
         if sum(c.accepted for c in report.compositions) == 0:
@@ -72,13 +73,30 @@ def synthesize_iterations(
     return IterationsReport(iterations=tuple(done), stopped="iterations", final_checkpoint=str(current))
 
 
-def iteration_config(cfg: SynthesisConfig, iteration: int) -> SynthesisConfig:
-    """Iteration i's attempts start where iteration i-1's budget ended (seed + (i-1) * max_attempts).
+def iteration_config(cfg: SynthesisConfig, iteration: int, scope: TargetScope | None) -> SynthesisConfig:
+    """Iteration i's attempts start where iteration i-1's budget ended (seed + (i-1) * max_attempts),
+    and its targets count the chain's rollouts only (`scope`, from `chain_scope`; None: the whole dataset).
 
     A checkpoint's attempts k < max_attempts, so no two iterations roll out from the same env seed
     and init state: a policy retrained on iteration 1's accepted rollouts is not steered again from
     the very starts it was trained on, and the dataset gains new starts rather than near-copies."""
-    return cfg.model_copy(update={"seed": cfg.seed + (iteration - 1) * cfg.max_attempts})
+    return cfg.model_copy(update={"seed": cfg.seed + (iteration - 1) * cfg.max_attempts, "target_scope": scope})
+
+
+def chain_scope(workspace: Path, start: CheckpointRecord, ood_suites: Sequence[str], steered: Sequence[str]) -> TargetScope:
+    """What a chain's targets count: the rollouts accepted from the checkpoints it steered (`steered`,
+    sha256s of iterations 1..i) and the synthetic episodes of `ood_suites` its start was trained on.
+
+    Not the whole synthetic dataset: another chain in the workspace (another start, another recipe)
+    records into it too, and its rollouts neither train this chain's retraining nor stop its synthesis;
+    nor later iterations' rollouts, which a rerun finds recorded when it replays iteration i."""
+    workspace = Path(workspace).resolve()
+    synthetic = {dataset_root(workspace, s, ORIGIN).resolve() for s in ood_suites}
+    held = tuple(
+        (Path(d.root).resolve().relative_to(workspace).as_posix(), index)
+        for d in start.datasets if Path(d.root).resolve() in synthetic for index in d.episodes
+    )
+    return TargetScope(checkpoints=tuple(steered), episodes=held)
 
 
 def retrain_chain(
@@ -91,11 +109,13 @@ def retrain_chain(
     `synthesis`: the pass just run, whose compositions' targets decide whether the chain is at parity."""
     with open_manifest(workspace) as m:
         chain = steered_episodes(m, ood_suites, steered)
+        scope = chain_scope(workspace, start, ood_suites, steered)
+        at_target = all(accepted_in_dataset(m, c.composition_id, scope) >= c.target for c in synthesis.compositions)
     data, episodes = iteration_data(workspace, start, chain)
     found = recorded_retraining(workspace, start, ood_suites, episodes)
     checkpoint = found or train(workspace, data, recipe_of(start), start.seed, progress=progress,
                                 num_threads=num_threads, allow_imbalance=allow_imbalance, episodes=episodes)
-    return ChainRetraining(checkpoint=checkpoint, recorded=found is not None, at_target=chain_at_target(synthesis, chain))
+    return ChainRetraining(checkpoint=checkpoint, recorded=found is not None, at_target=at_target)
 
 
 def recipe_of(record: CheckpointRecord) -> TrainPreset:
@@ -122,15 +142,6 @@ def iteration_data(
         added.setdefault((Path(workspace) / root).resolve(), set()).add(index)
     episodes = {root: sorted(set(own.get(root, ())) | indices) for root, indices in added.items()}
     return list(dict.fromkeys(list(own) + sorted(episodes))), episodes
-
-
-def chain_at_target(report: SynthesisReport, chain: Sequence[tuple[str, str, int]]) -> bool:
-    """Every composition of the report holds its target among the chain's own accepted rollouts.
-
-    Not `report.at_target`, which counts the whole dataset: on a rerun that dataset already holds
-    later iterations' rollouts, and the chain would stop before replaying them."""
-    held = Counter(composition for composition, _, _ in chain)
-    return all(held[c.composition_id] >= c.target for c in report.compositions)
 
 
 def recorded_retraining(

@@ -11,8 +11,9 @@ target (parity: the base suite's originals per task, unless configured) or its b
 it has a yield, a round asks for no more attempts than that yield says reach the target,
 so the first round (yield unknown) is the only one that can overshoot it. The budget
 counts this checkpoint's attempts; the target counts the composition's accepted episodes
-in the dataset, whichever checkpoint made them, so a later checkpoint (an iteration of
-`actvla.synthesis.iterate`) tops a composition up to parity instead of adding a target's worth.
+in the dataset, whichever checkpoint made them (or those of `cfg.target_scope`: one iteration
+chain's), so a later checkpoint (an iteration of `actvla.synthesis.iterate`) tops a composition
+up to parity instead of adding a target's worth.
 """
 from __future__ import annotations
 
@@ -182,10 +183,11 @@ class _Run:
         return sum(n for n, _ in tallies.values()), sum(ok for _, ok in tallies.values())
 
     def in_dataset(self, plan: CompositionPlan) -> int:
-        """Accepted episodes of the composition in its dataset, this checkpoint's and earlier ones': the
-        target counts these, so a later checkpoint tops a composition up to parity instead of adding to it."""
+        """Accepted episodes of the composition in its dataset, this checkpoint's and earlier ones' (within the
+        config's target_scope, if set): the target counts these, so a later checkpoint tops a composition up
+        to parity instead of adding to it."""
         with open_manifest(self.workspace) as m:
-            return accepted_in_dataset(m, plan.composition_id)
+            return accepted_in_dataset(m, plan.composition_id, self.cfg.target_scope)
 
     def _failures(self, plan: CompositionPlan) -> dict[str, int]:
         """{failure mode: rejected attempts} (actvla.sim.outcome), most frequent first."""
