@@ -217,7 +217,8 @@ class SynthesisReport(BaseModel):
 
     @property
     def at_target(self) -> bool:
-        """Every composition's dataset holds its target: a further pass of synthesis would add nothing."""
+        """Every composition holds its target (as `in_dataset` counts it: the dataset, or the config's
+        target_scope): a further pass of synthesis would add nothing."""
         return all(c.in_dataset >= c.target for c in self.compositions)
 
     def as_table(self) -> str:
