@@ -219,7 +219,7 @@ PARITY_LIMIT = 1.25  # synthetic episodes per original episode of the base suite
 
 def check_parity(
     workspace: Path, roots: Sequence[Path], allow_imbalance: bool,
-    episodes: Mapping[Path, Iterable[int]] | None = None, limit: float = PARITY_LIMIT,
+    episodes: Mapping[Path, Sequence[int]] | None = None, limit: float = PARITY_LIMIT,
 ) -> None:
     """Refuse original + synthetic mixes the method did not validate: synthetic volume above parity
     with its base suite's originals, or synthetic data without those originals in the mix.
@@ -242,7 +242,7 @@ def check_parity(
                     "allow_imbalance=True (--allow-imbalance)"
                 )
             taken = episodes.get(root)
-            share = synthetic_share(manifest, ood, base, None if taken is None else len(list(taken)))
+            share = synthetic_share(manifest, ood, base, None if taken is None else len(taken))
             if share is not None and share > limit:
                 raise ValueError(
                     f"{ood} holds {share:.2f} synthetic episodes per original episode of {base}, above parity "

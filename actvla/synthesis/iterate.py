@@ -21,7 +21,7 @@ from typing import Sequence
 from actvla.latents import composition_base_tasks, extract_latents
 from actvla.manifest.checkpoints import list_checkpoints
 from actvla.manifest.db import open_manifest
-from actvla.manifest.synthesis import accepted_in_dataset, steered_episodes
+from actvla.manifest.synthesis import steered_episodes
 from actvla.policy.checkpoint import read_record
 from actvla.policy.train import train
 from actvla.synthesis.run import synthesize
@@ -106,16 +106,15 @@ def retrain_chain(
     """`start`'s recipe and seed on its datasets plus the OOD suites' rollouts accepted from the `steered`
     checkpoints (sha256s: this chain's, nobody else's), or that retraining found when a rerun trained it.
 
-    `synthesis`: the pass just run, whose compositions' targets decide whether the chain is at parity."""
+    `synthesis`: the pass just run, with the chain's scope (`iteration_config`), so its `at_target`
+    says whether the chain is at parity."""
     with open_manifest(workspace) as m:
         chain = steered_episodes(m, ood_suites, steered)
-        scope = chain_scope(workspace, start, ood_suites, steered)
-        at_target = all(accepted_in_dataset(m, c.composition_id, scope) >= c.target for c in synthesis.compositions)
     data, episodes = iteration_data(workspace, start, chain)
     found = recorded_retraining(workspace, start, ood_suites, episodes)
     checkpoint = found or train(workspace, data, recipe_of(start), start.seed, progress=progress,
                                 num_threads=num_threads, allow_imbalance=allow_imbalance, episodes=episodes)
-    return ChainRetraining(checkpoint=checkpoint, recorded=found is not None, at_target=at_target)
+    return ChainRetraining(checkpoint=checkpoint, recorded=found is not None, at_target=synthesis.at_target)
 
 
 def recipe_of(record: CheckpointRecord) -> TrainPreset:
