@@ -15,10 +15,9 @@ final checkpoint instead (each pass steers the previous retraining, the recipe u
 parity). Writes OUT/results.json (the format of the
 synthesis issue) and OUT/headline.md; every stage is the library's own, so a rerun reuses
 every checkpoint, latent, synthetic episode and evaluation already recorded. Arm (c) trains on
-the workspace's whole synthetic datasets, so a workspace whose synthetic episodes were steered
-by a checkpoint other than (a) and its retrainings is refused (before arm (a)'s training): use a
-fresh workspace, e.g.
-`actvla --workspace NEW copy-originals --from OLD` and `actvla --workspace NEW compose ...`.
+the rollouts of this chain only (those steered from (a) and its retrainings, `chain_scope`), so
+the workspace may hold other experiments' synthetic episodes: they neither train arm (c) nor
+count towards its parity.
 
 `--mix SUITE` adds that suite's scripted originals to the training data of every arm (a
 pretraining mix, e.g. libero_object; it is not evaluated here), `--set` overrides fields of
@@ -37,12 +36,9 @@ from actvla.evaluation import evaluate
 from actvla.evaluation.results import failure_counts
 from actvla.files import write_atomic
 from actvla.latents import latents_dir
-from actvla.manifest.checkpoints import list_checkpoints
-from actvla.manifest.db import open_manifest
-from actvla.manifest.synthesis import accepted_by_checkpoint
 from actvla.policy.train import train
 from actvla.sim.suites import load_suite
-from actvla.synthesis.iterate import retrainings_of, synthesize_iterations
+from actvla.synthesis.iterate import synthesize_iterations
 from actvla.workspace import dataset_root
 from schemas.evaluation import EvalPreset, SteeringSpec
 from schemas.policy import PRESETS, with_overrides
@@ -130,10 +126,7 @@ def main(argv: list[str]) -> int:
     }
 
     print("== arm (a): original only", flush=True)
-    refuse_foreign_synthetic(ws, {c.sha256 for c in same_recipe_checkpoints(ws, train_preset.name)})  # before ~35 min
-    record_a = train(ws, originals, train_preset)
-    ckpt_a = Path(record_a.path)
-    refuse_foreign_synthetic(ws, {c.sha256 for c in [record_a, *retrainings_of(ws, record_a, OOD_SUITES)]})
+    ckpt_a = Path(train(ws, originals, train_preset).path)
     results["checkpoints"]["original"] = ckpt_a.name
     in_a, ood_a = run_eval(ckpt_a, list(BASE_SUITES), in_dist), run_eval(ckpt_a, ood_dirs, ood_tasks)
     arm_a = {**success(in_a), **success(ood_a)}
@@ -173,28 +166,6 @@ def main(argv: list[str]) -> int:
     write_results(args.out, results)
     print(headline_markdown(results))
     return 0
-
-
-def same_recipe_checkpoints(ws: Path, preset_name: str) -> list:
-    """Checkpoints already trained here under this preset name: the only ones arm (a) can turn out to be."""
-    with open_manifest(ws) as m:
-        return [c for c in list_checkpoints(m) if c.preset == preset_name]
-
-
-def refuse_foreign_synthetic(ws: Path, allowed_sha256: set[str]) -> None:
-    """Arm (c) trains on the workspace's whole synthetic datasets: they must hold arm (a)'s rollouts only.
-
-    Checked before training against every checkpoint of the same preset name (a rerun finds its own
-    rollouts), and again after it against arm (a)'s own checkpoint."""
-    with open_manifest(ws) as m:
-        foreign = {sha: n for sha, n in accepted_by_checkpoint(m, OOD_SUITES).items() if sha not in allowed_sha256}
-    if foreign:
-        raise SystemExit(
-            f"{ws}/datasets/*_ood/synthetic hold {sum(foreign.values())} accepted episodes steered by other "
-            f"checkpoints ({', '.join(s[:12] for s in foreign)}), so arm (c) would not train on arm (a)'s rollouts "
-            "alone: run the headline in a fresh workspace (`actvla --workspace NEW copy-originals --from "
-            f"{ws}`, then compose there)"
-        )
 
 
 def write_results(out: Path, results: dict) -> None:

@@ -23,7 +23,7 @@ import pytest
 from actvla.latents import composition_base_tasks, extract_latents, latents_for
 from actvla.manifest.compositions import upsert_compositions
 from actvla.manifest.db import open_manifest
-from actvla.manifest.synthesis import accepted_by_checkpoint, accepted_in_dataset, composition_yields
+from actvla.manifest.synthesis import accepted_in_dataset, composition_yields
 from actvla.originals import run_originals
 from actvla.policy.checkpoint import load_policy, read_record
 from actvla.policy.controller import PolicyController
@@ -152,8 +152,6 @@ def test_scripted_driver_accepts_and_records_at_parity(ws):
     assert report.parity == {"libero_goal_ood": outcome.accepted / 2}  # 2 originals in libero_goal
     with open_manifest(ws, read_only=True) as m:
         assert composition_yields(m, sha) == {OOD_TASK: (outcome.accepted, 2)} and composition_yields(m, "other") == {}
-        assert accepted_by_checkpoint(m, ["libero_goal_ood"]) == {sha: outcome.accepted}
-        assert accepted_by_checkpoint(m, ["libero_spatial_ood"]) == {}
 
     # the synthetic dataset has the originals' features, task = the composed instruction
     root = ws / "datasets" / "libero_goal_ood" / "synthetic"
@@ -188,7 +186,7 @@ def test_iterations_retrain_the_recipe_on_the_accepted_rollouts_and_steer_the_ne
         record = read_record(ws / "checkpoints" / name)  # the unchanged recipe and seed, on the start's data + synthetic
         assert (record.recipe, record.seed) == (start.recipe, start.seed) and start.recipe.name == "smoke"
         assert [(Path(d.root), len(d.episodes)) for d in record.datasets] == [(scripted.resolve(), 2), (synthetic.resolve(), n_synthetic)]
-    # what bench/headline.py accepts as "steered by this run": the retrainings, not the fixture's other checkpoint
+    # what a rerun matches its recorded retrainings against: these two, not the fixture's other checkpoint
     assert sorted(c.checkpoint_id for c in retrainings_of(ws, start, ["libero_goal_ood"])) == sorted([first.retrained, second.retrained])
     steered = sql(ws, """SELECT c.checkpoint_id, s.seed FROM synthetic_episodes s JOIN checkpoints c
                          ON s.checkpoint_sha256 = c.sha256""")  # one attempt each; iteration 2 from the next start

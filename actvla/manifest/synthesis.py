@@ -160,16 +160,6 @@ def recorded_attempts(manifest: Manifest, composition_id: str, checkpoint_sha256
     return {int(r[0]) for r in rows}
 
 
-def accepted_by_checkpoint(manifest: Manifest, ood_suites: Sequence[str]) -> dict[str, int]:
-    """{checkpoint sha256: accepted synthetic episodes} of the OOD suites: whose rollouts their datasets hold."""
-    rows = manifest.fetchall(
-        """SELECT s.checkpoint_sha256, count(*) FROM synthetic_episodes s JOIN episodes e USING (episode_uid)
-           WHERE e.verdict = 'accepted' AND list_contains(?, s.ood_suite) GROUP BY 1 ORDER BY 1""",
-        [list(ood_suites)],
-    )
-    return {sha: int(n) for sha, n in rows}
-
-
 def synthetic_share(manifest: Manifest, ood_suite: str, base_suite: str, taken: int | None = None) -> float | None:
     """Accepted synthetic episodes of an OOD suite (or `taken`: those a training mix takes) over accepted
     originals of its base suite."""
