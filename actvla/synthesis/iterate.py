@@ -162,7 +162,7 @@ def recorded_retraining(
 
 def retrainings_of(workspace: Path, start: CheckpointRecord, ood_suites: Sequence[str]) -> list[CheckpointRecord]:
     """Checkpoints here that iterations from `start` trained: its recipe and seed on its datasets plus
-    synthetic ones of `ood_suites` (what a check for "steered by this run only" must accept).
+    synthetic ones of `ood_suites` (the candidates `recorded_retraining` matches a rerun against).
 
     A start that is itself a retraining holds a synthetic dataset already, so a retraining of it
     may add episodes to one of its roots rather than a root: it takes at least the start's episodes
