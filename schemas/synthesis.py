@@ -3,7 +3,9 @@
 λ is counted in policy queries (one query per `n_execute` executed actions; 5 for the
 default model): α = min(i / (λ + 1), 1) at query i, so steering has fully moved from A
 to B after λ + 1 queries, i.e. (λ + 1) · n_execute control steps (λ = 24: 125 steps at
-20 Hz, 6.25 s).
+20 Hz, 6.25 s). Mode 'none' rolls the policy out on the composed instruction with no delta
+(self-training through the same filter: the ablation of steering, and the rollouts of a
+composition a retraining already performs); its attempts record λ = 0 and no latents.
 """
 from __future__ import annotations
 
@@ -11,7 +13,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from schemas.policy import CheckpointRecord
 from schemas.recording import RecordingConfig
@@ -73,7 +75,9 @@ class SynthesisConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    mode: Literal["add", "replace"] = "add"
+    mode: Literal["add", "replace", "none"] = Field(
+        "add", description="add: h += scale·(1−2α)(T_A − T_B); replace: h := (1−α)T_A + αT_B; none: no steering "
+        "(the composed instruction alone; no latents read, λ has no effect and is recorded as 0)")
     scale: float = Field(1.0, gt=0)
     layers: tuple[int, ...] | None = Field(None, description="steered layers; None = every layer but the first")
     lam: int | None = Field(None, gt=0, description="λ for every composition (policy queries); None = each one's own")
@@ -107,8 +111,21 @@ class SynthesisConfig(BaseModel):
             raise ValueError(f"lam_candidates must be a non-empty list of λ > 0 policy queries, got {values}")
         return tuple(dict.fromkeys(values))
 
+    @model_validator(mode="after")
+    def _lam_only_when_steered(self) -> "SynthesisConfig":
+        if not self.steered and self.lam is not None:
+            raise ValueError(f"lam={self.lam} has no effect on unsteered rollouts (mode='none'): leave lam unset")
+        return self
+
+    @property
+    def steered(self) -> bool:
+        """Whether rollouts add a latent delta (and so need the base tasks' latents and a λ)."""
+        return self.mode != "none"
+
     def steering_key(self) -> str:
         """What, besides the checkpoint and λ, makes two steered attempts different (part of the uid)."""
+        if not self.steered:
+            return f"{self.driver}:none"
         layers = "1.." if self.layers is None else ",".join(map(str, self.layers))
         return f"{self.driver}:{self.mode}:scale={self.scale:g}:layers={layers}"
 
@@ -125,10 +142,10 @@ class CompositionPlan(BaseModel):
     base_a: str
     base_b_suite: str
     base_b: str
-    latent_a: str = Field(description="latent_id of T_A")
-    latent_b: str = Field(description="latent_id of T_B")
-    latent_a_path: str = Field(description="its safetensors file, relative to the workspace")
-    latent_b_path: str
+    latent_a: str = Field("", description="latent_id of T_A; '' for unsteered rollouts (mode 'none')")
+    latent_b: str = Field("", description="latent_id of T_B; '' for unsteered rollouts")
+    latent_a_path: str = Field("", description="its safetensors file, relative to the workspace")
+    latent_b_path: str = ""
     declared_lam: int | None
     target: int = Field(gt=0)
 
@@ -142,7 +159,7 @@ class ShardJob(BaseModel):
     checkpoint_dir: Path
     checkpoint_sha256: str
     plan: CompositionPlan
-    lam: int = Field(gt=0)
+    lam: int = Field(ge=0, description="0: unsteered (mode 'none')")
     phase: Literal["probe", "main"]
     attempts: tuple[int, ...] = Field(min_length=1, description="attempt k: env seed cfg.seed + k")
     worker: str = Field(description="shard name; its staged files go to a directory of that name")
@@ -193,8 +210,8 @@ class CompositionOutcome(BaseModel):
     composition_id: str
     ood_suite: str
     instruction: str
-    lam: int
-    lam_source: Literal["declared", "config", "search"]
+    lam: int = Field(description="0 for unsteered rollouts")
+    lam_source: Literal["declared", "config", "search", "unsteered"]
     probes: tuple[LambdaProbe, ...] = ()
     target: int
     accepted: int = Field(description="accepted attempts of this checkpoint and steering")

@@ -174,3 +174,38 @@ def test_unwritable_workspace_is_named(tmp_path):
     blocker.write_text("")
     with pytest.raises(PermissionError, match="not writable.*--workspace"):
         open_manifest(blocker / "ws")
+
+
+def test_migration_43_keeps_the_recorded_synthetic_attempts_and_admits_unsteered_ones(tmp_path):
+    """A manifest written before mode 'none' (schema without migration 43) opens with its rows intact."""
+    from actvla.manifest.db import MANIFEST_FILE, MIGRATIONS, code_schema_version
+    from actvla.manifest.synthesis import insert_synthetic_attempts
+    from schemas.synthesis import SyntheticAttempt
+
+    code_schema_version()  # registers every table module's migrations
+    old = duckdb.connect(str(tmp_path / MANIFEST_FILE))
+    old.execute("CREATE TABLE schema_version (version INTEGER, description VARCHAR, "
+                "applied_at TIMESTAMPTZ DEFAULT current_timestamp)")
+    for version, description, statements in MIGRATIONS:
+        if version != 43:
+            for sql in statements:
+                old.execute(sql)
+            old.execute("INSERT INTO schema_version (version, description) VALUES (?, ?)", [version, description])
+    row = dict(composition_id="c", ood_suite="x_ood", task="t", base_a="a", base_b="b", latent_a="la", latent_b="lb",
+               lam=24, phase="main", attempt=0, checkpoint_sha256="sha", steering="policy:add:scale=1:layers=1..",
+               seed=0, init_state_id=-1, worker="w", verdict="accepted", reason="")
+    old.execute(f"INSERT INTO synthetic_episodes ({', '.join(['episode_uid', *row])}) VALUES "
+                f"({', '.join('?' * (len(row) + 1))})", ["steered", *row.values()])
+    with pytest.raises(duckdb.ConstraintException):  # the old table refuses λ = 0
+        old.execute("UPDATE synthetic_episodes SET lam = 0")
+    old.close()
+
+    with open_manifest(tmp_path) as m:
+        assert m.fetchall("SELECT episode_uid, lam, steering FROM synthetic_episodes") == [
+            ("steered", 24, "policy:add:scale=1:layers=1..")]
+        insert_synthetic_attempts(m, [SyntheticAttempt(**{**row, "lam": 0, "latent_a": "", "latent_b": "",
+                                                          "steering": "policy:none"}, episode_uid="unsteered")])
+        assert m.fetchall("SELECT episode_uid, lam FROM synthetic_episodes ORDER BY lam") == [("unsteered", 0), ("steered", 24)]
+        with pytest.raises(duckdb.ConstraintException):
+            insert_synthetic_attempts(m, [SyntheticAttempt(**{**row, "lam": -1}, episode_uid="negative")])
+        assert 43 in {v for (v,) in m.fetchall("SELECT version FROM schema_version")}

@@ -38,12 +38,14 @@ from actvla.synthesis.iterate import (
 )
 from actvla.synthesis.lam import best_lambda
 from actvla.synthesis.lockstep import Start, SteeredPolicyBatch, lockstep_rollouts
+from actvla.synthesis.plan import plan_compositions
 from actvla.synthesis.run import next_round_size
-from actvla.synthesis.worker import staging_root
+from actvla.synthesis.worker import run_shard, staging_root
+from actvla.trajectories import load_trajectory
 from schemas.compose import Composition, CompositionSource, CompositionVerdict, TaskRef
 from schemas.config import OriginalsConfig
 from schemas.recording import RecordingConfig
-from schemas.synthesis import LambdaProbe, LatentConfig, SynthesisConfig
+from schemas.synthesis import LambdaProbe, LatentConfig, ShardJob, SynthesisConfig
 from reference_data import REFERENCE_OOD, needs_reference
 
 REPO = Path(__file__).resolve().parent.parent
@@ -256,6 +258,47 @@ def test_smoke_policy_fills_the_budget_and_searches_lambda(ws):
     again = synthesize(ws, checkpoint_of(ws), ["search_ood"], cfg.model_copy(update={"lam": 4}), progress=False)
     assert (again.compositions[0].attempts, again.compositions[0].new_attempts) == (6, 0)
     assert "1 of 1 compositions made no attempt" in again.as_table() and "raise max_attempts" in again.as_table()
+
+
+@needs_reference
+def test_unsteered_rollouts_read_no_latents_and_are_the_plain_policys(ws):
+    """mode 'none': the checkpoint on the composed instruction alone, through the same workers and filter."""
+    with pytest.raises(pydantic.ValidationError, match="no effect on unsteered rollouts"):
+        SynthesisConfig(mode="none", lam=4)
+    with open_manifest(ws) as m, m.transaction() as con:
+        con.execute("DELETE FROM latents")  # only steering needs them
+    shutil.rmtree(ws / "latents")
+    checkpoint = checkpoint_of(ws)
+    sha = read_record(checkpoint).sha256
+    cfg = SynthesisConfig(mode="none", max_attempts=2, step_budget=7, target_per_composition=1, workers=1,
+                          envs_per_worker=2, recording=STATE_ONLY)
+    (plan,) = plan_compositions(ws, sha, ["libero_goal_ood"], cfg, None)
+    assert (plan.latent_a, plan.latent_b, plan.declared_lam) == ("", "", 24)
+    job = ShardJob(workspace=ws, checkpoint_dir=checkpoint, checkpoint_sha256=sha, plan=plan, lam=0, phase="main",
+                   attempts=(1,), worker="unsteered-k1", cfg=cfg)
+    (staged_file,) = run_shard(job).paths
+    _, traj, extra = load_trajectory(staged_file)
+    task = load_suite(str(ws / "compositions" / "libero_goal_ood")).task(OOD_TASK)
+    policy = load_policy(checkpoint)
+    env = LiberoEnv(task)
+    try:
+        plain = rollout(env, PolicyController(policy, OOD_TASK), seed=1, init_state=None, init_state_id=-1, step_budget=7)
+    finally:
+        env.close()
+    np.testing.assert_allclose(traj.actions, plain.actions, atol=1e-5)  # no delta on any layer
+    assert (extra["steering"], extra["lam"], extra["latent_a"]) == ("policy:none", 0, "")
+
+    # synthesize records the staged attempt k = 1, rolls out k = 0, and skips the λ search a composition
+    # without a declared λ would get: unsteered rollouts have no schedule
+    add_composition(ws, "search_ood", lam=None)
+    report = synthesize(ws, checkpoint, ["libero_goal_ood", "search_ood"], cfg, progress=False)
+    assert [(c.ood_suite, c.lam, c.lam_source, c.probes, c.attempts, c.new_attempts, c.stopped)
+            for c in report.compositions] == [("libero_goal_ood", 0, "unsteered", (), 2, 1, "budget"),
+                                             ("search_ood", 0, "unsteered", (), 2, 2, "budget")]
+    assert sql(ws, "SELECT count(*) FROM lambda_probes") == [(0,)]
+    assert sql(ws, """SELECT s.ood_suite, s.attempt, s.seed, s.lam, s.steering, s.latent_a, s.latent_b, e.verdict
+                      FROM synthetic_episodes s JOIN episodes e USING (episode_uid) ORDER BY 1, 2""") == [
+        (suite, k, k, 0, "policy:none", "", "", "over_budget") for suite in ("libero_goal_ood", "search_ood") for k in (0, 1)]
 
 
 @needs_reference

@@ -7,6 +7,9 @@
   kill between the two loses no provenance.
 - ``lambda_probes``: the yield of every λ candidate probed for a composition, and which
   one was chosen.
+
+Migration 43 rebuilds ``synthetic_episodes`` to admit λ = 0: the unsteered attempts (steering
+``<driver>:none``, latent ids '') of mode 'none'.
 """
 from __future__ import annotations
 
@@ -58,6 +61,38 @@ register_migration(
             updated_at TIMESTAMPTZ DEFAULT current_timestamp,
             PRIMARY KEY (composition_id, checkpoint_sha256, steering, lam)
         )""",
+    ],
+)
+
+register_migration(
+    43,
+    "synthetic_episodes: admit lam = 0, the unsteered attempts of mode 'none'",
+    [
+        # DuckDB cannot drop a CHECK constraint: copy into a table with the new one, then swap
+        """CREATE TABLE synthetic_episodes_v43 (
+            episode_uid VARCHAR PRIMARY KEY,
+            composition_id VARCHAR NOT NULL,
+            ood_suite VARCHAR NOT NULL,
+            task VARCHAR NOT NULL,
+            base_a VARCHAR NOT NULL,
+            base_b VARCHAR NOT NULL,
+            latent_a VARCHAR NOT NULL,
+            latent_b VARCHAR NOT NULL,
+            lam INTEGER NOT NULL CHECK (lam >= 0),
+            phase VARCHAR NOT NULL CHECK (phase IN ('probe', 'main')),
+            attempt INTEGER NOT NULL,
+            checkpoint_sha256 VARCHAR NOT NULL,
+            steering VARCHAR NOT NULL,
+            seed BIGINT NOT NULL,
+            init_state_id INTEGER NOT NULL,
+            worker VARCHAR NOT NULL,
+            verdict VARCHAR NOT NULL,
+            reason VARCHAR NOT NULL,
+            created_at TIMESTAMPTZ DEFAULT current_timestamp
+        )""",
+        "INSERT INTO synthetic_episodes_v43 SELECT * FROM synthetic_episodes",
+        "DROP TABLE synthetic_episodes",
+        "ALTER TABLE synthetic_episodes_v43 RENAME TO synthetic_episodes",
     ],
 )
 
@@ -172,11 +207,11 @@ def synthetic_share(manifest: Manifest, ood_suite: str, base_suite: str, taken: 
     return (synthetic if taken is None else taken) / original if original else None
 
 
-def steered_episodes(
+def accepted_rollouts_of(
     manifest: Manifest, ood_suites: Sequence[str], checkpoint_sha256s: Sequence[str]
 ) -> list[tuple[str, str, int]]:
     """(composition id, dataset root (workspace-relative), episode index) of the OOD suites' accepted
-    rollouts that these checkpoints steered: one chain of iterations' synthetic data, nobody else's."""
+    rollouts of these checkpoints, steered or not: one chain of iterations' synthetic data, nobody else's."""
     rows = manifest.fetchall(
         """SELECT s.composition_id, e.dataset_root, e.dataset_episode_index
            FROM synthetic_episodes s JOIN episodes e USING (episode_uid)

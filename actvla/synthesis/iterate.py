@@ -8,7 +8,8 @@ chain's accepted episodes: its start's and iterations 1..i's, not another chain'
 dataset; the budget counts this checkpoint's attempts, from starts no earlier iteration used),
 then the starting checkpoint's recipe and seed retrained on its datasets plus the rollouts accepted
 from the checkpoints this chain steered so far (iterations 1..i, nobody else's). Iterations stop
-at parity, after one that accepts nothing, or when they run out. A rerun from the same
+at parity, after one that accepts nothing, or when they run out. With mode 'none' the passes roll
+out unsteered (self-training through the filter alone: the ablation of steering). A rerun from the same
 checkpoint replays the chain: each iteration finds its attempts recorded and its retraining
 trained (matched by the episodes it took, since later iterations have grown the synthetic
 dataset), so it repeats no rollout and no training, and goes on where the chain stopped.
@@ -21,7 +22,7 @@ from typing import Sequence
 from actvla.latents import composition_base_tasks, extract_latents
 from actvla.manifest.checkpoints import list_checkpoints
 from actvla.manifest.db import open_manifest
-from actvla.manifest.synthesis import steered_episodes
+from actvla.manifest.synthesis import accepted_rollouts_of
 from actvla.policy.checkpoint import read_record
 from actvla.policy.train import train
 from actvla.synthesis.run import synthesize
@@ -52,7 +53,8 @@ def synthesize_iterations(
         steered.append(record.sha256)
         if progress:
             print(f"iteration {i} of {iterations}: steering checkpoint {record.checkpoint_id}", flush=True)
-        extract_latents(workspace, current, composition_base_tasks(workspace, ood_suites, tasks), latents)
+        if cfg.steered:
+            extract_latents(workspace, current, composition_base_tasks(workspace, ood_suites, tasks), latents)
         scope = chain_scope(workspace, start, ood_suites, steered)
         report = synthesize(workspace, current, ood_suites, iteration_config(cfg, i, scope), tasks=tasks,
                             progress=progress)
@@ -109,7 +111,7 @@ def retrain_chain(
     `synthesis`: the pass just run, with the chain's scope (`iteration_config`), so its `at_target`
     says whether the chain is at parity."""
     with open_manifest(workspace) as m:
-        chain = steered_episodes(m, ood_suites, steered)
+        chain = accepted_rollouts_of(m, ood_suites, steered)
     data, episodes = iteration_data(workspace, start, chain)
     found = recorded_retraining(workspace, start, ood_suites, episodes)
     checkpoint = found or train(workspace, data, recipe_of(start), start.seed, progress=progress,
@@ -131,7 +133,7 @@ def iteration_data(
     workspace: Path, start: CheckpointRecord, chain: Sequence[tuple[str, str, int]]
 ) -> tuple[list[Path], dict[Path, list[int]]]:
     """(dataset roots, their synthetic episodes) of a retraining: the starting checkpoint's datasets plus
-    the chain's accepted rollouts so far (`steered_episodes` of the checkpoints it steered).
+    the chain's accepted rollouts so far (`accepted_rollouts_of` of the checkpoints it steered).
 
     A start that is itself a retraining already took episodes of a synthetic dataset the chain
     records into: the retraining takes those and the chain's, not the chain's alone."""

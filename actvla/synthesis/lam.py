@@ -1,4 +1,5 @@
-"""λ per composition: the config's, else the declared one, else the best-yield probe (beyond the paper).
+"""λ per composition: the config's, else the declared one, else the best-yield probe (beyond the paper);
+0 for unsteered rollouts (mode 'none'), which have no schedule to search.
 
 Each candidate λ is probed with the first `probe_attempts` attempts of its own attempt
 sequence (same seeds for every λ, so the yields are paired); the search keeps the highest
@@ -11,11 +12,13 @@ from typing import Literal
 
 from schemas.synthesis import CompositionPlan, LambdaProbe, SynthesisConfig
 
-LamSource = Literal["declared", "config", "search"]
+LamSource = Literal["declared", "config", "search", "unsteered"]
 
 
 def fixed_lambda(plan: CompositionPlan, cfg: SynthesisConfig) -> tuple[int, LamSource] | None:
     """The λ that needs no search, or None."""
+    if not cfg.steered:
+        return 0, "unsteered"
     if cfg.lam is not None:
         return cfg.lam, "config"
     if plan.declared_lam is not None:

@@ -4,8 +4,8 @@ A composition's base tasks A/B, its declared λ and its id come from the `compos
 table (the compose stage's output, the source evaluation's steering resolver reads first);
 T_A and T_B from the `latents` table of the checkpoint. Refused up front: an OOD suite
 without valid compositions, a base task without accepted original demonstrations, a base
-task without latents (or with latents of another shape), a declared λ ≤ 0, a recording
-config whose camera features differ from the originals'.
+task without latents (or with latents of another shape; unsteered rollouts read none), a
+declared λ ≤ 0, a recording config whose camera features differ from the originals'.
 """
 from __future__ import annotations
 
@@ -67,6 +67,8 @@ def plan_compositions(
                             f"`actvla originals --suite {base.suite} --task '{base.instruction}'` first"
                         )
                 drafts.append((c, target))
+    if not cfg.steered:
+        return [_plan(c, target, None) for c, target in drafts]
     bases = [x for c, _ in drafts for x in (c.base_a.instruction, c.base_b.instruction)]
     latents = latents_for(workspace, checkpoint_sha256, bases)
     if policy_shape is not None:
@@ -76,16 +78,20 @@ def plan_compositions(
                 raise ValueError(
                     f"latents {record.latent_id} of {instruction!r} have shape {shape}, the policy needs {policy_shape}"
                 )
-    return [
-        CompositionPlan(
-            composition_id=c.composition_id, ood_suite=c.ood_suite, instruction=c.instruction,
-            base_a_suite=c.base_a.suite, base_a=c.base_a.instruction, base_b_suite=c.base_b.suite,
-            base_b=c.base_b.instruction, latent_a=latents[c.base_a.instruction][0].latent_id,
-            latent_b=latents[c.base_b.instruction][0].latent_id, latent_a_path=latents[c.base_a.instruction][0].path,
-            latent_b_path=latents[c.base_b.instruction][0].path, declared_lam=c.lambda_policy_queries, target=target,
-        )
-        for c, target in drafts
-    ]
+    return [_plan(c, target, latents) for c, target in drafts]
+
+
+def _plan(c, target: int, latents: dict | None) -> CompositionPlan:
+    """The plan of composition `c`; `latents`: {base instruction: (LatentRecord, tensor)}, None when unsteered."""
+    steering = {} if latents is None else dict(
+        latent_a=latents[c.base_a.instruction][0].latent_id, latent_b=latents[c.base_b.instruction][0].latent_id,
+        latent_a_path=latents[c.base_a.instruction][0].path, latent_b_path=latents[c.base_b.instruction][0].path,
+    )
+    return CompositionPlan(
+        composition_id=c.composition_id, ood_suite=c.ood_suite, instruction=c.instruction,
+        base_a_suite=c.base_a.suite, base_a=c.base_a.instruction, base_b_suite=c.base_b.suite,
+        base_b=c.base_b.instruction, declared_lam=c.lambda_policy_queries, target=target, **steering,
+    )
 
 
 def check_same_recording(workspace: Path, suite: str, recording: RecordingConfig) -> None:

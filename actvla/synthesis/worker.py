@@ -155,6 +155,8 @@ def _controller(job: ShardJob, task: TaskSpec) -> BatchController:
     if cfg.driver == "scripted":
         return ScriptedBatch()
     policy = _CACHE.policy_of(job.checkpoint_dir)
+    if not cfg.steered:
+        return SteeredPolicyBatch(policy, task.instruction, None)
     t_a = read_latent_file(job.workspace / job.plan.latent_a_path)[1]
     t_b = read_latent_file(job.workspace / job.plan.latent_b_path)[1]
     steering = TextSteering(t_a, t_b, lam=job.lam, layers=cfg.layers, mode=cfg.mode, scale=cfg.scale)
