@@ -2,7 +2,11 @@
 
 - `rollout_vs_bare_ratio`: control steps/s of one worker process (1 torch thread) stepping
   `--envs` lockstep envs with the steered policy (default-preset model shape), over the
-  steps/s of the same lockstep loop (same envs, seeds, resets, blind steps) without a policy.
+  steps/s of the same lockstep loop (same envs, seeds, resets, blind steps) replaying the
+  actions that policy run chose, without a policy: the same physics, checked by bitwise-equal
+  final states, so the ratio is the policy's cost alone. `rollout_vs_noop_ratio` divides by a
+  loop that sends one constant action instead (until 2026-12-18 the bare baseline): a still
+  arm makes fewer contacts and steps ~25% faster, so that ratio also counts the physics of motion.
 - `worker_speedup_1_to_2`: wall time of the same synthesize call (policy driver, fixed λ,
   every attempt runs its full budget) with 1 worker over 2 workers, process start-up included.
 - `accepted_demos_per_cpu_hour`: the scripted demonstrator through the same workers, dual
@@ -79,11 +83,33 @@ class NoPolicy:
         return ""
 
 
-def steps_per_s(ws: Path, checkpoint: Path, n_envs: int, budget: int, repeats: int = 2) -> tuple[float, float]:
-    """(bare, policy-in-the-loop) steps/s of the same lockstep loop (resets included), one thread.
+class ReplayActions:
+    """The lockstep loop with the policy taken out: each env replays the actions a policy run chose."""
 
-    Bare and steered runs alternate and the fastest of each counts, so load from other
-    processes on the shared cores biases neither side."""
+    def __init__(self, trajectories):
+        self.actions = [t.actions for t in trajectories]
+
+    def begin(self, n: int) -> None:
+        self.t = [0] * n
+
+    def reset(self, i, env, obs) -> None:
+        pass
+
+    def act(self, active, observe):
+        out = np.stack([self.actions[i][self.t[i]] for i in active])
+        for i in active:
+            self.t[i] += 1
+        return out
+
+    def gave_up(self, i: int) -> str:
+        return ""
+
+
+def steps_per_s(ws: Path, checkpoint: Path, n_envs: int, budget: int, repeats: int = 3) -> dict[str, float]:
+    """{noop, replay, steered: steps/s} of the same lockstep loop (resets included), one thread.
+
+    The runs alternate and the fastest of each counts, so load from other processes on the
+    shared cores biases none of them."""
     from actvla.latents import latents_for
     from actvla.policy.checkpoint import load_policy, read_record
     from actvla.policy.steering import TextSteering
@@ -98,18 +124,26 @@ def steps_per_s(ws: Path, checkpoint: Path, n_envs: int, budget: int, repeats: i
     policy = load_policy(checkpoint)
     starts = [Start(100 + i, None, -1) for i in range(n_envs)]
     envs = [LiberoEnv(task) for _ in range(n_envs)]
-    best = {"bare": 0.0, "steered": 0.0}
+    best = {"steered": 0.0, "replay": 0.0, "noop": 0.0}
+    steered_run = None
     try:
         for _ in range(repeats):
             for name in best:
-                controller = NoPolicy() if name == "bare" else SteeredPolicyBatch(policy, OOD_TASK, steering)
+                controller = {"steered": lambda: SteeredPolicyBatch(policy, OOD_TASK, steering),
+                              "replay": lambda: ReplayActions(steered_run), "noop": NoPolicy}[name]()
                 start = time.perf_counter()
-                steps = sum(t.steps for t in lockstep_rollouts(envs, controller, starts, budget))
-                best[name] = max(best[name], steps / (time.perf_counter() - start))
+                trajectories = lockstep_rollouts(envs, controller, starts, budget)
+                best[name] = max(best[name], sum(t.steps for t in trajectories) / (time.perf_counter() - start))
+                if name == "steered":
+                    steered_run = trajectories
+                elif name == "replay" and not all(
+                        np.array_equal(r.final_state, s.final_state) for r, s in zip(trajectories, steered_run)):
+                    raise RuntimeError("the replayed actions did not reproduce the policy run: the baseline is not "
+                                       "the same physics")
     finally:
         for env in envs:
             env.close()
-    return best["bare"], best["steered"]
+    return best
 
 
 def timed_synthesize(ws: Path, checkpoint: Path, **cfg) -> tuple[float, object]:
@@ -133,7 +167,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(tmp) / "base"
         checkpoint_name = prepare(base).name
-        bare, steered = steps_per_s(base, base / "checkpoints" / checkpoint_name, args.envs, args.budget)
+        rates = steps_per_s(base, base / "checkpoints" / checkpoint_name, args.envs, args.budget)
+        steered, bare = rates["steered"], rates["replay"]
 
         walls = {}
         for workers in (1, 2):
@@ -148,7 +183,11 @@ def main() -> None:
     record_metrics({
         "rollout_vs_bare_ratio": (round(steered / bare, 3),
                                   f"policy-in-the-loop steps/s ({steered:.1f}, {args.envs} lockstep envs, 1 thread) over "
-                                  f"the same loop without a policy ({bare:.1f}), one core each, best of 2"),
+                                  f"the same loop replaying its actions without a policy ({bare:.1f}; same final "
+                                  "states), one core each, best of 3"),
+        "rollout_vs_noop_ratio": (round(steered / rates["noop"], 3),
+                                  f"policy-in-the-loop steps/s ({steered:.1f}) over the same loop sending one constant "
+                                  f"action ({rates['noop']:.1f}: a still arm, cheaper physics), best of 3"),
         "worker_speedup_1_to_2": (round(walls[1] / walls[2], 3),
                                   f"wall of 1 worker ({walls[1]:.1f} s) over 2 workers ({walls[2]:.1f} s), {args.attempts} "
                                   f"policy attempts x {args.budget} steps, start-up included, 2 shared cores"),
@@ -156,7 +195,7 @@ def main() -> None:
                                         f"accepted demos per CPU hour: scripted driver through the synthesis workers, "
                                         f"dual filter and state-only recording ({accepted} in {wall:.1f} s, 1 worker)"),
     })
-    print(f"bare {bare:.1f} steps/s, steered {steered:.1f} steps/s, ratio {steered / bare:.3f}; "
+    print(f"replay {bare:.1f} steps/s, noop {rates['noop']:.1f}, steered {steered:.1f} steps/s, ratio {steered / bare:.3f}; "
           f"1 worker {walls[1]:.1f} s, 2 workers {walls[2]:.1f} s; scripted {accepted} accepted in {wall:.1f} s")
 
 
