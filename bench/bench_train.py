@@ -1,6 +1,8 @@
 """Training throughput of the compact VLA: train_samples_per_s, train_wall_s_default.
 
-Also the MiniLM text encoder's throughput beside the default's, in the same run.
+Also the MiniLM text encoder's throughput beside the default's, and the default's with its text
+slots computed per row (the full sequence, as before 2026-12-18) instead of once per distinct
+instruction, in the same run.
 
 Data: the given LeRobot dataset roots, or (without --datasets) a synthetic state-only
 dataset of libero_goal's shape (its 7 scene instances, 50 episodes × 120 frames) written
@@ -12,6 +14,7 @@ LeRobotDataset's per-item __getitem__, and one vs two torch threads.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import sys
 import tempfile
@@ -33,19 +36,33 @@ from policy_datasets import write_reach_dataset
 
 GOAL_INSTANCES = ("akita_black_bowl_1", "cream_cheese_1", "flat_stove_1", "plate_1", "wine_bottle_1",
                   "wine_rack_1", "wooden_cabinet_1")
-GOAL_LIKE_TASKS = {"put the bowl on the plate": "plate_1", "put the cream cheese in the bowl": "akita_black_bowl_1"}
+WORDS = {"bowl": "akita_black_bowl_1", "cream cheese": "cream_cheese_1", "stove": "flat_stove_1", "plate": "plate_1",
+         "wine bottle": "wine_bottle_1", "rack": "wine_rack_1", "cabinet": "wooden_cabinet_1"}
+PLACES = ("on the plate", "in the bowl", "on the stove", "on the rack", "on top of the cabinet", "in the cabinet")
+
+
+def mix_like_tasks(n: int) -> dict[str, str]:
+    """n distinct instructions over libero_goal's instances (the mix trains on ~40 tasks: a batch of 128
+    frames then holds ~38 distinct instructions, the case packed text slots gain least on)."""
+    tasks = {f"put the {word} {place}": name for place in PLACES for word, name in WORDS.items()}
+    if not 1 <= n <= len(tasks):
+        raise SystemExit(f"--instructions must be 1..{len(tasks)}, got {n}")
+    return dict(list(tasks.items())[:n])
 
 
 MINILM = {"text_encoder": "minilm", "max_text_len": 24}  # the MiniLM option as results §5 trains it
 
 
-def samples_per_s(roots: list[Path], threads: int, steps: int, model_overrides: dict | None = None) -> float:
+def samples_per_s(roots: list[Path], threads: int, steps: int, model_overrides: dict | None = None,
+                  pack_text: bool = True) -> float:
     preset = get_preset("default")
     preset = preset.model_copy(update={"model": preset.model.model_copy(update=model_overrides or {})})
     datasets = [load_frames(r, preset.model) for r in roots]
     config = build_config(preset, datasets)
     data = TrainingTensors(Featurizer(config), datasets, preset.model.chunk_len)
     model = ActVlaModel(config.model, len(config.vocab), len(config.instances))
+    if not pack_text:
+        model.forward = functools.partial(model.forward, pack_text=False)  # the full-sequence reference path
     torch.set_num_threads(threads)
     fit(model, data, preset.model_copy(update={"steps": 3}), 0, progress=False)  # warm-up
     timed = preset.model_copy(update={"steps": steps})
@@ -73,22 +90,29 @@ def main() -> None:
     ap.add_argument("--datasets", nargs="*", type=Path, help="LeRobot dataset roots (default: synthetic)")
     ap.add_argument("--steps", type=int, default=60, help="timed optimisation steps per thread setting")
     ap.add_argument("--skip-full", action="store_true", help="skip the full default-preset run (~10 min)")
+    ap.add_argument("--instructions", type=int, default=40, help="distinct instructions of the synthetic dataset")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench_train_") as tmp:
         tmp = Path(tmp)
         os.environ.setdefault("HF_DATASETS_CACHE", str(tmp / ".hf-cache"))
         roots = args.datasets or [
-            write_reach_dataset(tmp / "datasets" / "synthetic" / "scripted", GOAL_INSTANCES, tasks=GOAL_LIKE_TASKS,
-                                episodes_per_task=25, steps=120)
+            write_reach_dataset(tmp / "datasets" / "synthetic" / "scripted", GOAL_INSTANCES,
+                                tasks=mix_like_tasks(args.instructions), episodes_per_task=-(-50 // args.instructions),
+                                steps=120)
         ]
         arrow, getitem = read_speeds(roots[0])
         one, two = samples_per_s(roots, 1, args.steps), samples_per_s(roots, 2, args.steps)
+        unpacked = samples_per_s(roots, 1, args.steps, pack_text=False)
         minilm = samples_per_s(roots, 1, args.steps, MINILM)
         frames = sum(len(load_frames(r, get_preset("default").model)) for r in roots)
-        where = f"{frames} frames from {'the given datasets' if args.datasets else 'a synthetic libero_goal-shaped dataset'}"
+        where = f"{frames} frames from " + ("the given datasets" if args.datasets else
+                                              f"a synthetic dataset of {args.instructions} instructions over libero_goal's instances")
         metrics = {
             "train_samples_per_s": (round(one, 1), "samples/s"),
             "train_samples_per_s_2_threads": (round(two, 1), "samples/s"),
+            "train_samples_per_s_full_sequence": (round(unpacked, 1), "samples/s (text slots per row, not per instruction)"),
+            "train_packed_text_speedup": (round(one / unpacked, 3), "x (text slots once per distinct instruction over "
+                                          "per row, 1 thread, same run)"),
             "train_samples_per_s_minilm": (round(minilm, 1), "samples/s (text_encoder=minilm, 24 text slots)"),
             "train_read_pyarrow_frames_per_s": (round(arrow), "frames/s"),
             "train_read_lerobot_getitem_frames_per_s": (round(getitem), "frames/s"),

@@ -242,6 +242,45 @@ def test_steering_layer0_to_another_instruction_reproduces_that_instruction(mode
             pass
 
 
+def test_packed_text_slots_give_the_full_sequence_outputs_steering_latents_and_gradients():
+    """Text attends only to text, so the model computes the text slots once per distinct instruction of a
+    batch: each row must get what the whole sequence gives it, whatever mix of instructions the batch holds."""
+    policy = untrained("text")
+    model = policy.model
+    rng = np.random.default_rng(4)
+    tasks = ["reach the plate", "reach the bowl", "reach the plate", "reach the cookies", "reach the bowl"]
+    frames = [frame(*random_scene(rng, SCENE_B), SCENE_B, t) for t in tasks]
+    parts = [policy.featurizer(f) for f in frames]
+    inputs = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+    first, rows = model.text_rows(inputs)
+    assert len(first) == 3 and torch.equal(inputs["text"][first][rows], inputs["text"])
+    full = model(inputs, pack_text=False)
+    torch.testing.assert_close(model(inputs), full, atol=1e-6, rtol=0)
+    with policy.steer({1: torch.randn(6, 32), 2: torch.randn(6, 32)}):  # the hooks see the packed text slots
+        steered = model(inputs)
+        torch.testing.assert_close(steered, model(inputs, pack_text=False), atol=1e-6, rtol=0)
+    assert not torch.allclose(steered, full, atol=1e-3)
+    seen: list[torch.Tensor] = []
+    handles = [b.register_forward_pre_hook(lambda _m, args: seen.append(args[0][:, :6].clone())) for b in model.blocks]
+    try:
+        model(inputs, pack_text=False)
+    finally:
+        for h in handles:
+            h.remove()
+    per_row = torch.stack(seen, 1)  # (B, n_layers, text_len, d) of the full sequence
+    for i, f in enumerate(frames):
+        torch.testing.assert_close(policy.capture_text_latents(f), per_row[i:i + 1], atol=1e-6, rtol=0)
+    grads = []
+    for pack in (True, False):
+        model.zero_grad()
+        model(inputs, pack_text=pack).square().sum().backward()
+        grads.append([torch.zeros_like(p) if p.grad is None else p.grad.clone() for p in model.parameters()])
+    for packed, whole in zip(*grads):
+        torch.testing.assert_close(packed, whole, atol=1e-5, rtol=1e-4)
+    with pytest.raises(ValueError, match="only be packed when text attends only to text"):
+        untrained("all").model(inputs, pack_text=True)
+
+
 def test_steering_schedule_goes_from_towards_a_to_towards_b():
     t_a, t_b = torch.ones(3, 6, 8), torch.zeros(3, 6, 8)
     s = TextSteering(t_a, t_b, lam=4)

@@ -7,11 +7,17 @@ readout's final state is mapped to the whole action chunk (one token instead of
 chunk_len queries: the sequence length is what CPU training time scales with). Each Block takes the residual stream as its first argument, so
 capture and steering are forward pre-hooks on the blocks: the forward code has no
 special cases for them.
+
+When text attends only to text (the default), the text slots are a function of the
+instruction alone, so they are computed once per distinct instruction of a batch and the
+other positions read their keys and values by row: the same outputs (up to float rounding)
+for about half the tokens (20 text slots of 29 in a default-preset frame; a batch holds at
+most a few dozen instructions). The blocks' first argument is then those text slots, (U, t, d).
 """
 from __future__ import annotations
 
 from contextlib import contextmanager
-from typing import Iterator, Literal, Mapping
+from typing import Iterator, Literal, Mapping, NamedTuple
 
 import numpy as np
 import torch
@@ -41,12 +47,34 @@ class Block(nn.Module):
         )
         self.dropout = nn.Dropout(m.dropout)
 
-    def forward(self, x: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, allowed: torch.Tensor, rest: Rest | None = None):
+        """x (B, S, d) with `allowed` (B, S, S) -> the next residual stream; or, with `rest`, the text slots of
+        each distinct instruction (U, t, d) with `allowed` (U, t, t) -> (next text slots, next rest.x)."""
+        q, k, v = self._qkv(x)
+        out = self._finish(x, F.scaled_dot_product_attention(q, k, v, attn_mask=allowed[:, None]))
+        if rest is None:
+            return out
+        qr, kr, vr = self._qkv(rest.x)
+        k, v = torch.cat([k[rest.rows], kr], 2), torch.cat([v[rest.rows], vr], 2)  # keys in sequence order
+        return out, self._finish(rest.x, F.scaled_dot_product_attention(qr, k, v, attn_mask=rest.allowed[:, None]))
+
+    def _qkv(self, x: torch.Tensor) -> torch.Tensor:
         b, s, d = x.shape
-        q, k, v = self.qkv(self.norm1(x)).view(b, s, 3, self.n_heads, d // self.n_heads).permute(2, 0, 3, 1, 4)
-        a = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed[:, None])
+        return self.qkv(self.norm1(x)).view(b, s, 3, self.n_heads, d // self.n_heads).permute(2, 0, 3, 1, 4)
+
+    def _finish(self, x: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        b, s, d = x.shape
         x = x + self.dropout(self.proj(a.transpose(1, 2).reshape(b, s, d)))
         return x + self.dropout(self.mlp(self.norm2(x)))
+
+
+class Rest(NamedTuple):
+    """The positions after the text slots when the text is packed: their stream (B, r, d), each row's
+    distinct instruction (B,), and what they attend to (B, r, t + r): text slots first, then their own."""
+
+    x: torch.Tensor
+    rows: torch.Tensor
+    allowed: torch.Tensor
 
 
 class ImageEncoder(nn.Module):
@@ -96,25 +124,29 @@ class ActVlaModel(nn.Module):
         known = (ids != PAD_ID).unsqueeze(-1).float()
         return (self.word(ids) * known).sum(-2) / known.sum(-2).clamp(min=1.0)
 
+    @property
+    def packs_text(self) -> bool:
+        """Whether the text slots are computed once per distinct instruction (text attends only to text)."""
+        return self.m.text_attends_to == "text"
+
+    def text_rows(self, inputs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(first row of each distinct instruction (U,), each row's distinct instruction (B,))."""
+        key = inputs["text"] if "text" in inputs else inputs["text_emb"].flatten(1)
+        _, rows = torch.unique(key, dim=0, return_inverse=True)
+        first = torch.full((int(rows.max()) + 1,), len(rows), dtype=torch.long)
+        return first.scatter_reduce(0, rows, torch.arange(len(rows)), "amin"), rows
+
+    def text_tokens(self, inputs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        text = self.word(inputs["text"]) if self.word is not None else self.text_in(inputs["text_emb"])
+        return text + self.text_pos + self.kind.weight[TEXT]
+
     def embed(self, inputs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """(tokens (B, S, d), allowed-attention mask (B, S, S))."""
         text_mask = inputs["text_mask"]
         b, t = text_mask.shape
-        text = self.word(inputs["text"]) if self.word is not None else self.text_in(inputs["text_emb"])
-        tokens = [
-            text + self.text_pos + self.kind.weight[TEXT],
-            (self.proprio_in(inputs["proprio"]) + self.kind.weight[PROPRIO]).unsqueeze(1),
-            self.object_in(inputs["objects"]) + self.identity(inputs) + self.kind.weight[OBJECT],
-        ]
-        valid = [text_mask, torch.ones(b, 1, dtype=torch.bool), inputs["object_mask"]]
-        if self.images is not None:
-            img = self.images(inputs["images"]) + self.kind.weight[IMAGE]
-            tokens.append(img)
-            valid.append(torch.ones(b, img.shape[1], dtype=torch.bool))
-        tokens.append((self.readout + self.kind.weight[READOUT]).expand(b, -1, -1))
-        valid.append(torch.ones(b, 1, dtype=torch.bool))
-        x = torch.cat(tokens, 1)
-        key_ok = torch.cat(valid, 1)  # (B, S)
+        rest, rest_valid = self._rest(inputs)
+        x = torch.cat([self.text_tokens(inputs), rest], 1)
+        key_ok = torch.cat([text_mask, rest_valid], 1)  # (B, S)
         s = x.shape[1]
         allowed = key_ok[:, None, :].expand(b, s, s).clone()
         allowed[:, : s - 1, s - 1] = False  # the prefix never reads the readout token
@@ -122,12 +154,44 @@ class ActVlaModel(nn.Module):
             allowed[:, :t, t:] = False
         return x, allowed
 
-    def forward(self, inputs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        """Normalised action chunks (B, chunk_len, action_dim)."""
-        x, allowed = self.embed(inputs)
+    def _rest(self, inputs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """The proprio, object, image and readout tokens (B, r, d), in sequence order, and which of them
+        hold a token (B, r): objects may be padding."""
+        b = inputs["text_mask"].shape[0]
+        tokens = [
+            (self.proprio_in(inputs["proprio"]) + self.kind.weight[PROPRIO]).unsqueeze(1),
+            self.object_in(inputs["objects"]) + self.identity(inputs) + self.kind.weight[OBJECT],
+        ]
+        valid = [torch.ones(b, 1, dtype=torch.bool), inputs["object_mask"]]
+        if self.images is not None:
+            img = self.images(inputs["images"]) + self.kind.weight[IMAGE]
+            tokens.append(img)
+            valid.append(torch.ones(b, img.shape[1], dtype=torch.bool))
+        tokens.append((self.readout + self.kind.weight[READOUT]).expand(b, -1, -1))
+        valid.append(torch.ones(b, 1, dtype=torch.bool))
+        return torch.cat(tokens, 1), torch.cat(valid, 1)
+
+    def forward(self, inputs: Mapping[str, torch.Tensor], pack_text: bool | None = None) -> torch.Tensor:
+        """Normalised action chunks (B, chunk_len, action_dim). `pack_text`: compute the text slots once per
+        distinct instruction (default: whenever text attends only to text); False: the whole sequence per row."""
+        if not (self.packs_text if pack_text is None else pack_text):
+            x, allowed = self.embed(inputs)
+            for block in self.blocks:
+                x = block(x, allowed)
+            return self.head(self.norm(x[:, -1])).view(-1, self.m.chunk_len, self.m.action_dim)
+        first, rows = self.text_rows(inputs)
+        text_mask = inputs["text_mask"]
+        if not self.packs_text:
+            raise ValueError("text slots can only be packed when text attends only to text (text_attends_to='text')")
+        text = self.text_tokens({k: inputs[k][first] for k in ("text", "text_emb") if k in inputs})
+        text_allowed = text_mask[first][:, None, :].expand(-1, text.shape[1], -1)
+        rest, rest_valid = self._rest(inputs)
+        b, r = rest_valid.shape
+        allowed = torch.cat([text_mask[:, None, :].expand(b, r, -1), rest_valid[:, None, :].expand(b, r, r)], 2)
+        allowed[:, : r - 1, -1] = False  # the prefix never reads the readout token
         for block in self.blocks:
-            x = block(x, allowed)
-        return self.head(self.norm(x[:, -1])).view(-1, self.m.chunk_len, self.m.action_dim)
+            text, rest = block(text, text_allowed, Rest(x=rest, rows=rows, allowed=allowed))
+        return self.head(self.norm(rest[:, -1])).view(-1, self.m.chunk_len, self.m.action_dim)
 
 
 class ActVlaPolicy:
@@ -170,13 +234,15 @@ class ActVlaPolicy:
         def grab(_module, args):
             captured.append(args[0][:, :t].detach().clone())
 
+        inputs = self.featurizer(batch)
         handles = [blk.register_forward_pre_hook(grab) for blk in self.model.blocks]
         try:
-            self.model(self.featurizer(batch))
+            self.model(inputs)
         finally:
             for h in handles:
                 h.remove()
-        return torch.stack(captured, 1)
+        latents = torch.stack(captured, 1)  # packed text: one row per distinct instruction
+        return latents[self.model.text_rows(inputs)[1]] if self.model.packs_text else latents
 
     @contextmanager
     def steer(
