@@ -1,12 +1,13 @@
 """Training throughput of the compact VLA: train_samples_per_s, train_wall_s_default.
 
-Also the MiniLM text encoder's throughput beside the default's, and the default's with its text
-slots computed per row (the full sequence, as before 2026-12-18) instead of once per distinct
-instruction, in the same run.
+Also the MiniLM text encoder's throughput beside the default's, and the default's on the full
+sequence (`full_sequence=True`, the forward before 2026-12-18: text slots per row instead of once
+per distinct instruction, and every object slot, absent and padding ones included), in the same run.
 
-Data: the given LeRobot dataset roots, or (without --datasets) a synthetic state-only
-dataset of libero_goal's shape (its 7 scene instances, 50 episodes × 120 frames) written
-with lerobot. Also compares reading the data with pyarrow (what training does) against
+Data: the given LeRobot dataset roots, or (without --datasets) two synthetic state-only
+datasets shaped like the pretraining mix of docs/results.md §3, written with lerobot:
+`--instructions` (40) tasks over libero_goal's 7 instances, and a libero_90-kitchen-like one
+of 20 instances of which its scenes place 5 (the others absent), 10 tasks. Also compares reading the data with pyarrow (what training does) against
 LeRobotDataset's per-item __getitem__, and one vs two torch threads.
 
     .venv/bin/python bench/bench_train.py [--datasets ROOT ...] [--skip-full]
@@ -38,6 +39,13 @@ GOAL_INSTANCES = ("akita_black_bowl_1", "cream_cheese_1", "flat_stove_1", "plate
                   "wine_rack_1", "wooden_cabinet_1")
 WORDS = {"bowl": "akita_black_bowl_1", "cream cheese": "cream_cheese_1", "stove": "flat_stove_1", "plate": "plate_1",
          "wine bottle": "wine_bottle_1", "rack": "wine_rack_1", "cabinet": "wooden_cabinet_1"}
+KITCHEN_INSTANCES = GOAL_INSTANCES + (
+    "akita_black_bowl_2", "white_bowl_1", "red_coffee_mug_1", "white_yellow_mug_1", "plate_2", "chocolate_pudding_1",
+    "ketchup_1", "butter_1", "milk_1", "orange_juice_1", "basket_1", "alphabet_soup_1", "tomato_sauce_1")
+KITCHEN_TASKS = {f"put the {word} on the plate": name for word, name in (
+    ("white bowl", "white_bowl_1"), ("red mug", "red_coffee_mug_1"), ("white mug", "white_yellow_mug_1"),
+    ("chocolate pudding", "chocolate_pudding_1"), ("ketchup", "ketchup_1"), ("butter", "butter_1"), ("milk", "milk_1"),
+    ("orange juice", "orange_juice_1"), ("alphabet soup", "alphabet_soup_1"), ("tomato sauce", "tomato_sauce_1"))}
 PLACES = ("on the plate", "in the bowl", "on the stove", "on the rack", "on top of the cabinet", "in the cabinet")
 
 
@@ -54,15 +62,15 @@ MINILM = {"text_encoder": "minilm", "max_text_len": 24}  # the MiniLM option as 
 
 
 def samples_per_s(roots: list[Path], threads: int, steps: int, model_overrides: dict | None = None,
-                  pack_text: bool = True) -> float:
+                  full_sequence: bool = False) -> float:
     preset = get_preset("default")
     preset = preset.model_copy(update={"model": preset.model.model_copy(update=model_overrides or {})})
     datasets = [load_frames(r, preset.model) for r in roots]
     config = build_config(preset, datasets)
     data = TrainingTensors(Featurizer(config), datasets, preset.model.chunk_len)
     model = ActVlaModel(config.model, len(config.vocab), len(config.instances))
-    if not pack_text:
-        model.forward = functools.partial(model.forward, pack_text=False)  # the full-sequence reference path
+    if full_sequence:
+        model.forward = functools.partial(model.forward, full_sequence=True)  # the reference path
     torch.set_num_threads(threads)
     fit(model, data, preset.model_copy(update={"steps": 3}), 0, progress=False)  # warm-up
     timed = preset.model_copy(update={"steps": steps})
@@ -98,21 +106,25 @@ def main() -> None:
         roots = args.datasets or [
             write_reach_dataset(tmp / "datasets" / "synthetic" / "scripted", GOAL_INSTANCES,
                                 tasks=mix_like_tasks(args.instructions), episodes_per_task=-(-50 // args.instructions),
-                                steps=120)
+                                steps=120),
+            write_reach_dataset(tmp / "datasets" / "kitchen" / "scripted", KITCHEN_INSTANCES, tasks=KITCHEN_TASKS,
+                                episodes_per_task=5, steps=120, present=5),
         ]
         arrow, getitem = read_speeds(roots[0])
         one, two = samples_per_s(roots, 1, args.steps), samples_per_s(roots, 2, args.steps)
-        unpacked = samples_per_s(roots, 1, args.steps, pack_text=False)
+        unpacked = samples_per_s(roots, 1, args.steps, full_sequence=True)
         minilm = samples_per_s(roots, 1, args.steps, MINILM)
         frames = sum(len(load_frames(r, get_preset("default").model)) for r in roots)
         where = f"{frames} frames from " + ("the given datasets" if args.datasets else
-                                              f"a synthetic dataset of {args.instructions} instructions over libero_goal's instances")
+                                              f"synthetic datasets: {args.instructions} instructions over libero_goal's 7 "
+                                              "instances, 10 over 20 instances with 5 placed")
         metrics = {
             "train_samples_per_s": (round(one, 1), "samples/s"),
             "train_samples_per_s_2_threads": (round(two, 1), "samples/s"),
-            "train_samples_per_s_full_sequence": (round(unpacked, 1), "samples/s (text slots per row, not per instruction)"),
-            "train_packed_text_speedup": (round(one / unpacked, 3), "x (text slots once per distinct instruction over "
-                                          "per row, 1 thread, same run)"),
+            "train_samples_per_s_full_sequence": (round(unpacked, 1), "samples/s (full_sequence=True: text slots per "
+                                                  "row, every object slot)"),
+            "train_packed_speedup": (round(one / unpacked, 3), "x (text slots once per distinct instruction and empty "
+                                     "object slots dropped, over the full sequence; 1 thread, same run)"),
             "train_samples_per_s_minilm": (round(minilm, 1), "samples/s (text_encoder=minilm, 24 text slots)"),
             "train_read_pyarrow_frames_per_s": (round(arrow), "frames/s"),
             "train_read_lerobot_getitem_frames_per_s": (round(getitem), "frames/s"),

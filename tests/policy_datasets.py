@@ -34,8 +34,11 @@ def write_reach_dataset(
     episodes_per_task: int = 16,
     steps: int = 10,
     seed: int = 0,
+    present: int | None = None,
     **feature_flags,
 ) -> Path:
+    """`present`: instances placed per episode, the target among them; the others are absent (zeros, as
+    the recorder writes an instance a scene lacks). None: every instance."""
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("HF_DATASETS_CACHE", str(Path(root).parent / ".hf-cache"))
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -49,6 +52,9 @@ def write_reach_dataset(
             poses = np.zeros((len(instances), 7), np.float32)
             poses[:, :3] = rng.uniform([-0.3, -0.3, 0.8], [0.3, 0.3, 0.95], (len(instances), 3))
             poses[:, 6] = 1.0
+            if present is not None:
+                others = [j for j, name in enumerate(instances) if name != target]
+                poses[rng.choice(others, len(instances) - present, replace=False)] = 0.0
             eef = rng.uniform([-0.3, -0.3, 0.9], [0.3, 0.3, 1.2]).astype(np.float32)
             for _ in range(steps):
                 goal = poses[instances.index(target), :3]

@@ -254,16 +254,16 @@ def test_packed_text_slots_give_the_full_sequence_outputs_steering_latents_and_g
     inputs = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
     first, rows = model.text_rows(inputs)
     assert len(first) == 3 and torch.equal(inputs["text"][first][rows], inputs["text"])
-    full = model(inputs, pack_text=False)
+    full = model(inputs, full_sequence=True)
     torch.testing.assert_close(model(inputs), full, atol=1e-6, rtol=0)
     with policy.steer({1: torch.randn(6, 32), 2: torch.randn(6, 32)}):  # the hooks see the packed text slots
         steered = model(inputs)
-        torch.testing.assert_close(steered, model(inputs, pack_text=False), atol=1e-6, rtol=0)
+        torch.testing.assert_close(steered, model(inputs, full_sequence=True), atol=1e-6, rtol=0)
     assert not torch.allclose(steered, full, atol=1e-3)
     seen: list[torch.Tensor] = []
     handles = [b.register_forward_pre_hook(lambda _m, args: seen.append(args[0][:, :6].clone())) for b in model.blocks]
     try:
-        model(inputs, pack_text=False)
+        model(inputs, full_sequence=True)
     finally:
         for h in handles:
             h.remove()
@@ -271,14 +271,37 @@ def test_packed_text_slots_give_the_full_sequence_outputs_steering_latents_and_g
     for i, f in enumerate(frames):
         torch.testing.assert_close(policy.capture_text_latents(f), per_row[i:i + 1], atol=1e-6, rtol=0)
     grads = []
-    for pack in (True, False):
+    for full in (False, True):
         model.zero_grad()
-        model(inputs, pack_text=pack).square().sum().backward()
+        model(inputs, full_sequence=full).square().sum().backward()
         grads.append([torch.zeros_like(p) if p.grad is None else p.grad.clone() for p in model.parameters()])
     for packed, whole in zip(*grads):
         torch.testing.assert_close(packed, whole, atol=1e-5, rtol=1e-4)
-    with pytest.raises(ValueError, match="only be packed when text attends only to text"):
-        untrained("all").model(inputs, pack_text=True)
+
+
+def test_object_slots_that_hold_nothing_are_dropped_and_change_no_output():
+    """Absent instances and padding (datasets with shorter instance lists) are masked keys nobody reads: the
+    model drops them per batch, and its outputs are those of the whole padded sequence."""
+    from actvla.policy.actvla_vla import modeling_actvla_vla as modeling
+
+    policy = untrained("text")
+    rng = np.random.default_rng(5)
+    frames = [frame(*random_scene(rng, SCENE_B), SCENE_B, t) for t in ("reach the plate", "reach the bowl", "reach the plate")]
+    for f, absent in zip(frames, ([1, 3], [0], [1, 2, 3])):
+        f["observation.objects"].reshape(4, 7)[absent] = 0.0  # the recorder's absent instance
+    parts = [policy.featurizer(f) for f in frames]
+    inputs = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+    padded = {k: torch.cat([v, torch.zeros_like(v[:, :2])], 1) if k.startswith("object") else v
+              for k, v in inputs.items()}  # two more slots, as _pad_objects widens a shorter instance list
+    kept = modeling.present_objects(padded)
+    assert kept["object_mask"].tolist() == [[True, True, False], [True, True, True], [True, False, False]]
+    assert torch.equal(kept["object_words"][0], inputs["object_words"][0, [0, 2, 1]])  # present first, in order
+    assert torch.equal(kept["objects"][1], inputs["objects"][1, 1:])
+    compact = policy.model(padded)
+    torch.testing.assert_close(compact, policy.model(padded, full_sequence=True), atol=1e-6, rtol=0)
+    torch.testing.assert_close(compact, policy.model(inputs, full_sequence=True), atol=1e-6, rtol=0)
+    all_text = untrained("all").model  # text that sees the objects: no packing, the slots still drop
+    torch.testing.assert_close(all_text(padded), all_text(inputs, full_sequence=True), atol=1e-6, rtol=0)
 
 
 def test_steering_schedule_goes_from_towards_a_to_towards_b():

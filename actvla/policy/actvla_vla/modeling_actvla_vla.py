@@ -13,6 +13,9 @@ instruction alone, so they are computed once per distinct instruction of a batch
 other positions read their keys and values by row: the same outputs (up to float rounding)
 for about half the tokens (20 text slots of 29 in a default-preset frame; a batch holds at
 most a few dozen instructions). The blocks' first argument is then those text slots, (U, t, d).
+Object slots that hold no object (absent from the scene, or padding up to the widest dataset's
+instance list: 20 for the libero_90 kitchen tasks, whose scenes place 4–6) are dropped per
+batch before the blocks: no token ever reads them, and the object tokens are a set.
 """
 from __future__ import annotations
 
@@ -171,18 +174,18 @@ class ActVlaModel(nn.Module):
         valid.append(torch.ones(b, 1, dtype=torch.bool))
         return torch.cat(tokens, 1), torch.cat(valid, 1)
 
-    def forward(self, inputs: Mapping[str, torch.Tensor], pack_text: bool | None = None) -> torch.Tensor:
-        """Normalised action chunks (B, chunk_len, action_dim). `pack_text`: compute the text slots once per
-        distinct instruction (default: whenever text attends only to text); False: the whole sequence per row."""
-        if not (self.packs_text if pack_text is None else pack_text):
+    def forward(self, inputs: Mapping[str, torch.Tensor], full_sequence: bool = False) -> torch.Tensor:
+        """Normalised action chunks (B, chunk_len, action_dim). `full_sequence`: the reference path, every
+        slot of every row (no packed text, no dropped object slots): the same outputs, more tokens."""
+        if not full_sequence:
+            inputs = present_objects(inputs)
+        if full_sequence or not self.packs_text:
             x, allowed = self.embed(inputs)
             for block in self.blocks:
                 x = block(x, allowed)
             return self.head(self.norm(x[:, -1])).view(-1, self.m.chunk_len, self.m.action_dim)
         first, rows = self.text_rows(inputs)
         text_mask = inputs["text_mask"]
-        if not self.packs_text:
-            raise ValueError("text slots can only be packed when text attends only to text (text_attends_to='text')")
         text = self.text_tokens({k: inputs[k][first] for k in ("text", "text_emb") if k in inputs})
         text_allowed = text_mask[first][:, None, :].expand(-1, text.shape[1], -1)
         rest, rest_valid = self._rest(inputs)
@@ -192,6 +195,18 @@ class ActVlaModel(nn.Module):
         for block in self.blocks:
             text, rest = block(text, text_allowed, Rest(x=rest, rows=rows, allowed=allowed))
         return self.head(self.norm(rest[:, -1])).view(-1, self.m.chunk_len, self.m.action_dim)
+
+
+def present_objects(inputs: Mapping[str, torch.Tensor]) -> Mapping[str, torch.Tensor]:
+    """`inputs` with the object slots narrowed to the most any row holds, each row's present objects first
+    (in their order): masked slots are keys nobody reads, so dropping them changes no output."""
+    mask = inputs["object_mask"]
+    keep = int(mask.sum(1).max()) if mask.numel() else 0
+    if keep == mask.shape[1]:
+        return inputs
+    order = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)[:, :keep]
+    rows = torch.arange(len(mask))[:, None]
+    return {k: v[rows, order] if k.startswith("object") else v for k, v in inputs.items()}
 
 
 class ActVlaPolicy:
