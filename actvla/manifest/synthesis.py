@@ -18,11 +18,10 @@ from collections.abc import Sequence
 from actvla.manifest.db import Manifest, register_migration
 from schemas.synthesis import LambdaProbe, SyntheticAttempt, TargetScope
 
-register_migration(
-    41,
-    "synthetic_episodes: provenance of every steered attempt",
-    [
-        """CREATE TABLE synthetic_episodes (
+
+def _synthetic_episodes_table(name: str, lam_check: str) -> str:
+    """The CREATE TABLE of synthetic_episodes; migration 43 rebuilds it with another λ check."""
+    return f"""CREATE TABLE {name} (
             episode_uid VARCHAR PRIMARY KEY,
             composition_id VARCHAR NOT NULL,
             ood_suite VARCHAR NOT NULL,
@@ -31,7 +30,7 @@ register_migration(
             base_b VARCHAR NOT NULL,
             latent_a VARCHAR NOT NULL,
             latent_b VARCHAR NOT NULL,
-            lam INTEGER NOT NULL CHECK (lam > 0),
+            lam INTEGER NOT NULL CHECK ({lam_check}),
             phase VARCHAR NOT NULL CHECK (phase IN ('probe', 'main')),
             attempt INTEGER NOT NULL,
             checkpoint_sha256 VARCHAR NOT NULL,
@@ -42,8 +41,13 @@ register_migration(
             verdict VARCHAR NOT NULL,
             reason VARCHAR NOT NULL,
             created_at TIMESTAMPTZ DEFAULT current_timestamp
-        )""",
-    ],
+        )"""
+
+
+register_migration(
+    41,
+    "synthetic_episodes: provenance of every steered attempt",
+    [_synthetic_episodes_table("synthetic_episodes", "lam > 0")],
 )
 
 register_migration(
@@ -69,27 +73,7 @@ register_migration(
     "synthetic_episodes: admit lam = 0, the unsteered attempts of mode 'none'",
     [
         # DuckDB cannot drop a CHECK constraint: copy into a table with the new one, then swap
-        """CREATE TABLE synthetic_episodes_v43 (
-            episode_uid VARCHAR PRIMARY KEY,
-            composition_id VARCHAR NOT NULL,
-            ood_suite VARCHAR NOT NULL,
-            task VARCHAR NOT NULL,
-            base_a VARCHAR NOT NULL,
-            base_b VARCHAR NOT NULL,
-            latent_a VARCHAR NOT NULL,
-            latent_b VARCHAR NOT NULL,
-            lam INTEGER NOT NULL CHECK (lam >= 0),
-            phase VARCHAR NOT NULL CHECK (phase IN ('probe', 'main')),
-            attempt INTEGER NOT NULL,
-            checkpoint_sha256 VARCHAR NOT NULL,
-            steering VARCHAR NOT NULL,
-            seed BIGINT NOT NULL,
-            init_state_id INTEGER NOT NULL,
-            worker VARCHAR NOT NULL,
-            verdict VARCHAR NOT NULL,
-            reason VARCHAR NOT NULL,
-            created_at TIMESTAMPTZ DEFAULT current_timestamp
-        )""",
+        _synthetic_episodes_table("synthetic_episodes_v43", "lam >= 0"),
         "INSERT INTO synthetic_episodes_v43 SELECT * FROM synthetic_episodes",
         "DROP TABLE synthetic_episodes",
         "ALTER TABLE synthetic_episodes_v43 RENAME TO synthetic_episodes",
