@@ -52,7 +52,8 @@ def synthesize_iterations(
         record = read_record(current)
         steered.append(record.sha256)
         if progress:
-            print(f"iteration {i} of {iterations}: steering checkpoint {record.checkpoint_id}", flush=True)
+            what = "steering" if cfg.steered else "rolling out (unsteered)"
+            print(f"iteration {i} of {iterations}: {what} checkpoint {record.checkpoint_id}", flush=True)
         if cfg.steered:
             extract_latents(workspace, current, composition_base_tasks(workspace, ood_suites, tasks), latents)
         scope = chain_scope(workspace, start, ood_suites, steered)

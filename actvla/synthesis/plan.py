@@ -20,6 +20,7 @@ from actvla.manifest.db import Manifest, open_manifest
 from actvla.manifest.episodes import ORIGINAL_ORIGINS, default_base_suite
 from actvla.recording.features import IMAGE_KEYS, dataset_features
 from actvla.workspace import compositions_dir, dataset_root
+from schemas.compose import Composition
 from schemas.recording import RecordingConfig
 from schemas.synthesis import CompositionPlan, SynthesisConfig
 
@@ -81,7 +82,7 @@ def plan_compositions(
     return [_plan(c, target, latents) for c, target in drafts]
 
 
-def _plan(c, target: int, latents: dict | None) -> CompositionPlan:
+def _plan(c: Composition, target: int, latents: dict | None) -> CompositionPlan:
     """The plan of composition `c`; `latents`: {base instruction: (LatentRecord, tensor)}, None when unsteered."""
     steering = {} if latents is None else dict(
         latent_a=latents[c.base_a.instruction][0].latent_id, latent_b=latents[c.base_b.instruction][0].latent_id,
