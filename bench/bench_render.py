@@ -2,8 +2,8 @@
 
 Rendering: both profiles replay the same actions from the same reset; the time spent in the
 two camera observables is timed per step, and the images are compared pixel by pixel
-(the states are checked bitwise equal first). Stepping: stock ``env.step`` without cameras,
-``LiberoEnv.step_blind``, and the raw ``mj_step`` loop (25 substeps per env step) replaying
+(the states are checked bitwise equal first). Stepping: stock ``env.step`` without cameras and
+``LiberoEnv.step``'s fast path (the same observations) back to back, ``LiberoEnv.step_blind``, and the raw ``mj_step`` loop (25 substeps per env step) replaying
 the blind episode's controls — the same states, so the physics limit of that very episode —
 plus a free-running ``mj_step`` loop for reference. Blind and raw-replay runs alternate
 back to back (PAIRS pairs per repeat, after one recording run that also builds the stepper),
@@ -88,11 +88,14 @@ def stepping_rates(task, init, actions) -> dict[str, float]:
     with LiberoEnv(task) as env:
         model, data = env.inner.sim.model._model, env.inner.sim.data._data
         substeps = int(env.inner.control_timestep / env.inner.model_timestep)
-        env.reset(0, init)
-        t0 = time.perf_counter()
-        for a in actions:
-            env.step(a)
-        stock = len(actions) / (time.perf_counter() - t0)
+        observed_rates, stock_rates = [], []
+        for pair in range(PAIRS):  # the stock step and step()'s fast path (same observations), back to back
+            for stock in (True, False) if pair % 2 == 0 else (False, True):
+                env.reset(0, init, stock=stock)
+                t0 = time.perf_counter()
+                for a in actions:
+                    env.step(a, stock=stock)
+                (stock_rates if stock else observed_rates).append(len(actions) / (time.perf_counter() - t0))
         ends: dict[str, np.ndarray] = {}
         ctrls, physics_share = recorded_controls(env, init, actions)
         blind_rates, physics_rates = [], []
@@ -118,7 +121,9 @@ def stepping_rates(task, init, actions) -> dict[str, float]:
             mujoco.mj_step(model, data)
         free = len(actions) / (time.perf_counter() - t0)
     return {
-        "stock": stock,
+        "stock": float(np.median(stock_rates)),
+        "observed": float(np.median(observed_rates)),
+        "observed_speedups": [o / s for o, s in zip(observed_rates, stock_rates)],  # per back-to-back pair
         "blind": float(np.median(blind_rates)),
         "physics": float(np.median(physics_rates)),
         "free": free,
@@ -215,7 +220,8 @@ def main() -> None:
 
     render_fast, render_stock = median_of("fast", "render_ms"), median_of("stock", "render_ms")
     step_fast, step_stock = median_of("fast", "step_ms"), median_of("stock", "step_ms")
-    rate = {k: float(np.median([r[k] for r in rates])) for k in rates[0] if k != "fractions"}
+    rate = {k: float(np.median([r[k] for r in rates])) for k in rates[0] if k not in ("fractions", "observed_speedups")}
+    observed_speedup = float(np.median([s for r in rates for s in r["observed_speedups"]]))
     fraction = float(np.median([f for r in rates for f in r["fractions"]]))  # ratio per back-to-back pair, then median
     fraction_free = float(np.median([r["blind"] / r["free"] for r in rates]))
     demo_steps = SETTLE_STEPS + DEMO_STEPS
@@ -253,6 +259,14 @@ def main() -> None:
         {
             "env_steps_per_s_norender": (round(rate["blind"], 1), "env steps/s, step_blind (no cameras, no observables)"),
             "env_steps_per_s_norender_stock": (round(rate["stock"], 1), "env steps/s, stock env.step without cameras"),
+            "env_steps_per_s_norender_observed": (
+                round(rate["observed"], 1),
+                "env steps/s, LiberoEnv.step's fast path without cameras (the stock step's observations, bit for bit)",
+            ),
+            "observed_step_speedup_over_stock": (
+                round(observed_speedup, 2),
+                "x, LiberoEnv.step fast path / stock env.step, median of back-to-back pairs",
+            ),
             "physics_limit_env_steps_per_s": (
                 round(rate["physics"], 1),
                 "env steps/s, raw mj_step loop (25 substeps each) replaying the blind episode's controls (same states)",
@@ -268,7 +282,8 @@ def main() -> None:
     )
     print(
         f"render ms/step: fast {render_fast:.1f}  stock {render_stock:.1f}  ({render_stock / render_fast:.1f}x), MAE {mae:.2f}\n"
-        f"steps/s without cameras: blind {rate['blind']:.0f}  stock {rate['stock']:.0f}  physics limit {rate['physics']:.0f} "
+        f"steps/s without cameras: blind {rate['blind']:.0f}  observed {rate['observed']:.0f} ({observed_speedup:.2f}x stock)  "
+        f"stock {rate['stock']:.0f}  physics limit {rate['physics']:.0f} "
         f"({fraction:.2f} of it; free-running physics {rate['free']:.0f}, {fraction_free:.2f} of it)\n"
         f"step ms with cameras: fast {step_fast:.1f}  stock {step_stock:.1f}"
     )

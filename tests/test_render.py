@@ -42,16 +42,37 @@ def wandering_actions(n: int, seed: int) -> np.ndarray:
 
 
 def stepped_states(env: LiberoEnv, seed: int, init, actions, *, blind: bool, extras: list | None = None):
-    """States after each step; `extras` collects what robosuite keeps outside the sim state."""
-    _, start = env.reset(seed, init)
+    """States after each step, by robosuite's stock step or by a blind one; `extras` collects what
+    robosuite keeps outside the sim state."""
+    _, start = env.reset(seed, init, stock=not blind)
     states, successes = [start], []
     robot = env.inner.robots[0]
     for a in actions:
-        successes.append(env.step_blind(a) if blind else env.step(a).success)
+        successes.append(env.step_blind(a) if blind else env.step(a, stock=True).success)
         states.append(env.sim_state())
         if extras is not None:
             extras.append(np.concatenate([robot.gripper.current_action, robot.torques, robot.controller.torques]))
     return np.array(states), successes
+
+
+def observed_episode(env: LiberoEnv, seed: int, init, actions, *, stock: bool) -> tuple[list[dict], np.ndarray, list[bool]]:
+    """The observations step() returns over an episode (the reset's first), states and successes."""
+    obs, start = env.reset(seed, init, stock=stock)
+    observations, states, successes = [obs], [start], []
+    for a in actions:
+        result = env.step(a, stock=stock)
+        observations.append(result.obs)
+        states.append(env.sim_state())
+        successes.append(result.success)
+    return observations, np.array(states), successes
+
+
+def assert_same_observations(stock: list[dict], fast: list[dict]) -> None:
+    assert len(stock) == len(fast)
+    for t, (s, f) in enumerate(zip(stock, fast)):
+        assert list(s) == list(f), f"step {t}: observation keys differ"
+        for key in s:
+            assert np.array_equal(s[key], f[key]), f"step {t}: {key} differs"
 
 
 def _kernel_signatures():
@@ -144,6 +165,36 @@ def test_blind_step_rejects_a_wrong_action_shape(task):
         env.reset(0, None)
         with pytest.raises(ValueError, match="shape"):
             env.step_blind(np.zeros(6))
+
+
+@pytest.mark.parametrize("suite", ["libero_goal", "libero_spatial"])
+def test_fast_steps_observe_what_the_stock_step_observes(suite):
+    """step()'s fast path returns robosuite's observation bit for bit (sampled one substep before
+    the step's end), with the same states and successes, over a whole episode."""
+    task = load_suite(suite).tasks[3]
+    init = load_init_states(task)[2]
+    actions = wandering_actions(120, seed=4)
+    with LiberoEnv(task) as env:
+        stock_obs, stock_states, stock_success = observed_episode(env, 5, init, actions, stock=True)
+        fast_obs, fast_states, fast_success = observed_episode(env, 5, init, actions, stock=False)
+        final = env.observe()
+    assert_same_observations(stock_obs, fast_obs)
+    assert np.array_equal(stock_states, fast_states) and stock_success == fast_success
+    # what robosuite returns is not the state at the step's end (which observe() builds)
+    assert not np.array_equal(final["robot0_joint_pos"], fast_obs[-1]["robot0_joint_pos"])
+
+
+def test_fast_steps_update_observables_on_another_clock_every_substep(task, init_states):
+    """An observable sampled at its own rate (here 10 Hz against the others' 20) is not planned
+    ahead: every substep runs robosuite's update, and the observations stay the stock ones."""
+    actions = wandering_actions(40, seed=2)
+    with LiberoEnv(task) as env:
+        env.inner.modify_observable("robot0_eef_pos", "sampling_rate", 10)
+        stock_obs, _, _ = observed_episode(env, 3, init_states[4], actions, stock=True)
+        fast_obs, _, _ = observed_episode(env, 3, init_states[4], actions, stock=False)
+    assert_same_observations(stock_obs, fast_obs)
+    eef = np.array([o["robot0_eef_pos"] for o in fast_obs[1:]])
+    assert (np.abs(np.diff(eef, axis=0)).max(axis=1) == 0).sum() >= 15  # held between its samples: the clock applied
 
 
 def test_observe_after_blind_steps_reports_the_current_state(task, init_states):

@@ -6,14 +6,12 @@ them into LeRobot episodes. A replay that does not reproduce its rollout is reje
 `replay_mismatch` and rolled back, so no dataset holds frames of an episode that did not happen.
 
 State-only datasets skip the replay when the rollout staged its own frames (`FrameCapture`,
-used by the scripted originals, whose rollouts run the stock `env.step`): the frames are then
-the rollout's observations themselves (a test checks them bitwise against a replay's).
+used by the scripted originals): the frames are then the rollout's observations themselves (a
+test checks them bitwise against a replay's).
 Profiled on state-only libero_spatial demos (~86 steps): the replay's `env.step`s were
 ~2.3 s of the ~2.5 s an episode cost, lerobot's `save_episode` ~0.25 s, our journal and
 manifest row ~0.02 s; bench_recording.py measures 2.2–3.1 s per episode by replay vs ~0.2 s
-from staged frames. Rollouts that step blind (the synthesis workers) hold no stock
-observations (`observe()` after blind steps differs from `env.step`'s obs), so they are still
-replayed.
+from staged frames. The synthesis workers stage no frames, so their episodes are replayed.
 """
 from __future__ import annotations
 

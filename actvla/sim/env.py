@@ -14,7 +14,7 @@ from functools import cached_property
 import numpy as np
 
 from actvla.sim import headless  # noqa: F401
-from actvla.sim.fast_step import BlindStepper
+from actvla.sim.fast_step import BlindStepper, UnsupportedIntegratorError
 from actvla.sim.outcome import ObjectWatch, over_budget_reason
 from actvla.sim.render import FastRenderer, add_camera_observables, check_profile
 from actvla.sim.scene import Scene
@@ -69,8 +69,9 @@ class LiberoEnv:
             add_camera_observables(self.inner, self._renderer)
 
     # -- episode protocol -------------------------------------------------------------
-    def reset(self, seed: int, init_state: np.ndarray | None = None) -> tuple[dict, np.ndarray]:
-        """Reset reproducibly; returns (obs after settling, the pre-settle state to store)."""
+    def reset(self, seed: int, init_state: np.ndarray | None = None, *, stock: bool = False) -> tuple[dict, np.ndarray]:
+        """Reset reproducibly; returns (obs after settling, the pre-settle state to store).
+        `stock`: settle with robosuite's own steps (see step)."""
         self._env.seed(seed)
         obs = self._sample_placements()
         if init_state is not None:
@@ -78,7 +79,7 @@ class LiberoEnv:
         self._zero_carryover()
         start_state = self.sim_state()
         for _ in range(SETTLE_STEPS):
-            obs, *_ = self._env.step(NOOP_ACTION)
+            obs = self._observed_step(NOOP_ACTION, stock)
         self._watch = ObjectWatch(self.inner)
         return obs, start_state
 
@@ -100,19 +101,43 @@ class LiberoEnv:
             f"check the init regions of {self.task.bddl_path}"
         )
 
-    def step(self, action: np.ndarray) -> StepResult:
-        obs, _reward, _done, _info = self._env.step(np.asarray(action, dtype=np.float64))
+    def step(self, action: np.ndarray, *, stock: bool = False) -> StepResult:
+        """One control step and the observation robosuite's `env.step` returns.
+
+        By default through the fast stepper (actvla.sim.fast_step), which gives the stock step's
+        simulation and observation bit for bit at ~3x its rate; `stock=True` runs robosuite's own
+        step (the reference the tests compare against)."""
+        action = np.asarray(action, dtype=np.float64)
+        obs = self._observed_step(action, stock)
         self._watched()
         return StepResult(obs=obs, success=bool(self._env.check_success()))
 
+    def _observed_step(self, action: np.ndarray, stock: bool = False) -> dict:
+        stepper = None if stock else self._stepper()
+        if stepper is None:
+            return self._env.step(action)[0]
+        stepper.step(action, observed=True)
+        return self.inner._get_observations()
+
     def step_blind(self, action: np.ndarray) -> bool:
-        """A step for rollouts that need no observation: the same simulation as step(), bitwise,
-        without observables (see actvla.sim.fast_step); returns success. observe() rebuilds obs."""
-        if self._blind is None:
-            self._blind = BlindStepper(self.inner)
-        success = self._blind.step(action)
+        """A step that updates no observable: the same simulation as step(), bitwise; returns
+        success. observe() then builds the observation at the step's end, which is not the one
+        step() returns (robosuite samples one substep earlier, see ObservableClock)."""
+        stepper = self._stepper()
+        if stepper is None:
+            return self.step(action).success
+        success = stepper.step(action)
         self._watched()
         return success
+
+    def _stepper(self) -> BlindStepper | None:
+        """The fast stepper; None where it does not apply (an RK4 integrator), and the stock step runs."""
+        if self._blind is None:
+            try:
+                self._blind = BlindStepper(self.inner)
+            except UnsupportedIntegratorError:
+                self._blind = False
+        return self._blind or None
 
     def _watched(self) -> None:
         if self._watch is not None:

@@ -38,7 +38,10 @@ So a blind step runs at ~0.58-0.60 of the same episode's raw mj_step rate (0.50-
 these changes in the same side-by-side run): the physics proper is ~62% of it, robosuite's
 OSC kernels ~17%, and what remains is ~12 µs per substep of glue, gathers and BLAS calls.
 
-Observables are not updated: after blind steps, ``LiberoEnv.observe()`` rebuilds the obs.
+Observables: a blind step updates none (``LiberoEnv.step_blind``); an observed one
+(``LiberoEnv.step``) runs robosuite's update in the substeps where it samples, and only there
+(ObservableClock), so its observation is the stock step's, bit for bit: 3.3-3.6x the stock rate
+on libero_goal / libero_spatial, within noise of a blind step's (tests/test_render.py, bench/bench_render.py).
 """
 from __future__ import annotations
 
@@ -53,6 +56,10 @@ import mujoco  # noqa: E402
 from robosuite.utils.control_utils import nullspace_torques, opspace_matrices, orientation_error  # noqa: E402
 
 
+class UnsupportedIntegratorError(ValueError):
+    """The model's integrator has several stages; robosuite's own step must run it."""
+
+
 class BlindStepper:
     """Steps one robosuite/LIBERO env (``inner``) the way its ``step`` does, observables aside."""
 
@@ -63,10 +70,11 @@ class BlindStepper:
         """Look up what stays fixed while the env keeps its MjData (views, indexes, buffers)."""
         model = inner.sim.model._model
         if model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4:
-            raise ValueError("blind stepping needs a one-stage integrator (mj_step2 does not run RK4); use step()")
+            raise UnsupportedIntegratorError("fast stepping needs a one-stage integrator (mj_step2 does not run RK4)")
         self._inner = inner
         self._data = inner.sim.data._data
         self._substeps = int(inner.control_timestep / inner.model_timestep)
+        self._clock = ObservableClock(inner)
         self._arms = [_OscArm(robot) if _OscArm.applies(robot) else None for robot in inner.robots]
         self._slices = []
         cutoff = 0
@@ -76,8 +84,11 @@ class BlindStepper:
         # the common case, one OSC arm and nothing else: a loop without the per-robot dispatch
         self._single = self._arms[0] if len(self._arms) == 1 else None
 
-    def step(self, action: np.ndarray) -> bool:
-        """Advance one control step; returns the task's success predicate afterwards."""
+    def step(self, action: np.ndarray, *, observed: bool = False) -> bool:
+        """Advance one control step; returns the task's success predicate afterwards.
+
+        `observed`: also update the observables as robosuite's step does (see ObservableClock), so
+        that ``inner._get_observations()`` is then the stock step's observation, bit for bit."""
         inner = self._inner
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (inner.action_dim,):
@@ -90,6 +101,7 @@ class BlindStepper:
         inner.timestep += 1
         last = self._substeps - 1
         step1, step2 = mujoco.mj_step1, mujoco.mj_step2
+        plan = self._clock.plan(self._substeps) if observed else None
         with _forward_suppressed(inner.sim), _fast_controller_updates(self._arms):
             if self._single is not None:
                 arm = self._single
@@ -100,6 +112,8 @@ class BlindStepper:
                     else:
                         arm.control(substep == last)
                     step2(model, data)
+                    if plan is not None:
+                        plan.after_substep(substep)
             else:
                 robot_actions = [action[s] for s in self._slices]
                 fast = [(arm, a) for arm, a in zip(self._arms, robot_actions) if arm is not None]
@@ -114,13 +128,93 @@ class BlindStepper:
                     for robot, a in slow:
                         robot.control(a, policy_step=substep == 0)
                     step2(model, data)
+                    if plan is not None:
+                        plan.after_substep(substep)
             for arm in self._arms:
                 if arm is not None:
                     arm.end_step()
+        if plan is not None:
+            plan.finish()
         inner.cur_time += inner.control_timestep
         inner.done = (inner.timestep >= inner.horizon) and not inner.ignore_done
         inner._post_process()  # LIBERO's object-state bookkeeping (e.g. stove on/off), as in _post_action
         return bool(inner._check_success())
+
+
+class ObservableClock:
+    """Which substeps of a control step robosuite's observable updates would sample in.
+
+    robosuite updates every observable after each of a step's 25 substeps; an observable runs its
+    sensor once per sampling period, in the first substep of it when it has no delay, and otherwise
+    only advances a timer. LIBERO samples at the control rate, in the step's 24th substep after its
+    reset's settling steps, so `env.step`'s observation shows the scene one substep (2 ms) before
+    the step ends, not at its end. The timers do not depend on the physics: for observables that
+    share one clock (same timer, sampling period, no delay) the sampling substeps are planned
+    before the step, the real update runs there alone, and the timers of the other substeps are
+    advanced here with robosuite's float operations. Observables on other clocks get the real
+    update after every substep.
+    """
+
+    def __init__(self, inner):
+        self._inner = inner
+
+    def _shared(self) -> tuple[list, float, bool, float] | None:
+        enabled = [o for o in self._inner._observables.values() if o._enabled]
+        if not enabled:
+            return None
+        first = enabled[0]
+        clock = (first._time_since_last_sample, first._sampled, first._sampling_timestep)
+        if any((o._time_since_last_sample, o._sampled, o._sampling_timestep) != clock or o._current_delay != 0.0
+               for o in enabled):
+            return None
+        return enabled, *clock
+
+    def plan(self, substeps: int) -> "StepPlan":
+        shared = self._shared()
+        if shared is None:
+            return StepPlan(self._inner, None, {}, (0.0, False))
+        enabled, t, sampled, period = shared
+        dt = self._inner.model_timestep
+        samples: dict[int, tuple[float, bool]] = {}
+        for k in range(substeps):
+            before = (t, sampled)
+            t += dt  # Observable.update, without the sensor
+            sample = not sampled and period >= t
+            if t >= period and not (sampled or sample):
+                sample = True  # robosuite's late sample (its "sampling rate too low" warning)
+            if sample:
+                samples[k] = before
+                sampled = True
+            if t >= period:
+                t %= period
+                sampled = False
+        return StepPlan(self._inner, enabled, samples, (t, sampled))
+
+
+class StepPlan:
+    """One control step's observable updates (see ObservableClock)."""
+
+    def __init__(self, inner, enabled: list | None, samples: dict[int, tuple[float, bool]], end: tuple[float, bool]):
+        self._inner, self._enabled, self._samples, self._end = inner, enabled, samples, end
+        self._every_substep = enabled is None
+
+    def after_substep(self, k: int) -> None:
+        if self._every_substep:
+            self._inner._update_observables()
+            return
+        before = self._samples.get(k)
+        if before is None:
+            return
+        for o in self._enabled:
+            o._time_since_last_sample, o._sampled = before
+        self._inner._update_observables()
+        if any(o._current_delay != 0.0 for o in self._enabled):  # a delayer drew a delay: plan no further
+            self._every_substep = True
+
+    def finish(self) -> None:
+        if not self._every_substep:
+            for o in self._enabled:
+                o._time_since_last_sample, o._sampled = self._end
 
 
 class _OscArm:
@@ -266,7 +360,15 @@ class _OscArm:
 
         Skipped: SingleArm's history buffers (recent_qpos, recent_ee_acc, ...): no LIBERO code,
         observable or predicate reads them (only robosuite's Wipe reward does), and they cost
-        ~0.15 ms per step (sensor look-ups, a 10-tap convolution per axis)."""
+        ~0.15 ms per step (sensor look-ups, a 10-tap convolution per axis).
+
+        A controller robosuite has just built (every reset does) holds the inputs of its
+        construction and no pending update, and robosuite's policy substep runs on those: that
+        substep is robosuite's own here, and the fast path takes over from the next."""
+        if not self.robot.controller.new_update:
+            self.robot.control(action, policy_step=True)
+            self.begin_step(action)
+            return
         self.robot.controller.set_goal(action[: self._control_dim])
         self.begin_step(action)
         self.control(last)

@@ -3,10 +3,10 @@
 All envs reset together and execute one action per step, so they re-plan at the same step
 and share the query index i of the steering schedule: one steered, batched forward serves
 all of them. An env leaves the batch when it succeeds, its controller gives up, or it
-raises; the others go on. Steps are blind (`LiberoEnv.step_blind`, bitwise the simulation
-of `step`); an observation is only built when a controller asks for one (the policy at its
-queries, the scripted demonstrator every step). Each env's result is the same Trajectory
-`actvla.sim.rollout.rollout` would give, so recording replays it exactly.
+raises; the others go on. Steps are `LiberoEnv.step`'s fast path, so a controller sees the
+observation evaluation and the recorded demonstrations show (robosuite's, sampled one substep
+before the step ends). Each env's result is the same Trajectory `actvla.sim.rollout.rollout`
+would give, so recording replays it exactly.
 """
 from __future__ import annotations
 
@@ -161,8 +161,6 @@ class _Run:
         controller.reset(i, self.env, self.obs)
 
     def observe(self) -> dict:
-        if self.obs is None:
-            self.obs = self.env.observe()
         return self.obs
 
     def step(self, action) -> None:
@@ -171,8 +169,9 @@ class _Run:
             raise ValueError(f"controller returned {a!r}; expected {ACTION_DIM} finite values in [-1, 1]")
         a = np.clip(a, -1.0, 1.0)
         self.actions.append(a)
-        self.obs = None
-        if self.env.step_blind(a):
+        result = self.env.step(a)
+        self.obs = result.obs
+        if result.success:
             self.finish(Verdict.ACCEPTED, "")
             self.success = True
 
