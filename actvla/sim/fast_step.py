@@ -40,8 +40,8 @@ OSC kernels ~17%, and what remains is ~12 µs per substep of glue, gathers and B
 
 Observables: a blind step updates none (``LiberoEnv.step_blind``); an observed one
 (``LiberoEnv.step``) runs robosuite's update in the substeps where it samples, and only there
-(ObservableClock), so its observation is the stock step's, bit for bit: 3.3-3.6x the stock rate
-on libero_goal / libero_spatial, within noise of a blind step's (tests/test_render.py, bench/bench_render.py).
+(ObservableClock), so its observation is the stock step's, bit for bit (tests/test_render.py), at
+~3x the stock rate and ~0.9 of a blind step's (bench/bench_render.py).
 """
 from __future__ import annotations
 

@@ -35,7 +35,7 @@ class Start:
 
 
 class BatchController(Protocol):
-    """Drives n envs in lockstep. `act` gets the indices still running and an on-demand observer."""
+    """Drives n envs in lockstep. `act` gets the indices still running and each one's current observation by index."""
 
     def begin(self, n: int) -> None: ...
 
