@@ -95,6 +95,8 @@ def _synthesis_arguments(sy: argparse.ArgumentParser) -> None:
     sy.add_argument("--layer", dest="layers", type=int, action="append", default=None,
                     help="steered layer (repeatable; 0 = the text embeddings); default: every layer but the first")
     sy.add_argument("--scale", type=float, default=1.0, help="factor on the steering delta (mode add)")
+    sy.add_argument("--probe-unsteered", action="store_true",
+                    help="also probe the plain policy (mode none) beside λ (declared ones too); keep the better yield")
     sy.add_argument("--max-attempts", type=int, default=400, help="attempt budget per composition and checkpoint")
     sy.add_argument("--workers", type=int, default=2)
     sy.add_argument("--no-cameras", action="store_true", help="record state-only episodes (for state-only originals)")
@@ -198,7 +200,7 @@ def _dispatch(args: argparse.Namespace) -> int:
 
         recording = RecordingConfig(cameras=()) if args.no_cameras else RecordingConfig()
         cfg = SynthesisConfig(mode=args.mode, scale=args.scale, layers=args.layers, lam=args.lam,
-                              max_attempts=args.max_attempts, workers=args.workers, recording=recording)
+                              probe_unsteered=args.probe_unsteered, max_attempts=args.max_attempts, workers=args.workers, recording=recording)
         suites = [composed_suite_name(args.workspace, s) for s in args.ood_suite]
         checkpoint = args.checkpoint or newest_checkpoint(args.workspace)
         if args.command == "synthesize":

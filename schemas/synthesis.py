@@ -85,6 +85,9 @@ class SynthesisConfig(BaseModel):
         (8, 16, 24, 32), description="λ values probed for a composition that declares none"
     )
     probe_attempts: int = Field(8, gt=0, description="attempts per λ candidate in the search")
+    probe_unsteered: bool = Field(
+        False, description="also probe the plain policy (mode 'none') beside the λ candidates, or beside a declared "
+        "or configured λ, and roll out whichever yields more; the budget counts both")
     target_per_composition: int | None = Field(
         None, gt=0, description="accepted episodes wanted per composition; None = the base suite's originals per task"
     )
@@ -115,6 +118,9 @@ class SynthesisConfig(BaseModel):
     def _lam_only_when_steered(self) -> "SynthesisConfig":
         if not self.steered and self.lam is not None:
             raise ValueError(f"lam={self.lam} has no effect on unsteered rollouts (mode='none'): leave lam unset")
+        if not self.steered and self.probe_unsteered:
+            raise ValueError("probe_unsteered compares steering with mode 'none'; with mode='none' there is nothing "
+                             "to compare: use mode 'add' or 'replace', or drop probe_unsteered")
         return self
 
     @property
@@ -212,9 +218,10 @@ class CompositionOutcome(BaseModel):
     instruction: str
     lam: int = Field(description="0 for unsteered rollouts")
     lam_source: Literal["declared", "config", "search", "unsteered"]
+    steering: str = Field(description="steering key the main attempts ran with (…:none: the plain policy won the search)")
     probes: tuple[LambdaProbe, ...] = ()
     target: int
-    accepted: int = Field(description="accepted attempts of this checkpoint and steering")
+    accepted: int = Field(description="accepted attempts of this checkpoint, every steering the run probed")
     in_dataset: int = Field(description="accepted episodes of the composition in its dataset that the target counts: "
                             "every checkpoint's, or those of the config's target_scope")
     attempts: int
@@ -222,6 +229,13 @@ class CompositionOutcome(BaseModel):
     stopped: Literal["target", "budget"]
     failures: dict[str, int] = Field(
         default_factory=dict, description="rejected attempts by failure mode (actvla.sim.outcome), most frequent first")
+
+    @property
+    def lam_label(self) -> str:
+        """λ and where it came from; 'unsteered' where the plain policy rolled out."""
+        if not self.steering.endswith(":none"):
+            return f"{self.lam} ({self.lam_source})"
+        return "unsteered" if self.lam_source == "unsteered" else f"unsteered ({self.lam_source})"
 
 
 class SynthesisReport(BaseModel):
@@ -242,7 +256,7 @@ class SynthesisReport(BaseModel):
         lines = ["| OOD suite | composition | λ | accepted | attempts | in dataset | target | stopped | "
                  "rejected by failure mode |", "|---|---|---:|---:|---:|---:|---:|---|---|"]
         lines += [
-            f"| {c.ood_suite} | {c.instruction} | {c.lam} ({c.lam_source}) | {c.accepted} | {c.attempts} | "
+            f"| {c.ood_suite} | {c.instruction} | {c.lam_label} | {c.accepted} | {c.attempts} | "
             f"{c.in_dataset} | {c.target} | {c.stopped} | {', '.join(f'{m} {n}' for m, n in c.failures.items())} |"
             for c in self.compositions
         ]

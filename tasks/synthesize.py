@@ -127,7 +127,7 @@ def publish_synthesis(workspace: Path, report: SynthesisReport) -> None:
     """Yield per composition and the manifest's parity view, as table artifacts."""
     create_table_artifact(
         key="synthesis-yield", description=f"steered rollouts of checkpoint {report.checkpoint_sha256[:12]}",
-        table=[{"OOD suite": c.ood_suite, "composition": c.instruction, "λ": c.lam, "λ from": c.lam_source,
+        table=[{"OOD suite": c.ood_suite, "composition": c.instruction, "λ": c.lam, "λ from": c.lam_source, "steering": c.steering,
                 "accepted": c.accepted, "attempts": c.attempts, "yield": round(c.accepted / c.attempts, 3) if c.attempts
                 else None, "in dataset": c.in_dataset, "target": c.target, "stopped": c.stopped} for c in report.compositions],
     )

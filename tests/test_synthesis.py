@@ -36,8 +36,9 @@ from actvla.synthesis import synthesize
 from actvla.synthesis.iterate import (
     chain_scope, iteration_data, recorded_retraining, retrainings_of, synthesize_iterations,
 )
-from actvla.synthesis.lam import best_lambda
-from actvla.synthesis.lockstep import Start, SteeredPolicyBatch, lockstep_rollouts
+from actvla.synthesis import worker
+from actvla.synthesis.lam import best_probe
+from actvla.synthesis.lockstep import ScriptedBatch, Start, SteeredPolicyBatch, lockstep_rollouts
 from actvla.synthesis.plan import plan_compositions
 from actvla.synthesis.run import next_round_size
 from actvla.synthesis.worker import run_shard, staging_root
@@ -302,6 +303,47 @@ def test_unsteered_rollouts_read_no_latents_and_are_the_plain_policys(ws):
 
 
 @needs_reference
+def test_the_unsteered_candidate_wins_the_search_where_the_plain_policy_yields_more(ws, monkeypatch):
+    """probe_unsteered: the plain policy is probed beside the declared λ on the same starts and the
+    better yield rolls out; the budget and tallies count both. The plain policy is played by the
+    scripted demonstrator (the smoke policy accepts nothing), so the search has a winner to find."""
+    with pytest.raises(pydantic.ValidationError, match="nothing to compare"):
+        SynthesisConfig(mode="none", probe_unsteered=True)
+    steered_controller = worker._controller
+
+    def plain_is_scripted(job, task):
+        return steered_controller(job, task) if job.cfg.steered else ScriptedBatch()
+
+    monkeypatch.setattr(worker, "_controller", plain_is_scripted)
+    cfg = SynthesisConfig(probe_unsteered=True, probe_attempts=2, max_attempts=6, target_per_composition=2,
+                          workers=1, envs_per_worker=2, recording=STATE_ONLY)
+    add_composition(ws, "search_ood", lam=None)
+    with pytest.raises(ValueError, match="λ search needs 2 × 5 attempts per composition but max_attempts is 6"):
+        synthesize(ws, checkpoint_of(ws), ["search_ood"], cfg.model_copy(update={"lam_candidates": (1, 2, 3, 4)}),
+                   progress=False)
+    report = synthesize(ws, checkpoint_of(ws), ["libero_goal_ood"], cfg, progress=False)
+    (o,) = report.compositions
+    assert (o.lam, o.lam_source, o.steering, o.lam_label) == (0, "search", "policy:none", "unsteered (search)")
+    assert [(p.steering, p.lam, p.attempts, p.accepted) for p in o.probes] == [
+        ("policy:add:scale=1:layers=1..", 24, 2, 0), ("policy:none", 0, 2, 2)]
+    # the probes reached the target: no main attempt; the budget counts the steered probes too
+    assert (o.accepted, o.attempts, o.in_dataset, o.stopped, o.failures) == (2, 4, 2, "target", {"not_lifted": 2})
+    assert sql(ws, "SELECT steering, lam, attempts, accepted, chosen FROM lambda_probes ORDER BY lam DESC") == [
+        ("policy:add:scale=1:layers=1..", 24, 2, 0, False), ("policy:none", 0, 2, 2, True)]
+    assert sql(ws, """SELECT s.steering, s.attempt, s.seed, e.verdict FROM synthetic_episodes s JOIN episodes e
+                      USING (episode_uid) ORDER BY s.lam, s.attempt""") == [
+        ("policy:none", 0, 0, "accepted"), ("policy:none", 1, 1, "accepted"),
+        ("policy:add:scale=1:layers=1..", 0, 0, "over_budget"), ("policy:add:scale=1:layers=1..", 1, 1, "over_budget")]
+    # a larger target goes on with the winner from its next start; steered attempts are not re-run
+    more = synthesize(ws, checkpoint_of(ws), ["libero_goal_ood"], cfg.model_copy(update={"target_per_composition": 3}),
+                      progress=False)
+    (o,) = more.compositions
+    assert (o.steering, o.accepted, o.attempts, o.new_attempts, o.in_dataset) == ("policy:none", 3, 5, 1, 3)
+    assert sql(ws, "SELECT s.attempt, s.phase FROM synthetic_episodes s WHERE s.lam = 0 ORDER BY 1") == [
+        (0, "probe"), (1, "probe"), (2, "main")]
+
+
+@needs_reference
 def test_bad_input_is_refused_before_any_rollout(ws, tmp_path):
     checkpoint = checkpoint_of(ws)
     with pytest.raises(pydantic.ValidationError, match="greater than 0"):
@@ -404,8 +446,8 @@ def test_lambda_choice_and_round_size():
     def probe(lam, accepted, attempts=4):
         return LambdaProbe(composition_id="c", checkpoint_sha256="s", steering="k", lam=lam, attempts=attempts, accepted=accepted)
 
-    assert best_lambda([probe(8, 1), probe(16, 3), probe(24, 3)]) == 16  # best yield; a tie goes to the first listed
-    assert best_lambda([probe(8, 0), probe(16, 0)]) == 8
+    assert best_probe([probe(8, 1), probe(16, 3), probe(24, 3)]) == 1  # best yield; a tie goes to the first listed
+    assert best_probe([probe(8, 0), probe(16, 0)]) == 0
     assert next_round_size(need=3, attempts=4, accepted=2, left=100, per_round=8) == 6  # yield 1/2: 6 attempts for 3 more
     assert next_round_size(need=3, attempts=0, accepted=0, left=100, per_round=8) == 8  # yield unknown: a full round
     assert next_round_size(need=3, attempts=10, accepted=0, left=5, per_round=8) == 5  # nothing accepted yet: the budget caps

@@ -96,14 +96,15 @@ def insert_synthetic_attempts(manifest: Manifest, attempts: list[SyntheticAttemp
 
 
 def attempt_tallies(
-    manifest: Manifest, composition_id: str, checkpoint_sha256: str, steering: str
+    manifest: Manifest, composition_id: str, checkpoint_sha256: str, steerings: Sequence[str]
 ) -> dict[int, tuple[int, int]]:
-    """{λ: (recorded attempts, accepted)} of one composition under one checkpoint and steering."""
+    """{λ: (recorded attempts, accepted)} of one composition under one checkpoint and any of `steerings`
+    (unsteered attempts have λ 0, steered ones λ > 0, so two steerings do not share a key)."""
     rows = manifest.fetchall(
         """SELECT s.lam, count(*), count(*) FILTER (WHERE e.verdict = 'accepted')
            FROM synthetic_episodes s JOIN episodes e USING (episode_uid)
-           WHERE s.composition_id = ? AND s.checkpoint_sha256 = ? AND s.steering = ? GROUP BY s.lam""",
-        [composition_id, checkpoint_sha256, steering],
+           WHERE s.composition_id = ? AND s.checkpoint_sha256 = ? AND list_contains(?, s.steering) GROUP BY s.lam""",
+        [composition_id, checkpoint_sha256, list(steerings)],
     )
     return {int(lam): (int(n), int(ok)) for lam, n, ok in rows}
 
@@ -124,13 +125,14 @@ def accepted_in_dataset(manifest: Manifest, composition_id: str, scope: TargetSc
 
 
 def rejected_reasons(
-    manifest: Manifest, composition_id: str, checkpoint_sha256: str, steering: str
+    manifest: Manifest, composition_id: str, checkpoint_sha256: str, steerings: Sequence[str]
 ) -> list[tuple[str, str]]:
-    """(verdict, reason) of every rejected attempt of one composition under one checkpoint and steering."""
+    """(verdict, reason) of every rejected attempt of one composition under one checkpoint and any of `steerings`."""
     rows = manifest.fetchall(
         """SELECT e.verdict, e.reason FROM synthetic_episodes s JOIN episodes e USING (episode_uid)
-           WHERE s.composition_id = ? AND s.checkpoint_sha256 = ? AND s.steering = ? AND e.verdict <> 'accepted'""",
-        [composition_id, checkpoint_sha256, steering],
+           WHERE s.composition_id = ? AND s.checkpoint_sha256 = ? AND list_contains(?, s.steering)
+             AND e.verdict <> 'accepted'""",
+        [composition_id, checkpoint_sha256, list(steerings)],
     )
     return [(str(v), str(r)) for v, r in rows]
 
@@ -148,13 +150,13 @@ def probe_tally(
     return int(row[0]), int(row[1])
 
 
-def record_probes(manifest: Manifest, probes: list[LambdaProbe], chosen: int) -> None:
+def record_probes(manifest: Manifest, probes: list[LambdaProbe], chosen: LambdaProbe) -> None:
     with manifest.transaction() as con:
         for p in probes:
             con.execute(
                 "INSERT OR REPLACE INTO lambda_probes (composition_id, checkpoint_sha256, steering, lam, attempts, "
                 "accepted, chosen, updated_at) VALUES (?, ?, ?, ?, ?, ?, ?, current_timestamp)",
-                [p.composition_id, p.checkpoint_sha256, p.steering, p.lam, p.attempts, p.accepted, p.lam == chosen],
+                [p.composition_id, p.checkpoint_sha256, p.steering, p.lam, p.attempts, p.accepted, p == chosen],
             )
 
 

@@ -1,18 +1,32 @@
 """λ per composition: the config's, else the declared one, else the best-yield probe (beyond the paper);
 0 for unsteered rollouts (mode 'none'), which have no schedule to search.
 
-Each candidate λ is probed with the first `probe_attempts` attempts of its own attempt
-sequence (same seeds for every λ, so the yields are paired); the search keeps the highest
-yield, ties going to the candidate listed first. Probe episodes are real attempts: the
+Each candidate is probed with the first `probe_attempts` attempts of its own attempt sequence
+(same seeds for every candidate, so the yields are paired); the search keeps the highest yield,
+ties going to the candidate listed first. With `probe_unsteered`, the plain policy (mode 'none')
+is one more candidate, listed last, beside the λ values or beside a declared or configured λ:
+where the composed words already name a trained target, steering costs yield (results §22), and
+this keeps whichever of the two makes more demonstrations. Probe episodes are real attempts: the
 accepted ones are recorded and count toward parity.
 """
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, NamedTuple
 
 from schemas.synthesis import CompositionPlan, LambdaProbe, SynthesisConfig
 
 LamSource = Literal["declared", "config", "search", "unsteered"]
+
+
+class Candidate(NamedTuple):
+    """One way to roll a composition out: a steering (the run's config or its unsteered variant) and λ."""
+
+    cfg: SynthesisConfig
+    lam: int
+
+    @property
+    def steering(self) -> str:
+        return self.cfg.steering_key()
 
 
 def fixed_lambda(plan: CompositionPlan, cfg: SynthesisConfig) -> tuple[int, LamSource] | None:
@@ -26,7 +40,27 @@ def fixed_lambda(plan: CompositionPlan, cfg: SynthesisConfig) -> tuple[int, LamS
     return None
 
 
-def best_lambda(probes: list[LambdaProbe]) -> int:
+def unsteered(cfg: SynthesisConfig) -> SynthesisConfig:
+    """The config's plain-policy variant: same workers, filter and budget, no latent delta."""
+    return cfg.model_copy(update={"mode": "none", "lam": None, "probe_unsteered": False})
+
+
+def steerings(cfg: SynthesisConfig) -> tuple[str, ...]:
+    """The steering keys a run's attempts carry (its budget and tallies count them all)."""
+    return (cfg.steering_key(), unsteered(cfg).steering_key()) if cfg.probe_unsteered else (cfg.steering_key(),)
+
+
+def probe_candidates(plan: CompositionPlan, cfg: SynthesisConfig) -> list[Candidate]:
+    """What the search probes for a composition; [] when its λ is fixed and nothing else is probed."""
+    fixed = fixed_lambda(plan, cfg)
+    if fixed is not None and not cfg.probe_unsteered:
+        return []
+    out = [Candidate(cfg, lam) for lam in ((fixed[0],) if fixed else cfg.lam_candidates)]
+    return out + [Candidate(unsteered(cfg), 0)] if cfg.probe_unsteered else out
+
+
+def best_probe(probes: list[LambdaProbe]) -> int:
+    """Index of the probe with the best yield (the first listed on a tie)."""
     if not probes:
         raise ValueError("no λ probes to choose from")
-    return max(enumerate(probes), key=lambda ip: (ip[1].yield_rate, -ip[0]))[1].lam
+    return max(range(len(probes)), key=lambda i: (probes[i].yield_rate, -i))

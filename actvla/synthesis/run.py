@@ -1,7 +1,8 @@
 """The synthesis stage: steered rollouts of composed tasks, dual filter, recording at parity.
 
 `synthesize` resolves every composition (refusing bad input first), records what a killed
-run left staged, probes λ where none is given, then works in rounds: each round hands
+run left staged, probes λ where none is given (and the plain policy beside it, with
+`probe_unsteered`: `actvla.synthesis.lam`), then works in rounds: each round hands
 every unfinished composition up to workers × envs_per_worker new attempts (shards of
 envs_per_worker lockstep envs) to the workers, then records the round: every attempt's
 provenance to `synthetic_episodes`, every attempt to `episodes` (accepted, failed,
@@ -36,7 +37,7 @@ from actvla.policy.checkpoint import load_policy, read_record
 from actvla.recording.staged import record_staged
 from actvla.sim.outcome import failure_mode_of
 from actvla.sim.suites import load_suite
-from actvla.synthesis.lam import LamSource, best_lambda, fixed_lambda
+from actvla.synthesis.lam import Candidate, LamSource, best_probe, fixed_lambda, probe_candidates, steerings
 from actvla.synthesis.plan import base_suite_of, plan_compositions
 from actvla.synthesis.worker import ORIGIN, ShardResult, close_worker, run_shard, staging_root
 from actvla.trajectories import load_trajectory, staged
@@ -69,11 +70,12 @@ def synthesize(
     policy = load_policy(checkpoint_dir)  # refuses altered weights or a config the code does not know
     plans = plan_compositions(workspace, record.sha256, ood_suites, cfg, _shape(policy), tasks)
     _check_policy_fits(policy, plans, cfg)
-    lams = {p.composition_id: fixed_lambda(p, cfg) for p in plans}
-    if None in lams.values() and cfg.probe_attempts * len(cfg.lam_candidates) > cfg.max_attempts:
+    candidates = {p.composition_id: probe_candidates(p, cfg) for p in plans}
+    widest = max(map(len, candidates.values()), default=0)
+    if cfg.probe_attempts * widest > cfg.max_attempts:
         raise ValueError(
-            f"the λ search needs {cfg.probe_attempts} × {len(cfg.lam_candidates)} attempts per composition but "
-            f"max_attempts is {cfg.max_attempts}: raise max_attempts, lower probe_attempts, or fix λ with lam=..."
+            f"the λ search needs {cfg.probe_attempts} × {widest} attempts per composition but max_attempts is "
+            f"{cfg.max_attempts}: raise max_attempts, lower probe_attempts, or fix λ with lam=... (without probe_unsteered)"
         )
     del policy
     run = _Run(workspace, checkpoint_dir, record.sha256, cfg, uuid.uuid4().hex[:12], progress, map_shards,
@@ -82,14 +84,20 @@ def synthesize(
         for suite in {p.ood_suite for p in plans}:
             run.record(suite)  # what a killed run staged but never recorded
         before = {p.composition_id: run.tally(p)[0] for p in plans}
-        searched = run.search([p for p in plans if lams[p.composition_id] is None])
-        lams.update({cid: (lam, "search") for cid, (lam, _) in searched.items()})
-        outcomes = run.until_target(plans, lams, {cid: probes for cid, (_, probes) in searched.items()}, before)
+        searched = run.search([(p, candidates[p.composition_id]) for p in plans if candidates[p.composition_id]])
+        choices = {p.composition_id: _fixed_choice(p, cfg) for p in plans if not candidates[p.composition_id]}
+        choices.update({cid: (chosen, "search") for cid, (chosen, _) in searched.items()})
+        outcomes = run.until_target(plans, choices, {cid: probes for cid, (_, probes) in searched.items()}, before)
     finally:
         run.close()
     with open_manifest(workspace) as m:
         parity = {s: synthetic_share(m, s, base_suite_of(m, s) or s) for s in dict.fromkeys(p.ood_suite for p in plans)}
     return SynthesisReport(run_id=run.run_id, checkpoint_sha256=record.sha256, compositions=tuple(outcomes), parity=parity)
+
+
+def _fixed_choice(plan: CompositionPlan, cfg: SynthesisConfig) -> tuple[Candidate, LamSource]:
+    lam, source = fixed_lambda(plan, cfg)
+    return Candidate(cfg, lam), source
 
 
 def _shape(policy) -> tuple[int, int, int]:
@@ -116,7 +124,7 @@ class _Run:
                  map_shards: ShardMapper | None, recorder: Recorder):
         self.workspace, self.checkpoint_dir, self.sha, self.cfg = workspace, checkpoint_dir, sha, cfg
         self.run_id, self.progress = run_id, progress
-        self.steering = cfg.steering_key()
+        self.steerings = steerings(cfg)
         self._mapper = map_shards
         self._recorder = recorder
         self._pool = None
@@ -124,29 +132,30 @@ class _Run:
             self._pool = ProcessPoolExecutor(max_workers=cfg.workers, mp_context=multiprocessing.get_context("spawn"))
 
     # -- λ search -----------------------------------------------------------------------
-    def search(self, plans: list[CompositionPlan]) -> dict[str, tuple[int, tuple[LambdaProbe, ...]]]:
-        """{composition_id: (chosen λ, every probe)} after running the probes not yet in the manifest."""
+    def search(
+        self, plans: list[tuple[CompositionPlan, list[Candidate]]]
+    ) -> dict[str, tuple[Candidate, tuple[LambdaProbe, ...]]]:
+        """{composition_id: (chosen candidate, every probe)} after running the probes not yet in the manifest."""
         if not plans:
             return {}
         n = self.cfg.probe_attempts
-        jobs = [job for p in plans for lam in self.cfg.lam_candidates for job in self._jobs(p, lam, "probe", n, limit=n)]
-        self.round(jobs)
+        self.round([job for p, cands in plans for c in cands for job in self._jobs(p, c, "probe", n, limit=n)])
         out = {}
         with open_manifest(self.workspace) as m:
-            for p in plans:
+            for p, cands in plans:
                 probes = []
-                for lam in self.cfg.lam_candidates:
-                    attempts, accepted = probe_tally(m, p.composition_id, self.sha, self.steering, lam, n)
+                for c in cands:
+                    attempts, accepted = probe_tally(m, p.composition_id, self.sha, c.steering, c.lam, n)
                     probes.append(LambdaProbe(composition_id=p.composition_id, checkpoint_sha256=self.sha,
-                                              steering=self.steering, lam=lam, attempts=attempts, accepted=accepted))
-                chosen = best_lambda(probes)
-                record_probes(m, probes, chosen)
-                out[p.composition_id] = (chosen, tuple(probes))
+                                              steering=c.steering, lam=c.lam, attempts=attempts, accepted=accepted))
+                best = best_probe(probes)
+                record_probes(m, probes, probes[best])
+                out[p.composition_id] = (cands[best], tuple(probes))
         return out
 
     # -- rounds until parity or budget ----------------------------------------------------
     def until_target(
-        self, plans: list[CompositionPlan], lams: dict[str, tuple[int, LamSource]],
+        self, plans: list[CompositionPlan], choices: dict[str, tuple[Candidate, LamSource]],
         probes: dict[str, tuple[LambdaProbe, ...]], before: dict[str, int],
     ) -> list[CompositionOutcome]:
         """`before`: each composition's attempts in the manifest when the call began."""
@@ -160,27 +169,33 @@ class _Run:
                 attempts, accepted = self.tally(p)
                 in_dataset = self.in_dataset(p)
                 left = self.cfg.max_attempts - attempts
+                chosen, source = choices[p.composition_id]
                 if in_dataset >= p.target or left <= 0:
                     done[p.composition_id] = CompositionOutcome(
                         composition_id=p.composition_id, ood_suite=p.ood_suite, instruction=p.instruction,
-                        lam=lams[p.composition_id][0], lam_source=lams[p.composition_id][1],
+                        lam=chosen.lam, lam_source=source, steering=chosen.steering,
                         probes=probes.get(p.composition_id, ()), target=p.target, accepted=accepted,
                         in_dataset=in_dataset, attempts=attempts, new_attempts=attempts - before[p.composition_id],
                         stopped="target" if in_dataset >= p.target else "budget",
                         failures=self._failures(p),
                     )
                     continue
-                n = next_round_size(p.target - in_dataset, attempts, accepted, left, per_round)
-                jobs += self._jobs(p, lams[p.composition_id][0], "main", n)
+                n = next_round_size(p.target - in_dataset, *self.yield_of(p, chosen), left, per_round)
+                jobs += self._jobs(p, chosen, "main", n)
             if not jobs:
                 return [done[p.composition_id] for p in plans]
             self.round(jobs)
 
     def tally(self, plan: CompositionPlan) -> tuple[int, int]:
-        """(attempts, accepted) of a composition on this checkpoint and steering, every λ together."""
+        """(attempts, accepted) of a composition on this checkpoint, every λ and steering of the run together."""
         with open_manifest(self.workspace) as m:
-            tallies = attempt_tallies(m, plan.composition_id, self.sha, self.steering)
+            tallies = attempt_tallies(m, plan.composition_id, self.sha, self.steerings)
         return sum(n for n, _ in tallies.values()), sum(ok for _, ok in tallies.values())
+
+    def yield_of(self, plan: CompositionPlan, c: Candidate) -> tuple[int, int]:
+        """(attempts, accepted) of the candidate that rolls out: the yield the next round is sized by."""
+        with open_manifest(self.workspace) as m:
+            return attempt_tallies(m, plan.composition_id, self.sha, (c.steering,)).get(c.lam, (0, 0))
 
     def in_dataset(self, plan: CompositionPlan) -> int:
         """Accepted episodes of the composition in its dataset, this checkpoint's and earlier ones' (within the
@@ -192,25 +207,26 @@ class _Run:
     def _failures(self, plan: CompositionPlan) -> dict[str, int]:
         """{failure mode: rejected attempts} (actvla.sim.outcome), most frequent first."""
         with open_manifest(self.workspace) as m:
-            rejected = rejected_reasons(m, plan.composition_id, self.sha, self.steering)
+            rejected = rejected_reasons(m, plan.composition_id, self.sha, self.steerings)
         return dict(Counter(failure_mode_of(v, r) for v, r in rejected).most_common())
 
-    def _jobs(self, plan: CompositionPlan, lam: int, phase: str, n: int, limit: int | None = None) -> list[ShardJob]:
-        """Shards of the next `n` attempts of (plan, λ) not yet recorded (below `limit` if given)."""
+    def _jobs(self, plan: CompositionPlan, c: Candidate, phase: str, n: int, limit: int | None = None) -> list[ShardJob]:
+        """Shards of the next `n` attempts of (plan, candidate) not yet recorded (below `limit` if given)."""
         with open_manifest(self.workspace) as m:
-            have = recorded_attempts(m, plan.composition_id, self.sha, self.steering, lam)
+            have = recorded_attempts(m, plan.composition_id, self.sha, c.steering, c.lam)
         ks = list(_missing(have, n, limit))
         size = self.cfg.envs_per_worker
+        name = "none" if not c.cfg.steered else f"lam{c.lam}"
         return [
             ShardJob(workspace=self.workspace, checkpoint_dir=self.checkpoint_dir, checkpoint_sha256=self.sha, plan=plan,
-                     lam=lam, phase=phase, attempts=tuple(ks[i:i + size]), cfg=self.cfg,
-                     worker=f"{plan.composition_id[-8:]}-lam{lam}-k{ks[i]}")
+                     lam=c.lam, phase=phase, attempts=tuple(ks[i:i + size]), cfg=c.cfg,
+                     worker=f"{plan.composition_id[-8:]}-{name}-k{ks[i]}")
             for i in range(0, len(ks), size)
         ]
 
     def round(self, jobs: list[ShardJob]) -> list[ShardResult]:
         results = []
-        bar = tqdm(total=len(jobs), desc="steered shards", unit="shard", disable=not self.progress)
+        bar = tqdm(total=len(jobs), desc="rollout shards", unit="shard", disable=not self.progress)
         try:
             for result in self._map(jobs):
                 results.append(result)
