@@ -1,7 +1,8 @@
 """The headline comparison (the paper's Table 2 on our policy): three arms on one backbone.
 
     .venv/bin/python bench/headline.py WORKSPACE [--train-preset default] [--set KEY=VALUE ...]
-        [--mix SUITE ...] [--iterations 1] [--episodes 5] [--max-attempts 24] [--workers 2] [--out docs]
+        [--mix SUITE ...] [--iterations 1] [--episodes 5] [--max-attempts 24] [--probe-unsteered] [--workers 2]
+        [--threads 1] [--out docs]
 
 WORKSPACE must hold scripted originals of libero_goal and libero_spatial and the reference
 compositions (`actvla compose --suite libero_goal --suite libero_spatial --from-table
@@ -12,7 +13,8 @@ text-latent steering at inference on the OOD suites (in distribution there is no
 steer, so (b) = (a) there); (c) `synthetic`: retrained with the unchanged recipe on
 originals + the accepted steered rollouts of (a); with `--iterations N`, `actvla iterate`'s
 final checkpoint instead (each pass steers the previous retraining, the recipe unchanged, until
-parity). Writes OUT/results.json (the format of the
+parity; `--probe-unsteered`: each pass probes the plain policy beside λ and keeps the better, so
+arm (c) learns from both). Writes OUT/results.json (the format of the
 synthesis issue) and OUT/headline.md; every stage is the library's own, so a rerun reuses
 every checkpoint, latent, synthetic episode and evaluation already recorded. Arm (c) trains on
 the rollouts of this chain only (those steered from (a) and its retrainings, `chain_scope`), so
@@ -90,7 +92,10 @@ def main(argv: list[str]) -> int:
                    help="synthesis passes for arm (c), each steering the previous retraining (actvla iterate)")
     p.add_argument("--episodes", type=int, default=5, help="evaluation episodes per task (one seed)")
     p.add_argument("--max-attempts", type=int, default=24, help="synthesis attempt budget per composition")
+    p.add_argument("--probe-unsteered", action="store_true",
+                   help="synthesis probes the plain policy beside λ and rolls out the better (SynthesisConfig.probe_unsteered)")
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1, help="torch threads of arm (a)'s training and every retraining")
     p.add_argument("--out", type=Path, default=Path("docs"))
     args = p.parse_args(argv)
     if args.iterations < 1:
@@ -111,11 +116,13 @@ def main(argv: list[str]) -> int:
     def run_eval(checkpoint, suites, tasks, steering=None):
         return evaluate(ws, checkpoint, suites, tasks, eval_preset, steering, workers=args.workers)
 
-    synth_cfg = SynthesisConfig(max_attempts=args.max_attempts, workers=args.workers, recording=recording_of(originals[0]))
+    synth_cfg = SynthesisConfig(max_attempts=args.max_attempts, workers=args.workers, recording=recording_of(originals[0]),
+                                probe_unsteered=args.probe_unsteered)
     results = {
         "command": "python bench/headline.py " + " ".join(argv),
         "preset": {"train": args.train_preset, "train_overrides": args.set, "mix": args.mix, "evaluate": eval_preset.model_dump(), "synthesis": synth_cfg.model_dump(
-            include={"mode", "scale", "max_attempts", "workers", "envs_per_worker"}), "iterations": args.iterations},
+            include={"mode", "scale", "max_attempts", "probe_unsteered", "workers", "envs_per_worker"}),
+            "iterations": args.iterations},
         "date": date.today().isoformat(),
         "checkpoints": {},
         "arms": {"original": {}, "inference_tli": {}, "synthetic": {}},
@@ -126,7 +133,7 @@ def main(argv: list[str]) -> int:
     }
 
     print("== arm (a): original only", flush=True)
-    ckpt_a = Path(train(ws, originals, train_preset).path)
+    ckpt_a = Path(train(ws, originals, train_preset, num_threads=args.threads).path)
     results["checkpoints"]["original"] = ckpt_a.name
     in_a, ood_a = run_eval(ckpt_a, list(BASE_SUITES), in_dist), run_eval(ckpt_a, ood_dirs, ood_tasks)
     arm_a = {**success(in_a), **success(ood_a)}
@@ -135,14 +142,18 @@ def main(argv: list[str]) -> int:
     write_results(args.out, results)
 
     print(f"== latents + synthesis with (a), then retraining the recipe ({args.iterations} iteration(s))", flush=True)
-    passes = synthesize_iterations(ws, ckpt_a, list(OOD_SUITES), synth_cfg, args.iterations, tasks=ood_tasks)
+    passes = synthesize_iterations(ws, ckpt_a, list(OOD_SUITES), synth_cfg, args.iterations, tasks=ood_tasks,
+                                   train_threads=args.threads)
     print(passes.as_table(), flush=True)
     first = passes.iterations[0].synthesis  # the paper's yield: steering the original-only policy
     results["yield"] = {c.instruction: c.accepted / c.attempts if c.attempts else 0.0 for c in first.compositions}
     results["yield_counts"] = {c.instruction: [c.accepted, c.attempts] for c in first.compositions}
     results["iterations"] = [
         {"steered": it.checkpoint_id, "retrained": it.retrained,
-         "yield_counts": {c.instruction: [c.accepted, c.attempts] for c in it.synthesis.compositions}}
+         "yield_counts": {c.instruction: [c.accepted, c.attempts] for c in it.synthesis.compositions},
+         "rolled_out": {c.instruction: c.lam_label for c in it.synthesis.compositions},
+         "probes": {c.instruction: {f"{p.steering} λ={p.lam}": [p.accepted, p.attempts] for p in c.probes}
+                    for c in it.synthesis.compositions}}
         for it in passes.iterations
     ]
     write_results(args.out, results)
