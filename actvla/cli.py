@@ -200,7 +200,8 @@ def _dispatch(args: argparse.Namespace) -> int:
 
         recording = RecordingConfig(cameras=()) if args.no_cameras else RecordingConfig()
         cfg = SynthesisConfig(mode=args.mode, scale=args.scale, layers=args.layers, lam=args.lam,
-                              probe_unsteered=args.probe_unsteered, max_attempts=args.max_attempts, workers=args.workers, recording=recording)
+                              probe_unsteered=args.probe_unsteered, max_attempts=args.max_attempts,
+                              workers=args.workers, recording=recording)
         suites = [composed_suite_name(args.workspace, s) for s in args.ood_suite]
         checkpoint = args.checkpoint or newest_checkpoint(args.workspace)
         if args.command == "synthesize":
