@@ -145,7 +145,7 @@ def main(argv: list[str]) -> int:
     passes = synthesize_iterations(ws, ckpt_a, list(OOD_SUITES), synth_cfg, args.iterations, tasks=ood_tasks,
                                    train_threads=args.threads)
     print(passes.as_table(), flush=True)
-    first = passes.iterations[0].synthesis  # the paper's yield: steering the original-only policy
+    first = passes.iterations[0].synthesis  # the paper's yield: the original-only policy, steered (and plain, if probed)
     results["yield"] = {c.instruction: c.accepted / c.attempts if c.attempts else 0.0 for c in first.compositions}
     results["yield_counts"] = {c.instruction: [c.accepted, c.attempts] for c in first.compositions}
     results["iterations"] = [

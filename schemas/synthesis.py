@@ -115,7 +115,7 @@ class SynthesisConfig(BaseModel):
         return tuple(dict.fromkeys(values))
 
     @model_validator(mode="after")
-    def _lam_only_when_steered(self) -> "SynthesisConfig":
+    def _steering_options_only_when_steered(self) -> "SynthesisConfig":
         if not self.steered and self.lam is not None:
             raise ValueError(f"lam={self.lam} has no effect on unsteered rollouts (mode='none'): leave lam unset")
         if not self.steered and self.probe_unsteered:

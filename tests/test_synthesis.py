@@ -32,11 +32,10 @@ from actvla.policy.train import train
 from actvla.sim.env import LiberoEnv
 from actvla.sim.rollout import rollout, verify_replay
 from actvla.sim.suites import load_suite
-from actvla.synthesis import synthesize
+from actvla.synthesis import synthesize, worker
 from actvla.synthesis.iterate import (
     chain_scope, iteration_data, recorded_retraining, retrainings_of, synthesize_iterations,
 )
-from actvla.synthesis import worker
 from actvla.synthesis.lam import best_probe
 from actvla.synthesis.lockstep import ScriptedBatch, Start, SteeredPolicyBatch, lockstep_rollouts
 from actvla.synthesis.plan import plan_compositions

@@ -56,7 +56,9 @@ def probe_candidates(plan: CompositionPlan, cfg: SynthesisConfig) -> list[Candid
     if fixed is not None and not cfg.probe_unsteered:
         return []
     out = [Candidate(cfg, lam) for lam in ((fixed[0],) if fixed else cfg.lam_candidates)]
-    return out + [Candidate(unsteered(cfg), 0)] if cfg.probe_unsteered else out
+    if cfg.probe_unsteered:
+        out.append(Candidate(unsteered(cfg), 0))
+    return out
 
 
 def best_probe(probes: list[LambdaProbe]) -> int:
