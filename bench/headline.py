@@ -1,8 +1,8 @@
 """The headline comparison (the paper's Table 2 on our policy): three arms on one backbone.
 
     .venv/bin/python bench/headline.py WORKSPACE [--train-preset default] [--set KEY=VALUE ...]
-        [--mix SUITE ...] [--iterations 1] [--episodes 5] [--max-attempts 24] [--probe-unsteered] [--workers 2]
-        [--threads 1] [--out docs]
+        [--mix SUITE ...] [--iterations 1] [--episodes 5] [--max-attempts 24] [--probe-unsteered]
+        [--all-compositions] [--workers 2] [--threads 1] [--out docs]
 
 WORKSPACE must hold scripted originals of libero_goal and libero_spatial and the reference
 compositions (`actvla compose --suite libero_goal --suite libero_spatial --from-table
@@ -19,7 +19,10 @@ synthesis issue) and OUT/headline.md; every stage is the library's own, so a rer
 every checkpoint, latent, synthetic episode and evaluation already recorded. Arm (c) trains on
 the rollouts of this chain only (those steered from (a) and its retrainings, `chain_scope`), so
 the workspace may hold other experiments' synthetic episodes: they neither train arm (c) nor
-count towards its parity.
+count towards its parity. `--all-compositions`: synthesis covers every composition recorded in
+the workspace's two OOD suites (e.g. the grammar's extra spatial pairings of `actvla compose
+--suite libero_spatial` without `--from-table`), not only the reference tasks; the arms are
+still evaluated on the reference tasks alone.
 
 `--mix SUITE` adds that suite's scripted originals to the training data of every arm (a
 pretraining mix, e.g. libero_object; it is not evaluated here), `--set` overrides fields of
@@ -94,6 +97,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--max-attempts", type=int, default=24, help="synthesis attempt budget per composition")
     p.add_argument("--probe-unsteered", action="store_true",
                    help="synthesis probes the plain policy beside λ and rolls out the better (SynthesisConfig.probe_unsteered)")
+    p.add_argument("--all-compositions", action="store_true",
+                   help="synthesize every composition in the workspace's OOD suites, not only the evaluated reference tasks")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--threads", type=int, default=1, help="torch threads of arm (a)'s training and every retraining")
     p.add_argument("--out", type=Path, default=Path("docs"))
@@ -122,7 +127,7 @@ def main(argv: list[str]) -> int:
         "command": "python bench/headline.py " + " ".join(argv),
         "preset": {"train": args.train_preset, "train_overrides": args.set, "mix": args.mix, "evaluate": eval_preset.model_dump(), "synthesis": synth_cfg.model_dump(
             include={"mode", "scale", "max_attempts", "probe_unsteered", "workers", "envs_per_worker"}),
-            "iterations": args.iterations},
+            "iterations": args.iterations, "all_compositions": args.all_compositions},
         "date": date.today().isoformat(),
         "checkpoints": {},
         "arms": {"original": {}, "inference_tli": {}, "synthetic": {}},
@@ -142,8 +147,8 @@ def main(argv: list[str]) -> int:
     write_results(args.out, results)
 
     print(f"== latents + synthesis with (a), then retraining the recipe ({args.iterations} iteration(s))", flush=True)
-    passes = synthesize_iterations(ws, ckpt_a, list(OOD_SUITES), synth_cfg, args.iterations, tasks=ood_tasks,
-                                   train_threads=args.threads)
+    passes = synthesize_iterations(ws, ckpt_a, list(OOD_SUITES), synth_cfg, args.iterations,
+                                   tasks=None if args.all_compositions else ood_tasks, train_threads=args.threads)
     print(passes.as_table(), flush=True)
     first = passes.iterations[0].synthesis  # the paper's yield: the original-only policy, steered (and plain, if probed)
     results["yield"] = {c.instruction: c.accepted / c.attempts if c.attempts else 0.0 for c in first.compositions}
