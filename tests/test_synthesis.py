@@ -36,7 +36,7 @@ from actvla.synthesis import synthesize, worker
 from actvla.synthesis.iterate import (
     chain_scope, iteration_data, recorded_retraining, retrainings_of, synthesize_iterations,
 )
-from actvla.synthesis.lam import best_probe
+from actvla.synthesis.lam import Candidate, best_probe, probe_candidates, searched_source
 from actvla.synthesis.lockstep import ScriptedBatch, Start, SteeredPolicyBatch, lockstep_rollouts
 from actvla.synthesis.plan import plan_compositions
 from actvla.synthesis.run import next_round_size
@@ -45,7 +45,7 @@ from actvla.trajectories import load_trajectory
 from schemas.compose import Composition, CompositionSource, CompositionVerdict, TaskRef
 from schemas.config import OriginalsConfig
 from schemas.recording import RecordingConfig
-from schemas.synthesis import LambdaProbe, LatentConfig, ShardJob, SynthesisConfig
+from schemas.synthesis import CompositionPlan, LambdaProbe, LatentConfig, ShardJob, SynthesisConfig
 from reference_data import REFERENCE_OOD, needs_reference
 
 REPO = Path(__file__).resolve().parent.parent
@@ -439,6 +439,22 @@ def test_two_worker_processes_share_a_round_and_agree_with_one(ws, tmp_path):
     assert [r[:5] for r in serial] == [r[:5] for r in parallel] and [r[4] for r in serial] == [0, 1, 2, 3]
     assert len({r[5].split("@")[1] for r in parallel}) == 2  # two shards, two processes
     assert len({r[5].split("@")[1] for r in serial}) == 1
+
+
+def test_a_searched_choice_names_where_its_lambda_came_from():
+    def plan(declared):
+        return CompositionPlan(composition_id="c", ood_suite="o", instruction=OOD_TASK, base_a_suite="g", base_a=TASK_A,
+                               base_b_suite="g", base_b=TASK_B, declared_lam=declared, target=1)
+
+    cfg = SynthesisConfig(probe_unsteered=True, lam_candidates=(8, 16))
+    declared_steered, declared_plain = probe_candidates(plan(24), cfg)
+    assert (declared_steered.lam, declared_plain.steering) == (24, "policy:none")
+    assert searched_source(plan(24), cfg, declared_steered) == "declared"  # the declared λ beat the plain policy
+    assert searched_source(plan(24), cfg, declared_plain) == "search"
+    assert searched_source(plan(24), cfg.model_copy(update={"lam": 16}), Candidate(cfg, 16)) == "config"
+    searched = probe_candidates(plan(None), cfg)
+    assert [c.lam for c in searched] == [8, 16, 0]
+    assert {searched_source(plan(None), cfg, c) for c in searched} == {"search"}
 
 
 def test_lambda_choice_and_round_size():

@@ -61,6 +61,13 @@ def probe_candidates(plan: CompositionPlan, cfg: SynthesisConfig) -> list[Candid
     return out
 
 
+def searched_source(plan: CompositionPlan, cfg: SynthesisConfig, chosen: Candidate) -> LamSource:
+    """Where a searched choice's λ comes from: a declared or configured λ that beat the plain policy
+    keeps its own source; a λ the search picked, or the plain policy, is the search's."""
+    fixed = fixed_lambda(plan, cfg)
+    return fixed[1] if fixed is not None and chosen.steering == cfg.steering_key() else "search"
+
+
 def best_probe(probes: list[LambdaProbe]) -> int:
     """Index of the probe with the best yield (the first listed on a tie)."""
     if not probes:

@@ -37,7 +37,9 @@ from actvla.policy.checkpoint import load_policy, read_record
 from actvla.recording.staged import record_staged
 from actvla.sim.outcome import failure_mode_of
 from actvla.sim.suites import load_suite
-from actvla.synthesis.lam import Candidate, LamSource, best_probe, fixed_lambda, probe_candidates, steerings
+from actvla.synthesis.lam import (
+    Candidate, LamSource, best_probe, fixed_lambda, probe_candidates, searched_source, steerings,
+)
 from actvla.synthesis.plan import base_suite_of, plan_compositions
 from actvla.synthesis.worker import ORIGIN, ShardResult, close_worker, run_shard, staging_root
 from actvla.trajectories import load_trajectory, staged
@@ -86,7 +88,8 @@ def synthesize(
         before = {p.composition_id: run.tally(p)[0] for p in plans}
         searched = run.search([(p, candidates[p.composition_id]) for p in plans if candidates[p.composition_id]])
         choices = {p.composition_id: _fixed_choice(p, cfg) for p in plans if not candidates[p.composition_id]}
-        choices.update({cid: (chosen, "search") for cid, (chosen, _) in searched.items()})
+        plan_of = {p.composition_id: p for p in plans}
+        choices.update({cid: (chosen, searched_source(plan_of[cid], cfg, chosen)) for cid, (chosen, _) in searched.items()})
         outcomes = run.until_target(plans, choices, {cid: probes for cid, (_, probes) in searched.items()}, before)
     finally:
         run.close()
