@@ -151,14 +151,11 @@ def main(argv: list[str]) -> int:
                                    tasks=None if args.all_compositions else ood_tasks, train_threads=args.threads)
     print(passes.as_table(), flush=True)
     first = passes.iterations[0].synthesis  # the paper's yield: the original-only policy, steered (and plain, if probed)
-    results["yield"] = {c.instruction: c.accepted / c.attempts if c.attempts else 0.0 for c in first.compositions}
-    results["yield_counts"] = {c.instruction: [c.accepted, c.attempts] for c in first.compositions}
+    results["yield_counts"] = yield_counts(first.compositions)
+    results["yield"] = {k: accepted / attempts if attempts else 0.0 for k, (accepted, attempts) in results["yield_counts"].items()}
     results["iterations"] = [
-        {"steered": it.checkpoint_id, "retrained": it.retrained,
-         "yield_counts": {c.instruction: [c.accepted, c.attempts] for c in it.synthesis.compositions},
-         "rolled_out": {c.instruction: c.lam_label for c in it.synthesis.compositions},
-         "probes": {c.instruction: {f"{p.steering} λ={p.lam}": [p.accepted, p.attempts] for p in c.probes}
-                    for c in it.synthesis.compositions}}
+        {"steered": it.checkpoint_id, "retrained": it.retrained, "yield_counts": yield_counts(it.synthesis.compositions),
+         "rolled_out": rolled_out(it.synthesis.compositions), "probes": probe_counts(it.synthesis.compositions)}
         for it in passes.iterations
     ]
     write_results(args.out, results)
@@ -182,6 +179,34 @@ def main(argv: list[str]) -> int:
     write_results(args.out, results)
     print(headline_markdown(results))
     return 0
+
+
+# Keyed by composed instruction: the grammar may compose one instruction in several scenes
+# (`--all-compositions`), and those are summed, so no scene's count is overwritten by another's.
+def yield_counts(compositions) -> dict[str, list[int]]:
+    out: dict[str, list[int]] = {}
+    for c in compositions:
+        counts = out.setdefault(c.instruction, [0, 0])
+        counts[0] += c.accepted
+        counts[1] += c.attempts
+    return out
+
+
+def rolled_out(compositions) -> dict[str, str]:
+    labels: dict[str, list[str]] = {}
+    for c in compositions:
+        labels.setdefault(c.instruction, []).append(c.lam_label)
+    return {k: " / ".join(v) for k, v in labels.items()}
+
+
+def probe_counts(compositions) -> dict[str, dict[str, list[int]]]:
+    out: dict[str, dict[str, list[int]]] = {}
+    for c in compositions:
+        for p in c.probes:
+            counts = out.setdefault(c.instruction, {}).setdefault(f"{p.steering} λ={p.lam}", [0, 0])
+            counts[0] += p.accepted
+            counts[1] += p.attempts
+    return out
 
 
 def write_results(out: Path, results: dict) -> None:
