@@ -231,6 +231,19 @@ def test_pairs_that_are_no_new_task_are_rejected_with_the_reason(candidates):
     assert all(c.rejection or c.scene is not None for c in candidates)
 
 
+def test_a_scene_several_pairs_build_is_composed_once_from_the_closest_pair(candidates):
+    composed = [(c.ood_suite, c.scene) for c in candidates if c.scene is not None]
+    assert len(composed) == len(set(composed))
+    plate = [c for c in candidates if c.instruction == "put the cream cheese on the plate"]
+    (kept,) = [c for c in plate if c.scene is not None]
+    assert kept.b.instruction == "put the bowl on the plate"  # A's suite, over libero_spatial's ten bowl-on-plate
+    duplicates = [c for c in plate if c.rejection and c.rejection.startswith("duplicate")]
+    assert len(duplicates) == 10 and all("'put the bowl on the plate')" in c.rejection for c in duplicates)
+    cabinet = [c for c in candidates if c.scene is not None and c.instruction.endswith("on top of the cabinet")]
+    # B moving the bowl (A's object, or what the cream cheese goes in) over B moving the wine bottle
+    assert {c.b.instruction for c in cabinet} == {"put the bowl on top of the cabinet"} and len(cabinet) == 10
+
+
 def test_cross_suite_scene_brings_the_fixture_to_where_b_finds_it(candidates, base_tasks):
     c = _candidate(candidates, SPATIAL_CENTER, "put the bowl on the stove")
     goal_scene = next(t.scene for t in base_tasks if t.instruction == "put the bowl on the stove")

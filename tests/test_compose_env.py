@@ -59,8 +59,10 @@ def test_scene_libero_cannot_build_is_invalid(goal_candidates, tmp_path):
 
 
 @needs_reference
-def test_compose_writes_validates_records_and_reruns_idempotently(tmp_path):
+def test_compose_writes_validates_records_and_reruns_idempotently(goal_candidates, tmp_path):
     ref = DEFAULT_PAIRS.parent / "libero_goal_ood"
+    stove = "put_the_cream_cheese_on_the_stove.bddl"  # declared with the very scene the enumeration builds
+    (tmp_path / stove).write_text(render_bddl(_scene(goal_candidates, CHEESE, BOWL_STOVE).scene))
     shutil.copy(ref / "put_the_cream_cheese_in_the_basket.bddl", tmp_path)
     shutil.copy(ref / "put_the_cream_cheese_on_the_plate.bddl", tmp_path)
     (tmp_path / "broken.bddl").write_text("(define (problem P) (:domain robosuite)")
@@ -77,6 +79,7 @@ def test_compose_writes_validates_records_and_reruns_idempotently(tmp_path):
         (goal_ood, "put the milk on the plate", "broken.bddl", "put the milk in the fridge", BOWL_STOVE, ""),
         (goal_ood, "juggle the plates", "broken.bddl", CHEESE, BOWL_STOVE, ""),
         ("my_ood", "put the cream cheese on the plate", "preplaced.bddl", CHEESE, plate, ""),
+        (goal_ood, "put the cream cheese on the stove", stove, CHEESE, BOWL_STOVE, "16"),
     ]
     lines = [f"{s},{i},{f},libero_goal,{a},libero_goal,{b},{lam}" for s, i, f, a, b, lam in rows]
     table.write_text("\n".join([HEADER, *lines]) + "\n")
@@ -101,6 +104,10 @@ def test_compose_writes_validates_records_and_reruns_idempotently(tmp_path):
     ]
     assert enumerated_plate and all(c.verdict.value == "invalid" and "superseded" in c.reason for c in enumerated_plate)
     assert declared[1].bddl_path.read_text() == (tmp_path / "put_the_cream_cheese_on_the_plate.bddl").read_text()
+    # the same scene enumerated as well stays one composition, the declared one, whose file is kept
+    enumerated_stove = [c for c in report.compositions if c.source.value == "enumerated" and c.instruction == declared[7].instruction]
+    assert declared[7].verdict.value == "valid" and declared[7].bddl_path.is_file()
+    assert enumerated_stove and all("with the same scene" in c.reason and c.bddl_path is None for c in enumerated_stove)
 
     valid = {c.instruction for c in report.valid()}
     assert valid == {

@@ -2,11 +2,17 @@
 
 Pairs are formed within a suite and across suites of the same scene family (the BDDL
 problem class). A pair that cannot be a new task keeps its reason: already a base task,
-physically absurd, or a scene that cannot hold it.
+physically absurd, a scene that cannot hold it, or a duplicate — another pair builds the same
+scene in the same OOD suite ("put the cream cheese on the plate" from the bowl-on-plate task of
+libero_goal and from each of libero_spatial's ten). A duplicate would be synthesized twice, and
+rolled out plain from the same starts it records the same episodes twice, so one pair per scene
+is kept: the one closest to A — B from A's suite, then B moving A's kind of object (so T_A − T_B
+differs mostly in the target), then B moving what A's object goes to (the paper's chains: "in the
+bowl" + "the bowl on the plate") — first come among equals.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from actvla.compose.grammar import compose_instruction
 from actvla.compose.scene import CompositionRejected, compose_scene, map_target
@@ -49,6 +55,28 @@ def enumerate_candidates(tasks: list[BaseTask]) -> list[Candidate]:
             except CompositionRejected as exc:
                 scene, rejection = None, str(exc)
             out.append(Candidate(a, b, ood_suite_of(a), instruction, scene, rejection))
+    return _one_pair_per_scene(out)
+
+
+def _kinship(c: Candidate) -> tuple[bool, bool, bool]:
+    """Sort key, closest first (see the module docstring)."""
+    a, b = c.a.goal, c.b.goal
+    return c.b.suite != c.a.suite, b.object_category != a.object_category, b.object_category != a.target_category
+
+
+def _one_pair_per_scene(candidates: list[Candidate]) -> list[Candidate]:
+    kept: dict[tuple[str, SceneSpec], Candidate] = {}
+    for c in sorted((c for c in candidates if c.scene is not None), key=_kinship):
+        kept.setdefault((c.ood_suite, c.scene), c)
+    out = []
+    for c in candidates:
+        owner = kept.get((c.ood_suite, c.scene)) if c.scene is not None else c
+        if owner is not c:
+            c = replace(c, scene=None, rejection=(
+                f"duplicate: the pair ({owner.a.suite} {owner.a.instruction!r}, {owner.b.suite} "
+                f"{owner.b.instruction!r}) builds the same scene in {c.ood_suite}"
+            ))
+        out.append(c)
     return out
 
 

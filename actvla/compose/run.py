@@ -2,8 +2,9 @@
 
 Valid BDDLs go to `<workspace>/compositions/<ood-suite>/` (each directory loads as a suite
 with `load_suite(dir)`); invalid ones to `<workspace>/compositions/_rejected/<ood-suite>/`
-so the reason can be inspected. One task per (OOD suite, instruction): a declared row
-takes precedence over an enumerated pair that composes the same instruction differently.
+so the reason can be inspected. One composition per (OOD suite, instruction): a declared row
+takes precedence over an enumerated pair that composes the same instruction, in the same scene
+or another (two compositions of one task would synthesize it twice).
 """
 from __future__ import annotations
 
@@ -138,13 +139,15 @@ def _one_task_per_instruction(drafts: list[_Draft]) -> list[_Draft]:
         if d.text is not None:
             key = (d.ood_suite, meaning(d.instruction))
             owner = by_instruction.get(key) or by_file.get((d.ood_suite, d.file_name))
-            if owner is not None and (owner.text, owner.file_name) != (d.text, d.file_name):
+            if owner is not None:
+                same = (owner.text, owner.file_name) == (d.text, d.file_name)
                 d = replace(
                     d,
                     text=None,
                     superseded=True,
                     rejection=f"superseded: {owner.source.value} composition {owner.composition_id} already defines "
-                    f"{owner.instruction!r} in {d.ood_suite} ({owner.file_name}) with another scene",
+                    f"{owner.instruction!r} in {d.ood_suite} ({owner.file_name}) with "
+                    + ("the same scene" if same else "another scene"),
                 )
             else:
                 by_instruction[key] = by_file[(d.ood_suite, d.file_name)] = d
