@@ -36,7 +36,7 @@ from actvla.synthesis import synthesize, worker
 from actvla.synthesis.iterate import (
     chain_scope, iteration_data, recorded_retraining, retrainings_of, synthesize_iterations,
 )
-from actvla.synthesis.lam import Candidate, best_probe, probe_candidates, searched_source
+from actvla.synthesis.lam import best_probe, probe_candidates, searched_source
 from actvla.synthesis.lockstep import ScriptedBatch, Start, SteeredPolicyBatch, lockstep_rollouts
 from actvla.synthesis.plan import plan_compositions
 from actvla.synthesis.run import next_round_size
@@ -451,7 +451,9 @@ def test_a_searched_choice_names_where_its_lambda_came_from():
     assert (declared_steered.lam, declared_plain.steering) == (24, "policy:none")
     assert searched_source(plan(24), cfg, declared_steered) == "declared"  # the declared λ beat the plain policy
     assert searched_source(plan(24), cfg, declared_plain) == "search"
-    assert searched_source(plan(24), cfg.model_copy(update={"lam": 16}), Candidate(cfg, 16)) == "config"
+    configured = cfg.model_copy(update={"lam": 16})
+    configured_steered = probe_candidates(plan(24), configured)[0]
+    assert configured_steered.lam == 16 and searched_source(plan(24), configured, configured_steered) == "config"
     searched = probe_candidates(plan(None), cfg)
     assert [c.lam for c in searched] == [8, 16, 0]
     assert {searched_source(plan(None), cfg, c) for c in searched} == {"search"}

@@ -87,9 +87,7 @@ def synthesize(
             run.record(suite)  # what a killed run staged but never recorded
         before = {p.composition_id: run.tally(p)[0] for p in plans}
         searched = run.search([(p, candidates[p.composition_id]) for p in plans if candidates[p.composition_id]])
-        choices = {p.composition_id: _fixed_choice(p, cfg) for p in plans if not candidates[p.composition_id]}
-        plan_of = {p.composition_id: p for p in plans}
-        choices.update({cid: (chosen, searched_source(plan_of[cid], cfg, chosen)) for cid, (chosen, _) in searched.items()})
+        choices = {p.composition_id: _choice(p, cfg, searched.get(p.composition_id)) for p in plans}
         outcomes = run.until_target(plans, choices, {cid: probes for cid, (_, probes) in searched.items()}, before)
     finally:
         run.close()
@@ -98,7 +96,11 @@ def synthesize(
     return SynthesisReport(run_id=run.run_id, checkpoint_sha256=record.sha256, compositions=tuple(outcomes), parity=parity)
 
 
-def _fixed_choice(plan: CompositionPlan, cfg: SynthesisConfig) -> tuple[Candidate, LamSource]:
+def _choice(plan: CompositionPlan, cfg: SynthesisConfig, searched: tuple | None) -> tuple[Candidate, LamSource]:
+    """What a composition rolls out with after the probes: the search's winner (`searched` = its
+    (candidate, probes)), else its fixed λ."""
+    if searched is not None:
+        return searched[0], searched_source(plan, cfg, searched[0])
     lam, source = fixed_lambda(plan, cfg)
     return Candidate(cfg, lam), source
 
