@@ -181,8 +181,8 @@ def main(argv: list[str]) -> int:
     return 0
 
 
-# Keyed by composed instruction: the grammar may compose one instruction in several scenes
-# (`--all-compositions`), and those are summed, so no scene's count is overwritten by another's.
+# Keyed by composed instruction, summing the compositions of one instruction: a workspace composed
+# before compose kept one base pair per scene holds several (§24), and no count may overwrite another.
 def yield_counts(compositions) -> dict[str, list[int]]:
     out: dict[str, list[int]] = {}
     for c in compositions:
