@@ -70,8 +70,8 @@ def _one_pair_per_scene(candidates: list[Candidate]) -> list[Candidate]:
         kept.setdefault((c.ood_suite, c.scene), c)
     out = []
     for c in candidates:
-        owner = kept.get((c.ood_suite, c.scene)) if c.scene is not None else c
-        if owner is not c:
+        owner = kept.get((c.ood_suite, c.scene)) if c.scene is not None else None
+        if owner is not None and owner is not c:
             c = replace(c, scene=None, rejection=(
                 f"duplicate: the pair ({owner.a.suite} {owner.a.instruction!r}, {owner.b.suite} "
                 f"{owner.b.instruction!r}) builds the same scene in {c.ood_suite}"
