@@ -9,8 +9,8 @@
 # wanted. Every stage is resumable, so a rerun records only what is missing. Then:
 #   .venv/bin/python bench/headline.py WORKSPACE --mix libero_object --mix libero_90_kitchen ...
 set -euo pipefail
+WS=$(realpath -m "${1:?usage: bench/headline_workspace.sh WORKSPACE}")  # before the cd below
 cd "$(dirname "$0")/.."
-WS=${1:?usage: bench/headline_workspace.sh WORKSPACE}
 export MUJOCO_GL=${MUJOCO_GL:-egl} HF_HUB_OFFLINE=1
 A=(.venv/bin/actvla --workspace "$WS")
 DART=(--no-cameras --noise-std 0.15 --noise-hold 5)
