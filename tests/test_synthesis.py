@@ -340,6 +340,15 @@ def test_the_unsteered_candidate_wins_the_search_where_the_plain_policy_yields_m
     assert (o.steering, o.accepted, o.attempts, o.new_attempts, o.in_dataset) == ("policy:none", 3, 5, 1, 3)
     assert sql(ws, "SELECT s.attempt, s.phase FROM synthetic_episodes s WHERE s.lam = 0 ORDER BY 1") == [
         (0, "probe"), (1, "probe"), (2, "main")]
+    # a new checkpoint finds the composition at its target: no λ search, no attempt, nothing recorded
+    record = train(ws, [ws / "datasets" / "libero_goal" / "scripted"], "smoke", seed=1, progress=False)
+    extract_latents(ws, Path(record.path), [TaskRef(suite="libero_goal", instruction=t) for t in (TASK_A, TASK_B)],
+                    LatentConfig(frames_per_episode=20))
+    (o,) = synthesize(ws, Path(record.path), ["libero_goal_ood"], cfg.model_copy(update={"target_per_composition": 3}),
+                      progress=False).compositions
+    assert (o.probes, o.attempts, o.in_dataset, o.stopped, o.lam_source) == ((), 0, 3, "target", "declared")
+    assert sql(ws, "SELECT count(*) FROM lambda_probes WHERE checkpoint_sha256 = ?", [record.sha256]) == [(0,)]
+    assert sql(ws, "SELECT count(*) FROM synthetic_episodes") == [(5,)]
 
 
 @needs_reference

@@ -14,7 +14,7 @@ so the first round (yield unknown) is the only one that can overshoot it. The bu
 counts this checkpoint's attempts; the target counts the composition's accepted episodes
 in the dataset, whichever checkpoint made them (or those of `cfg.target_scope`: one iteration
 chain's), so a later checkpoint (an iteration of `actvla.synthesis.iterate`) tops a composition
-up to parity instead of adding a target's worth.
+up to parity instead of adding a target's worth (one already at its target is not even probed).
 """
 from __future__ import annotations
 
@@ -140,11 +140,16 @@ class _Run:
     def search(
         self, plans: list[tuple[CompositionPlan, list[Candidate]]]
     ) -> dict[str, tuple[Candidate, tuple[LambdaProbe, ...]]]:
-        """{composition_id: (chosen candidate, every probe)} after running the probes not yet in the manifest."""
+        """{composition_id: (chosen candidate, every probe)} after running the probes not yet in the manifest.
+
+        A composition already at its target is not probed (its λ would choose rollouts that never run,
+        and its probes' accepted episodes would overshoot the target); it is left out unless an earlier
+        call probed it on this checkpoint."""
         if not plans:
             return {}
         n = self.cfg.probe_attempts
-        self.round([job for p, cands in plans for c in cands for job in self._jobs(p, c, "probe", n, limit=n)])
+        short = [(p, cands) for p, cands in plans if self.in_dataset(p) < p.target]
+        self.round([job for p, cands in short for c in cands for job in self._jobs(p, c, "probe", n, limit=n)])
         out = {}
         with open_manifest(self.workspace) as m:
             for p, cands in plans:
@@ -153,6 +158,8 @@ class _Run:
                     attempts, accepted = probe_tally(m, p.composition_id, self.sha, c.steering, c.lam, n)
                     probes.append(LambdaProbe(composition_id=p.composition_id, checkpoint_sha256=self.sha,
                                               steering=c.steering, lam=c.lam, attempts=attempts, accepted=accepted))
+                if not any(probe.attempts for probe in probes):
+                    continue  # at its target and never probed on this checkpoint
                 best = best_probe(probes)
                 record_probes(m, probes, probes[best])
                 out[p.composition_id] = (cands[best], tuple(probes))
