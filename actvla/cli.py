@@ -89,8 +89,9 @@ def _synthesis_arguments(sy: argparse.ArgumentParser) -> None:
     sy.add_argument("--ood-suite", action="append", required=True, help="composed suite by name, e.g. libero_goal_ood (repeatable)")
     sy.add_argument("--task", action="append", default=None, help="composed instruction (repeatable); default: all")
     sy.add_argument("--checkpoint", type=Path, help="checkpoint directory; default: the newest in the manifest")
-    sy.add_argument("--mode", choices=("add", "replace", "none"), default="add",
-                    help="how the latents steer; none: unsteered rollouts of the composed instruction (no latents)")
+    sy.add_argument("--mode", choices=("add", "replace", "none", "relabel"), default="add",
+                    help="how the latents steer; none: unsteered rollouts of the composed instruction (no latents); "
+                    "relabel: A's prompt and object name until the object is lifted, then B's (no latents)")
     sy.add_argument("--lam", type=int, help="λ in policy queries for every composition; default: declared or searched")
     sy.add_argument("--layer", dest="layers", type=int, action="append", default=None,
                     help="steered layer (repeatable; 0 = the text embeddings); default: every layer but the first")

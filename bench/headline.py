@@ -1,7 +1,7 @@
 """The headline comparison (the paper's Table 2 on our policy): three arms on one backbone.
 
     .venv/bin/python bench/headline.py WORKSPACE [--train-preset default] [--set KEY=VALUE ...]
-        [--mix SUITE ...] [--iterations 1] [--episodes 5] [--max-attempts 24] [--probe-unsteered]
+        [--mix SUITE ...] [--seed 0] [--iterations 1] [--episodes 5] [--max-attempts 24] [--mode add] [--probe-unsteered]
         [--all-compositions] [--workers 2] [--threads 1] [--out docs]
 
 WORKSPACE must hold scripted originals of libero_goal and libero_spatial and the reference
@@ -10,7 +10,8 @@ compositions (`actvla compose --suite libero_goal --suite libero_spatial --from-
 demonstrator covers), libero_spatial and the two reference OOD suites:
 (a) `original`: trained on the originals; (b) `inference_tli`: the same checkpoint with
 text-latent steering at inference on the OOD suites (in distribution there is nothing to
-steer, so (b) = (a) there); (c) `synthetic`: retrained with the unchanged recipe on
+steer, so (b) = (a) there; with `--mode relabel` also (b') `inference_relabel`: the same
+checkpoint relabel-steered at inference); (c) `synthetic`: retrained with the unchanged recipe on
 originals + the accepted steered rollouts of (a); with `--iterations N`, `actvla iterate`'s
 final checkpoint instead (each pass steers the previous retraining, the recipe unchanged, until
 parity; `--probe-unsteered`: each pass probes the plain policy beside λ and keeps the better, so
@@ -40,7 +41,7 @@ from pathlib import Path
 from actvla.evaluation import evaluate
 from actvla.evaluation.results import failure_counts
 from actvla.files import write_atomic
-from actvla.latents import latents_dir
+from actvla.latents import composition_base_tasks, extract_latents, latents_dir
 from actvla.policy.train import train
 from actvla.sim.suites import load_suite
 from actvla.synthesis.iterate import synthesize_iterations
@@ -93,8 +94,12 @@ def main(argv: list[str]) -> int:
                    help="also train every arm on this suite's scripted originals, or on a dataset root (repeatable)")
     p.add_argument("--iterations", type=int, default=1,
                    help="synthesis passes for arm (c), each steering the previous retraining (actvla iterate)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="training seed of arm (a); every retraining of the chain keeps it (training variance)")
     p.add_argument("--episodes", type=int, default=5, help="evaluation episodes per task (one seed)")
     p.add_argument("--max-attempts", type=int, default=24, help="synthesis attempt budget per composition")
+    p.add_argument("--mode", choices=("add", "replace", "none", "relabel"), default="add",
+                   help="how synthesis steers (SynthesisConfig.mode; arm (b) is text-latent steering whatever this is)")
     p.add_argument("--probe-unsteered", action="store_true",
                    help="synthesis probes the plain policy beside λ and rolls out the better (SynthesisConfig.probe_unsteered)")
     p.add_argument("--all-compositions", action="store_true",
@@ -121,11 +126,11 @@ def main(argv: list[str]) -> int:
     def run_eval(checkpoint, suites, tasks, steering=None):
         return evaluate(ws, checkpoint, suites, tasks, eval_preset, steering, workers=args.workers)
 
-    synth_cfg = SynthesisConfig(max_attempts=args.max_attempts, workers=args.workers, recording=recording_of(originals[0]),
-                                probe_unsteered=args.probe_unsteered)
+    synth_cfg = SynthesisConfig(mode=args.mode, max_attempts=args.max_attempts, workers=args.workers,
+                                recording=recording_of(originals[0]), probe_unsteered=args.probe_unsteered)
     results = {
         "command": "python bench/headline.py " + " ".join(argv),
-        "preset": {"train": args.train_preset, "train_overrides": args.set, "mix": args.mix, "evaluate": eval_preset.model_dump(), "synthesis": synth_cfg.model_dump(
+        "preset": {"train": args.train_preset, "train_overrides": args.set, "seed": args.seed, "mix": args.mix, "evaluate": eval_preset.model_dump(), "synthesis": synth_cfg.model_dump(
             include={"mode", "scale", "max_attempts", "probe_unsteered", "workers", "envs_per_worker"}),
             "iterations": args.iterations, "all_compositions": args.all_compositions},
         "date": date.today().isoformat(),
@@ -138,7 +143,7 @@ def main(argv: list[str]) -> int:
     }
 
     print("== arm (a): original only", flush=True)
-    ckpt_a = Path(train(ws, originals, train_preset, num_threads=args.threads).path)
+    ckpt_a = Path(train(ws, originals, train_preset, args.seed, num_threads=args.threads).path)
     results["checkpoints"]["original"] = ckpt_a.name
     in_a, ood_a = run_eval(ckpt_a, list(BASE_SUITES), in_dist), run_eval(ckpt_a, ood_dirs, ood_tasks)
     arm_a = {**success(in_a), **success(ood_a)}
@@ -161,11 +166,19 @@ def main(argv: list[str]) -> int:
     write_results(args.out, results)
 
     print("== arm (b): original + steering at inference", flush=True)
+    if not synth_cfg.uses_latents:  # the synthesis read none; arm (b) needs (a)'s
+        extract_latents(ws, ckpt_a, composition_base_tasks(ws, list(OOD_SUITES), ood_tasks))
     steering = SteeringSpec(method="latents", latents_file=latents_dir(ws, ckpt_a.name))
     ood_b = run_eval(ckpt_a, ood_dirs, ood_tasks, steering)
     results["arms"]["inference_tli"] = {**{s: arm_a[s] for s in BASE_SUITES}, **success(ood_b)}
     results["failures"]["inference_tli"] = failures(ood_b)
     write_results(args.out, results)
+    if synth_cfg.mode == "relabel":  # (c) > (b) asked of the steering that made (c)'s data, too
+        print("== arm (b'): original + relabel steering at inference", flush=True)
+        ood_r = run_eval(ckpt_a, ood_dirs, ood_tasks, SteeringSpec(method="relabel", relabel_lift_m=synth_cfg.relabel_lift_m))
+        results["arms"]["inference_relabel"] = {**{s: arm_a[s] for s in BASE_SUITES}, **success(ood_r)}
+        results["failures"]["inference_relabel"] = failures(ood_r)
+        write_results(args.out, results)
 
     print("== arm (c): original + synthetic, same recipe", flush=True)
     if passes.iterations[0].retrained is None:

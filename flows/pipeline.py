@@ -26,6 +26,7 @@ from prefect.artifacts import create_markdown_artifact
 
 from actvla.originals import OriginalsReport
 from actvla.synthesis.iterate import chain_scope, iteration_config
+from actvla.synthesis.lam import steerings
 from flows._runtime import ephemeral_settings
 from flows.compose import compose_flow
 from flows.latents import latents_flow
@@ -64,14 +65,14 @@ def act_pipeline(config: PipelineConfig = PipelineConfig()) -> PipelineReport:
         synthesized = None
         if config.synthesize is not None:
             scope = None if config.retrain is None else chain_scope(workspace, checkpoint, config.synthesize.ood_suites,
-                                                                    steered_shas)
+                                                                    steered_shas, steerings(config.synthesize.config))
             synthesized = synthesize_flow(workspace, iteration_stage(config.synthesize, i, scope), Path(steered.path),
                                           config.runner)
             stages["synthesize" + suffix] = synthesis_summary(synthesized)
         if config.retrain is None:
             break
         retraining = retrain_flow(workspace, checkpoint, synthesized, list(config.synthesize.ood_suites), steered_shas,
-                                  config.retrain)
+                                  config.retrain, list(steerings(config.synthesize.config)))
         retrained = retraining.checkpoint
         same = retrained.checkpoint_id == steered.checkpoint_id
         stages["retrain" + suffix] = checkpoint_summary(retrained) + (" (no new synthetic episodes)" if same else "")

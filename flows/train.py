@@ -24,11 +24,12 @@ def train_flow(workspace: Path = Path("workspace"), cfg: TrainConfig = TrainConf
 @flow(name="retrain")
 def retrain_flow(
     workspace: Path, start: CheckpointRecord, synthesis: SynthesisReport, ood_suites: list[str], steered: list[str],
-    cfg: TrainConfig,
+    cfg: TrainConfig, steerings: list[str] | None = None,
 ) -> ChainRetraining:
     """`start`'s recipe and seed on its datasets plus the rollouts accepted from the `steered` checkpoints
-    (sha256s of this run's passes so far); `synthesis` is the pass just run, whose targets decide parity."""
-    return retrained_checkpoint(workspace, start, synthesis, ood_suites, steered, cfg)
+    (sha256s of this run's passes so far) under the run's `steerings` (None: any); `synthesis` is the pass
+    just run, whose targets decide parity."""
+    return retrained_checkpoint(workspace, start, synthesis, ood_suites, steered, cfg, steerings or [])
 
 
 @flow(name="evaluate")

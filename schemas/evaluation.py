@@ -7,6 +7,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from schemas.synthesis import RelabelNames
+
 
 class EvalPreset(BaseModel):
     """How many seeds × episodes per task, and how many replay videos per suite."""
@@ -54,25 +56,28 @@ class SteeringSpec(BaseModel):
     suite's BDDL directory (the reference layout). 'latents': text-latent steering with the
     mean latents T_A, T_B read from `latents_file` (a torch file {instruction: (n_layers,
     text_len, d)}); 'prompt_switch': the baseline that prompts A's instruction until query
-    `switch_query` (default λ), then B's.
+    `switch_query` (default λ), then B's; 'relabel': synthesis's relabel mode at inference (A's
+    instruction and object name until the object is lifted `relabel_lift_m`, then B's:
+    actvla.synthesis.relabel), which needs the base tasks' suites to read their BDDL goals.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    method: Literal["latents", "prompt_switch"]
+    method: Literal["latents", "prompt_switch", "relabel"]
     latents_file: Path | None = None
     mode: Literal["add", "replace"] = "add"
     scale: float = 1.0
     layers: tuple[int, ...] | None = Field(None, description="steered layers; None = every layer but the first")
     lam: int | None = Field(None, ge=0, description="λ in policy queries; None = the composition's own λ")
     switch_query: int | None = Field(None, ge=0, description="prompt_switch only; None = λ")
+    relabel_lift_m: float = Field(0.05, gt=0, description="relabel only: the lift that hands over to B")
 
     @model_validator(mode="after")
     def _check(self) -> "SteeringSpec":
         if self.method == "latents" and self.latents_file is None:
             raise ValueError("steering method 'latents' needs latents_file (a torch file {instruction: latents})")
-        if self.method == "prompt_switch" and self.latents_file is not None:
-            raise ValueError("steering method 'prompt_switch' takes no latents_file")
+        if self.method != "latents" and self.latents_file is not None:
+            raise ValueError(f"steering method {self.method!r} takes no latents_file")
         return self
 
     def describe(self) -> str:
@@ -80,6 +85,8 @@ class SteeringSpec(BaseModel):
         if self.method == "prompt_switch":
             q = "λ" if self.switch_query is None else str(self.switch_query)
             return f"prompt_switch(q={q})"
+        if self.method == "relabel":
+            return f"relabel(lift={self.relabel_lift_m:g})"
         layers = "1.." if self.layers is None else ",".join(map(str, self.layers))
         lam = "λ" if self.lam is None else str(self.lam)
         return f"latents({self.mode}, scale={self.scale:g}, layers={layers}, lam={lam}, file={Path(self.latents_file).name})"
@@ -94,6 +101,7 @@ class TaskSteering(BaseModel):
     base_a: str
     base_b: str
     lam: int
+    relabel: RelabelNames | None = Field(None, description="method relabel: the names it swaps")
 
 
 class EpisodeResult(BaseModel):

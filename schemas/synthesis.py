@@ -6,6 +6,10 @@ to B after λ + 1 queries, i.e. (λ + 1) · n_execute control steps (λ = 24: 12
 20 Hz, 6.25 s). Mode 'none' rolls the policy out on the composed instruction with no delta
 (self-training through the same filter: the ablation of steering, and the rollouts of a
 composition a retraining already performs); its attempts record λ = 0 and no latents.
+Mode 'relabel' (beyond the paper, `actvla.synthesis.relabel`) chains the two base skills on
+the policy's inputs instead of its hidden states: A's instruction with the composed object
+named as A's object until that object is lifted, then B's instruction with it named as B's
+object; it reads no latents and has no λ (recorded as 0): the switch is the lift itself.
 """
 from __future__ import annotations
 
@@ -65,6 +69,9 @@ class TargetScope(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     checkpoints: tuple[str, ...] = Field(description="sha256s of the checkpoints the chain steered, this one included")
+    steerings: tuple[str, ...] = Field(
+        (), description="steering keys (SynthesisConfig.steering_key) of the chain's rollouts; () = any: two chains "
+        "from one start with different steerings (text latents, relabel) keep apart")
     episodes: tuple[tuple[str, int], ...] = Field(
         (), description="(dataset root relative to the workspace, episode index): synthetic episodes the chain's "
         "start was trained on")
@@ -75,9 +82,14 @@ class SynthesisConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    mode: Literal["add", "replace", "none"] = Field(
+    mode: Literal["add", "replace", "none", "relabel"] = Field(
         "add", description="add: h += scale·(1−2α)(T_A − T_B); replace: h := (1−α)T_A + αT_B; none: no steering "
-        "(the composed instruction alone; no latents read, λ has no effect and is recorded as 0)")
+        "(the composed instruction alone; no latents read, λ has no effect and is recorded as 0); relabel: A's "
+        "prompt and object name until the composed object is lifted, then B's (no latents, λ recorded as 0)")
+    relabel_lift_m: float = Field(
+        0.05, gt=0, description="mode relabel: how far (m) the composed object must rise above its lowest height "
+        "so far before the policy is prompted with B's task (docs/results.md §27: 3 and 8 cm switch too early or "
+        "too late for the bowl at table center on the cabinet, 0 of 8 each, 5 cm 5 of 8)")
     scale: float = Field(1.0, gt=0)
     layers: tuple[int, ...] | None = Field(None, description="steered layers; None = every layer but the first")
     lam: int | None = Field(None, gt=0, description="λ for every composition (policy queries); None = each one's own")
@@ -116,8 +128,8 @@ class SynthesisConfig(BaseModel):
 
     @model_validator(mode="after")
     def _steering_options_only_when_steered(self) -> "SynthesisConfig":
-        if not self.steered and self.lam is not None:
-            raise ValueError(f"lam={self.lam} has no effect on unsteered rollouts (mode='none'): leave lam unset")
+        if not self.uses_latents and self.lam is not None:
+            raise ValueError(f"lam={self.lam} has no effect with mode={self.mode!r}, which steers no latents: leave lam unset")
         if not self.steered and self.probe_unsteered:
             raise ValueError("probe_unsteered compares steering with mode 'none'; with mode='none' there is nothing "
                              "to compare: use mode 'add' or 'replace', or drop probe_unsteered")
@@ -125,15 +137,33 @@ class SynthesisConfig(BaseModel):
 
     @property
     def steered(self) -> bool:
-        """Whether rollouts add a latent delta (and so need the base tasks' latents and a λ)."""
+        """Whether rollouts are steered at all (anything but the plain composed instruction)."""
         return self.mode != "none"
+
+    @property
+    def uses_latents(self) -> bool:
+        """Whether rollouts add a latent delta (and so need the base tasks' latents and a λ)."""
+        return self.mode in ("add", "replace")
 
     def steering_key(self) -> str:
         """What, besides the checkpoint and λ, makes two steered attempts different (part of the uid)."""
         if not self.steered:
             return f"{self.driver}:none"
+        if self.mode == "relabel":
+            return f"{self.driver}:relabel:lift={self.relabel_lift_m:g}"
         layers = "1.." if self.layers is None else ",".join(map(str, self.layers))
         return f"{self.driver}:{self.mode}:scale={self.scale:g}:layers={layers}"
+
+
+class RelabelNames(BaseModel):
+    """Mode relabel: the composed task's moved object and the names A's and B's scenes give their moved objects
+    (recorder names, actvla.sim.naming), so A's and B's skills see the composed object as their own."""
+
+    model_config = ConfigDict(frozen=True)
+
+    obj: str = Field(description="the object the composed task moves, as its scene names it")
+    a_obj: str = Field(description="the object A's task moves, as A's scene names it")
+    b_obj: str = Field(description="the object B's task moves, as B's scene names it")
 
 
 class CompositionPlan(BaseModel):
@@ -154,6 +184,7 @@ class CompositionPlan(BaseModel):
     latent_b_path: str = ""
     declared_lam: int | None
     target: int = Field(gt=0)
+    relabel: RelabelNames | None = Field(None, description="mode relabel: the instance names it swaps")
 
 
 class ShardJob(BaseModel):
@@ -217,7 +248,7 @@ class CompositionOutcome(BaseModel):
     ood_suite: str
     instruction: str
     lam: int = Field(description="0 for unsteered rollouts")
-    lam_source: Literal["declared", "config", "search", "unsteered"]
+    lam_source: Literal["declared", "config", "search", "unsteered", "relabel"]
     steering: str = Field(description="steering key the main attempts ran with (…:none: the plain policy won the search)")
     probes: tuple[LambdaProbe, ...] = ()
     target: int
@@ -232,10 +263,12 @@ class CompositionOutcome(BaseModel):
 
     @property
     def lam_label(self) -> str:
-        """λ and where it came from; 'unsteered' where the plain policy rolled out."""
-        if not self.steering.endswith(":none"):
-            return f"{self.lam} ({self.lam_source})"
-        return "unsteered" if self.lam_source == "unsteered" else f"unsteered ({self.lam_source})"
+        """λ and where it came from; 'unsteered' where the plain policy rolled out, 'relabel' where the relabeled one did."""
+        for kind in ("none", "relabel"):
+            if f":{kind}" in self.steering:
+                name = "unsteered" if kind == "none" else kind
+                return name if self.lam_source in ("unsteered", "relabel") else f"{name} ({self.lam_source})"
+        return f"{self.lam} ({self.lam_source})"
 
 
 class SynthesisReport(BaseModel):

@@ -15,8 +15,9 @@ from schemas.synthesis import ChainRetraining, SynthesisReport
 @task(name="retrained-checkpoint", cache_policy=NO_CACHE)  # the checkpoints and the manifest are the cache
 def retrained_checkpoint(
     workspace: Path, start: CheckpointRecord, synthesis: SynthesisReport, ood_suites: list[str], steered: list[str],
-    cfg: TrainConfig,
+    cfg: TrainConfig, steerings: list[str],
 ) -> ChainRetraining:
-    """Retrain `start` on its datasets plus the rollouts the `steered` checkpoints accepted (or find it trained)."""
+    """Retrain `start` on its datasets plus the rollouts the `steered` checkpoints accepted under `steerings`
+    (every steering when empty), or find it trained."""
     return retrain_chain(workspace, start, ood_suites, steered, synthesis, progress=False,
-                         allow_imbalance=cfg.allow_imbalance)
+                         allow_imbalance=cfg.allow_imbalance, steerings=steerings)

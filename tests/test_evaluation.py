@@ -167,15 +167,25 @@ def test_steering_is_part_of_the_key(workspace, checkpoint, tmp_path):
     switch = evaluate(*args, SteeringSpec(method="prompt_switch", switch_query=1), workers=1, progress=False)
     steered = evaluate(*args, SteeringSpec(method="latents", latents_file=tmp_path / "latents.pt", scale=4.0),
                        workers=1, progress=False)
-    rows = [r.evaluations[0] for r in (plain, switch, steered)]
-    assert [r.steering for r in rows] == [None, "prompt_switch(q=1)", "latents(add, scale=4, layers=1.., lam=λ, file=latents.pt)"]
-    assert [r.steering_lam for r in rows] == [None, 24, 24]  # from the reference pairs.csv next to the BDDL directory
-    assert len({r.evaluation_id for r in rows}) == 3 and not any(r.reused for r in rows)
-    assert len(manifest_table(workspace).splitlines()) == 2 + 3  # header, rule, one row per steering
-    plain_actions, steered_actions = (
-        load_trajectory(next((r.run_dir / "trajectories").glob("*.npz")))[1].actions for r in (plain, steered)
+    relabeled = evaluate(*args, SteeringSpec(method="relabel"), workers=1, progress=False)
+    rows = [r.evaluations[0] for r in (plain, switch, steered, relabeled)]
+    assert [r.steering for r in rows] == [None, "prompt_switch(q=1)", "latents(add, scale=4, layers=1.., lam=λ, file=latents.pt)",
+                                          "relabel(lift=0.05)"]
+    assert [r.steering_lam for r in rows] == [None, 24, 24, 0]  # from the reference pairs.csv next to the BDDL directory
+    assert len({r.evaluation_id for r in rows}) == 4 and not any(r.reused for r in rows)
+    assert len(manifest_table(workspace).splitlines()) == 2 + 4  # header, rule, one row per steering
+    plain_actions, steered_actions, relabeled_actions = (
+        load_trajectory(next((r.run_dir / "trajectories").glob("*.npz")))[1].actions for r in (plain, steered, relabeled)
     )
     assert not np.allclose(plain_actions, steered_actions)
+    task = load_suite(str(OOD_DIR)).task(OOD_TASK)
+    with LiberoEnv(task) as env:  # nothing lifts in 4 steps: relabeled = the policy prompted with A's instruction
+        episode, init = rows[3].episode_results[0], load_init_states(task)
+        obs, _ = env.reset(seed=episode.env_seed, init_state=None if episode.init_state_id < 0 else init[episode.init_state_id])
+        prompted_a = PolicyController(policy, TASK_A)
+        prompted_a.reset(env, obs)
+        first = prompted_a.act(obs)
+    np.testing.assert_allclose(relabeled_actions[0], first, atol=1e-5)
 
 
 @needs_reference
@@ -217,6 +227,14 @@ def test_bad_input_is_refused_before_any_work(workspace, checkpoint, tmp_path):
     with pytest.raises(FileNotFoundError, match="latents file"):
         evaluate(workspace, checkpoint, [str(OOD_DIR)], [OOD_TASK], ONE,
                  SteeringSpec(method="latents", latents_file=tmp_path / "none.pt"), workers=1)
+    unsuited = tmp_path / "unsuited" / "libero_goal_ood"  # a pairs.csv without the base tasks' suites
+    unsuited.mkdir(parents=True)
+    shutil.copy(OOD_DIR / "put_the_cream_cheese_on_the_plate.bddl", unsuited)
+    (unsuited.parent / "pairs.csv").write_text(
+        f"suite,instruction,task_a_instruction,task_b_instruction,lambda_policy_queries\n"
+        f"libero_goal_ood,{OOD_TASK},{TASK_A},{TASK_B},24\n")
+    with pytest.raises(ValueError, match="add task_a_suite and task_b_suite columns"):
+        evaluate(workspace, checkpoint, [str(unsuited)], [OOD_TASK], ONE, SteeringSpec(method="relabel"), workers=1)
     assert not evaluations_dir(workspace).exists()
     if (workspace / "manifest.duckdb").exists():
         with open_manifest(workspace) as m:

@@ -23,7 +23,7 @@ import pytest
 from actvla.latents import composition_base_tasks, extract_latents, latents_for
 from actvla.manifest.compositions import upsert_compositions
 from actvla.manifest.db import open_manifest
-from actvla.manifest.synthesis import accepted_in_dataset, composition_yields
+from actvla.manifest.synthesis import accepted_in_dataset, accepted_rollouts_of, composition_yields
 from actvla.originals import run_originals
 from actvla.policy.checkpoint import load_policy, read_record
 from actvla.policy.controller import PolicyController
@@ -39,13 +39,15 @@ from actvla.synthesis.iterate import (
 from actvla.synthesis.lam import best_probe, probe_candidates, searched_source
 from actvla.synthesis.lockstep import ScriptedBatch, Start, SteeredPolicyBatch, lockstep_rollouts
 from actvla.synthesis.plan import plan_compositions
+from actvla.synthesis.relabel import RelabeledPolicyBatch, relabel_names, swapped
+from actvla.recording.features import scene_instances
 from actvla.synthesis.run import next_round_size
 from actvla.synthesis.worker import run_shard, staging_root
 from actvla.trajectories import load_trajectory
 from schemas.compose import Composition, CompositionSource, CompositionVerdict, TaskRef
 from schemas.config import OriginalsConfig
 from schemas.recording import RecordingConfig
-from schemas.synthesis import CompositionPlan, LambdaProbe, LatentConfig, ShardJob, SynthesisConfig
+from schemas.synthesis import CompositionPlan, LambdaProbe, LatentConfig, RelabelNames, ShardJob, SynthesisConfig
 from reference_data import REFERENCE_OOD, needs_reference
 
 REPO = Path(__file__).resolve().parent.parent
@@ -263,7 +265,7 @@ def test_smoke_policy_fills_the_budget_and_searches_lambda(ws):
 @needs_reference
 def test_unsteered_rollouts_read_no_latents_and_are_the_plain_policys(ws):
     """mode 'none': the checkpoint on the composed instruction alone, through the same workers and filter."""
-    with pytest.raises(pydantic.ValidationError, match="no effect on unsteered rollouts"):
+    with pytest.raises(pydantic.ValidationError, match="no effect with mode='none'"):
         SynthesisConfig(mode="none", lam=4)
     with open_manifest(ws) as m, m.transaction() as con:
         con.execute("DELETE FROM latents")  # only steering needs them
@@ -299,6 +301,110 @@ def test_unsteered_rollouts_read_no_latents_and_are_the_plain_policys(ws):
     assert sql(ws, """SELECT s.ood_suite, s.attempt, s.seed, s.lam, s.steering, s.latent_a, s.latent_b, e.verdict
                       FROM synthetic_episodes s JOIN episodes e USING (episode_uid) ORDER BY 1, 2""") == [
         (suite, k, k, 0, "policy:none", "", "", "over_budget") for suite in ("libero_goal_ood", "search_ood") for k in (0, 1)]
+
+
+class PromptSpy:
+    """The real policy, noting the prompt and instance names of every forward."""
+
+    def __init__(self, policy):
+        self.policy, self.calls = policy, []
+
+    def __getattr__(self, name):
+        return getattr(self.policy, name)
+
+    def predict_chunk(self, batch):
+        self.calls.append((batch["task"], list(batch["instances"])))
+        return self.policy.predict_chunk(batch)
+
+
+@needs_reference
+def test_relabeled_batch_prompts_a_until_the_object_is_lifted_then_b_with_the_object_renamed(base):
+    policy = PromptSpy(load_policy(checkpoint_of(base)))
+    task = load_suite(str(base / "compositions" / "libero_goal_ood")).task(OOD_TASK)
+    names = RelabelNames(obj="cream_cheese_1", a_obj="cream_cheese_1", b_obj="akita_black_bowl_1")
+    batch = RelabeledPolicyBatch(policy, names, TASK_A, TASK_B, lift_m=0.03)
+    with LiberoEnv(task) as env:
+        obs, _ = env.reset(0)
+        batch.begin(1)
+        batch.reset(0, env, obs)
+        for _ in range(policy.n_execute):  # one query's worth of actions: the cheese rests where it settled
+            batch.act([0], lambda i: obs)
+        sim = env.inner.sim
+        qpos = sim.data.get_joint_qpos("cream_cheese_1_joint0").copy()
+        qpos[2] += 0.05  # held 5 cm up: the next query is B's
+        sim.data.set_joint_qpos("cream_cheese_1_joint0", qpos)
+        sim.forward()
+        lifted = env.observe()
+        batch.act([0], lambda i: lifted)
+    scene = sorted(scene_instances(task))
+    assert policy.calls[0] == ([TASK_A], scene)  # the composed object is A's own object here: no rename
+    assert policy.calls[1] == ([TASK_B], swapped(scene, "cream_cheese_1", "akita_black_bowl_1"))
+    assert batch.in_b == [True]
+    with pytest.raises(ValueError, match="the scene has no 'butter_1'"):
+        other = RelabeledPolicyBatch(policy, names.model_copy(update={"obj": "butter_1"}), TASK_A, TASK_B, 0.03)
+        other.begin(1)
+        with LiberoEnv(task) as env:
+            other.reset(0, env, env.reset(0)[0])
+
+
+def test_relabel_names_are_the_objects_the_bddl_goals_move():
+    goal = load_suite("libero_goal")
+    names = relabel_names(REFERENCE_OOD / "libero_spatial_ood" / "put_the_milk_on_the_plate.bddl",
+                          goal.task("put the wine bottle on top of the cabinet").bddl_path,
+                          load_suite("libero_spatial").task(
+                              "pick up the black bowl on the ramekin and place it on the plate").bddl_path)
+    # the reference scene calls its milk orange_juice_1; the policy knows it by its category (actvla.sim.naming)
+    assert names == RelabelNames(obj="milk_1", a_obj="wine_bottle_1", b_obj="akita_black_bowl_1")
+    assert swapped(["a", "b", "c"], "a", "c") == ["c", "b", "a"]
+    assert swapped(["a", "b"], "a", "z") == ["z", "b"]
+    with pytest.raises(ValueError, match="single pick-and-place goal"):
+        relabel_names(goal.task("open the middle drawer of the cabinet").bddl_path, OOD_BDDL, OOD_BDDL)
+
+
+@needs_reference
+def test_relabeled_rollouts_read_no_latents_and_keep_apart_from_other_chains(ws):
+    """mode 'relabel': no latents, no λ; the attempts record the composed instruction and their steering key,
+    and a chain scoped to another steering does not count them."""
+    with pytest.raises(pydantic.ValidationError, match="no effect with mode='relabel'"):
+        SynthesisConfig(mode="relabel", lam=4)
+    with open_manifest(ws) as m, m.transaction() as con:
+        con.execute("DELETE FROM latents")
+    shutil.rmtree(ws / "latents")
+    checkpoint = checkpoint_of(ws)
+    sha = read_record(checkpoint).sha256
+    cfg = SynthesisConfig(mode="relabel", max_attempts=2, step_budget=7, target_per_composition=1, workers=1,
+                          envs_per_worker=2, recording=STATE_ONLY)
+    (plan,) = plan_compositions(ws, sha, ["libero_goal_ood"], cfg, None)
+    assert (plan.latent_a, plan.relabel) == ("", RelabelNames(obj="cream_cheese_1", a_obj="cream_cheese_1",
+                                                              b_obj="akita_black_bowl_1"))
+    job = ShardJob(workspace=ws, checkpoint_dir=checkpoint, checkpoint_sha256=sha, plan=plan, lam=0, phase="main",
+                   attempts=(1,), worker="relabel-k1", cfg=cfg)
+    (staged_file,) = run_shard(job).paths
+    _, traj, extra = load_trajectory(staged_file)
+    env = LiberoEnv(load_suite(str(ws / "compositions" / "libero_goal_ood")).task(OOD_TASK))
+    try:  # nothing is lifted in 7 steps: the attempt is the plain policy prompted with A's instruction
+        plain_a = rollout(env, PolicyController(load_policy(checkpoint), TASK_A), seed=1, init_state=None,
+                          init_state_id=-1, step_budget=7)
+    finally:
+        env.close()
+    np.testing.assert_allclose(traj.actions, plain_a.actions, atol=1e-5)
+    assert (traj.task, extra["steering"], extra["lam"], extra["latent_a"]) == (OOD_TASK, "policy:relabel:lift=0.05",
+                                                                               0, "")
+    report = synthesize(ws, checkpoint, ["libero_goal_ood"], cfg, progress=False)  # records k = 1, rolls out k = 0
+    (c,) = report.compositions
+    assert (c.lam, c.lam_source, c.lam_label, c.steering, c.attempts, c.new_attempts) == (
+        0, "relabel", "relabel", "policy:relabel:lift=0.05", 2, 1)
+
+    # scripted episodes of the same checkpoint are accepted; a relabel chain's scope does not count them
+    synthesize(ws, checkpoint, ["libero_goal_ood"], SynthesisConfig(mode="none", max_attempts=2,
+                                                                    target_per_composition=1, **SCRIPTED), progress=False)
+    with open_manifest(ws, read_only=True) as m:
+        counts = [accepted_in_dataset(m, "cmp-libero_goal_ood", chain_scope(ws, read_record(checkpoint),
+                                                                             ["libero_goal_ood"], [sha], how))
+                  for how in ((), ("policy:relabel:lift=0.05",), ("scripted:none",))]
+        chains = [len(accepted_rollouts_of(m, ["libero_goal_ood"], [sha], how)) for how in ((), (cfg.steering_key(),))]
+    assert counts[0] == counts[2] >= 1 and counts[1] == 0
+    assert chains == [counts[0], 0]
 
 
 @needs_reference

@@ -15,7 +15,11 @@ from actvla.manifest.compositions import read_compositions
 from actvla.manifest.db import Manifest
 from actvla.policy.controller import PolicyController
 from actvla.policy.steering import TextSteering
+from actvla.sim.suites import load_suite
+from actvla.synthesis.relabel import RelabeledController, relabel_names
+from schemas.compose import TaskRef
 from schemas.evaluation import SteeringSpec, TaskSteering
+from schemas.synthesis import RelabelNames
 from schemas.suite import SuiteSpec, TaskSpec
 
 PAIRS_FILE = "pairs.csv"
@@ -38,21 +42,35 @@ def resolve_steering(
     for t in tasks:
         a, b, lam = known[t.instruction]
         lam = spec.lam if spec.lam is not None else lam
+        if spec.method == "relabel":
+            out[t.instruction] = TaskSteering(task=t.instruction, base_a=a.instruction, base_b=b.instruction, lam=0,
+                                              relabel=_relabel_names(t, a, b, suite))
+            continue
         if lam is None:
             raise ValueError(f"the composition {t.instruction!r} of suite {suite.name!r} has no λ; pass SteeringSpec(lam=...)")
-        out[t.instruction] = TaskSteering(task=t.instruction, base_a=a, base_b=b, lam=lam)
+        out[t.instruction] = TaskSteering(task=t.instruction, base_a=a.instruction, base_b=b.instruction, lam=lam)
     return out
 
 
-def _pairs_from_compositions(manifest: Manifest, suite_name: str) -> dict[str, tuple[str, str, int | None]]:
+def _relabel_names(task: TaskSpec, a: TaskRef, b: TaskRef, suite: SuiteSpec) -> RelabelNames:
+    if not (a.suite and b.suite):
+        raise ValueError(
+            f"relabel steering reads the goals of {task.instruction!r}'s base tasks, but suite {suite.name!r} does not "
+            f"say which suites they are from: add task_a_suite and task_b_suite columns to its {PAIRS_FILE}, or "
+            "run `actvla compose` for it"
+        )
+    return relabel_names(task.bddl_path, *(load_suite(t.suite).task(t.instruction).bddl_path for t in (a, b)))
+
+
+def _pairs_from_compositions(manifest: Manifest, suite_name: str) -> dict[str, tuple[TaskRef, TaskRef, int | None]]:
     return {
-        c.instruction: (c.base_a.instruction, c.base_b.instruction, c.lambda_policy_queries)
+        c.instruction: (c.base_a, c.base_b, c.lambda_policy_queries)
         for c in read_compositions(manifest, ood_suite=suite_name, valid_only=True)
         if c.instruction
     }
 
 
-def _pairs_from_csv(suite: SuiteSpec) -> dict[str, tuple[str, str, int | None]]:
+def _pairs_from_csv(suite: SuiteSpec) -> dict[str, tuple[TaskRef, TaskRef, int | None]]:
     if suite.kind != "bddl_dir":
         return {}
     path = Path(suite.source).parent / PAIRS_FILE
@@ -62,7 +80,8 @@ def _pairs_from_csv(suite: SuiteSpec) -> dict[str, tuple[str, str, int | None]]:
         rows = [r for r in csv.DictReader(fh) if r.get("suite", suite.name) == suite.name]
     return {
         " ".join(r["instruction"].split()).lower(): (
-            r["task_a_instruction"].strip().lower(), r["task_b_instruction"].strip().lower(),
+            TaskRef(suite=(r.get("task_a_suite") or "").strip(), instruction=r["task_a_instruction"].strip().lower()),
+            TaskRef(suite=(r.get("task_b_suite") or "").strip(), instruction=r["task_b_instruction"].strip().lower()),
             int(r["lambda_policy_queries"]) if r.get("lambda_policy_queries") else None,
         )
         for r in rows
@@ -96,8 +115,8 @@ def load_latents(spec: SteeringSpec, needed: set[str], n_layers: int) -> dict[st
 
 
 def make_controller(policy, instruction: str, spec: SteeringSpec | None, steer: TaskSteering | None,
-                    latents: dict[str, torch.Tensor] | None, n_execute: int | None = None) -> PolicyController:
-    """The rollout controller of one task: plain, text-latent steered, or prompt-switched."""
+                    latents: dict[str, torch.Tensor] | None, n_execute: int | None = None):
+    """The rollout controller of one task: plain, text-latent steered, prompt-switched or relabeled."""
     if spec is None:
         return PolicyController(policy, instruction, n_execute=n_execute)
     if steer is None:
@@ -105,6 +124,8 @@ def make_controller(policy, instruction: str, spec: SteeringSpec | None, steer: 
     if spec.method == "prompt_switch":
         q = spec.switch_query if spec.switch_query is not None else steer.lam
         return PolicyController(policy, steer.base_a, n_execute=n_execute, switch=(q, steer.base_b))
+    if spec.method == "relabel":
+        return RelabeledController(policy, steer.relabel, steer.base_a, steer.base_b, spec.relabel_lift_m, n_execute)
     t_a, t_b = latents[steer.base_a], latents[steer.base_b]
     text = TextSteering(t_a, t_b, lam=steer.lam, layers=spec.layers, mode=spec.mode, scale=spec.scale)
     return PolicyController(policy, instruction, n_execute=n_execute, steering=text)

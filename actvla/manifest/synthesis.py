@@ -113,15 +113,18 @@ def accepted_in_dataset(manifest: Manifest, composition_id: str, scope: TargetSc
     """Accepted synthetic episodes of one composition, the count parity is measured on: whichever
     checkpoint and steering made them (what its dataset holds), or only those of `scope` (one chain's)."""
     rows = manifest.fetchall(
-        """SELECT s.checkpoint_sha256, e.dataset_root, e.dataset_episode_index
+        """SELECT s.checkpoint_sha256, s.steering, e.dataset_root, e.dataset_episode_index
            FROM synthetic_episodes s JOIN episodes e USING (episode_uid)
            WHERE s.composition_id = ? AND e.verdict = 'accepted'""",
         [composition_id],
     )
     if scope is None:
         return len(rows)
-    steered, held = set(scope.checkpoints), set(scope.episodes)
-    return sum(sha in steered or (str(root), int(index)) in held for sha, root, index in rows)
+    steered, held, how = set(scope.checkpoints), set(scope.episodes), set(scope.steerings)
+    return sum(
+        (sha in steered and (not how or steering in how)) or (str(root), int(index)) in held
+        for sha, steering, root, index in rows
+    )
 
 
 def rejected_reasons(
@@ -194,15 +197,17 @@ def synthetic_share(manifest: Manifest, ood_suite: str, base_suite: str, taken: 
 
 
 def accepted_rollouts_of(
-    manifest: Manifest, ood_suites: Sequence[str], checkpoint_sha256s: Sequence[str]
+    manifest: Manifest, ood_suites: Sequence[str], checkpoint_sha256s: Sequence[str], steerings: Sequence[str] = ()
 ) -> list[tuple[str, str, int]]:
     """(composition id, dataset root (workspace-relative), episode index) of the OOD suites' accepted
-    rollouts of these checkpoints, steered or not: one chain of iterations' synthetic data, nobody else's."""
+    rollouts of these checkpoints under these steering keys (() = any): one chain of iterations' synthetic
+    data, nobody else's."""
     rows = manifest.fetchall(
         """SELECT s.composition_id, e.dataset_root, e.dataset_episode_index
            FROM synthetic_episodes s JOIN episodes e USING (episode_uid)
            WHERE e.verdict = 'accepted' AND list_contains(?, s.ood_suite) AND list_contains(?, s.checkpoint_sha256)
+             AND (len(?) = 0 OR list_contains(?, s.steering))
            ORDER BY 2, 3""",
-        [list(ood_suites), list(checkpoint_sha256s)],
+        [list(ood_suites), list(checkpoint_sha256s), list(steerings), list(steerings)],
     )
     return [(str(c), str(root), int(index)) for c, root, index in rows]

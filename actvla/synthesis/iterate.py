@@ -7,7 +7,8 @@ iteration is: latents of its checkpoint, `synthesize` up to parity (the target c
 chain's accepted episodes: its start's and iterations 1..i's, not another chain's in the same
 dataset; the budget counts this checkpoint's attempts, from starts no earlier iteration used),
 then the starting checkpoint's recipe and seed retrained on its datasets plus the rollouts accepted
-from the checkpoints this chain steered so far (iterations 1..i, nobody else's). Iterations stop
+from the checkpoints this chain steered so far (iterations 1..i, nobody else's; with its steering: a
+relabel chain and a text-latent chain from one start keep apart). Iterations stop
 at parity, after one that accepts nothing, or when they run out. With mode 'none' the passes roll
 out unsteered (self-training through the filter alone: the ablation of steering). A rerun from the same
 checkpoint replays the chain: each iteration finds its attempts recorded and its retraining
@@ -25,6 +26,7 @@ from actvla.manifest.db import open_manifest
 from actvla.manifest.synthesis import accepted_rollouts_of
 from actvla.policy.checkpoint import read_record
 from actvla.policy.train import train
+from actvla.synthesis.lam import steerings
 from actvla.synthesis.run import synthesize
 from actvla.synthesis.worker import ORIGIN
 from actvla.workspace import dataset_root
@@ -52,11 +54,11 @@ def synthesize_iterations(
         record = read_record(current)
         steered.append(record.sha256)
         if progress:
-            what = "steering" if cfg.steered else "rolling out (unsteered)"
+            what = "steering" if cfg.uses_latents else f"rolling out ({cfg.mode if cfg.steered else 'unsteered'})"
             print(f"iteration {i} of {iterations}: {what} checkpoint {record.checkpoint_id}", flush=True)
-        if cfg.steered:
+        if cfg.uses_latents:
             extract_latents(workspace, current, composition_base_tasks(workspace, ood_suites, tasks), latents)
-        scope = chain_scope(workspace, start, ood_suites, steered)
+        scope = chain_scope(workspace, start, ood_suites, steered, steerings(cfg))
         report = synthesize(workspace, current, ood_suites, iteration_config(cfg, i, scope), tasks=tasks,
                             progress=progress)
         if progress:
@@ -65,7 +67,7 @@ def synthesize_iterations(
             done.append(SynthesisIteration(iteration=i, checkpoint_id=record.checkpoint_id, synthesis=report, retrained=None))
             return IterationsReport(iterations=tuple(done), stopped="no_yield", final_checkpoint=str(current))
         retraining = retrain_chain(workspace, start, ood_suites, steered, report, progress=progress,
-                                   num_threads=train_threads)
+                                   num_threads=train_threads, steerings=steerings(cfg))
         if retraining.recorded and progress:
             print(f"iteration {i}: its retraining is recorded, {retraining.checkpoint.checkpoint_id}", flush=True)
         done.append(SynthesisIteration(iteration=i, checkpoint_id=record.checkpoint_id, synthesis=report,
@@ -86,9 +88,13 @@ def iteration_config(cfg: SynthesisConfig, iteration: int, scope: TargetScope | 
     return cfg.model_copy(update={"seed": cfg.seed + (iteration - 1) * cfg.max_attempts, "target_scope": scope})
 
 
-def chain_scope(workspace: Path, start: CheckpointRecord, ood_suites: Sequence[str], steered: Sequence[str]) -> TargetScope:
+def chain_scope(
+    workspace: Path, start: CheckpointRecord, ood_suites: Sequence[str], steered: Sequence[str],
+    how: Sequence[str] = (),
+) -> TargetScope:
     """What a chain's targets count: the rollouts accepted from the checkpoints it steered (`steered`,
-    sha256s of iterations 1..i) and the synthetic episodes of `ood_suites` its start was trained on.
+    sha256s of iterations 1..i) with its steering keys (`how`, `actvla.synthesis.lam.steerings`; () = any)
+    and the synthetic episodes of `ood_suites` its start was trained on.
 
     Not the whole synthetic dataset: another chain in the workspace (another start, another recipe)
     records into it too, and its rollouts neither train this chain's retraining nor stop its synthesis;
@@ -99,20 +105,22 @@ def chain_scope(workspace: Path, start: CheckpointRecord, ood_suites: Sequence[s
         (Path(d.root).resolve().relative_to(workspace).as_posix(), index)
         for d in start.datasets if Path(d.root).resolve() in synthetic for index in d.episodes
     )
-    return TargetScope(checkpoints=tuple(steered), episodes=held)
+    return TargetScope(checkpoints=tuple(steered), steerings=tuple(how), episodes=held)
 
 
 def retrain_chain(
     workspace: Path, start: CheckpointRecord, ood_suites: Sequence[str], steered: Sequence[str],
     synthesis: SynthesisReport, *, progress: bool = True, num_threads: int = 1, allow_imbalance: bool = False,
+    steerings: Sequence[str] = (),
 ) -> ChainRetraining:
     """`start`'s recipe and seed on its datasets plus the OOD suites' rollouts accepted from the `steered`
-    checkpoints (sha256s: this chain's, nobody else's), or that retraining found when a rerun trained it.
+    checkpoints under the chain's `steerings` (sha256s and keys: this chain's, nobody else's; () = any
+    steering), or that retraining found when a rerun trained it.
 
     `synthesis`: the pass just run, with the chain's scope (`iteration_config`), so its `at_target`
     says whether the chain is at parity."""
     with open_manifest(workspace) as m:
-        chain = accepted_rollouts_of(m, ood_suites, steered)
+        chain = accepted_rollouts_of(m, ood_suites, steered, steerings)
     data, episodes = iteration_data(workspace, start, chain)
     found = recorded_retraining(workspace, start, ood_suites, episodes)
     checkpoint = found or train(workspace, data, recipe_of(start), start.seed, progress=progress,

@@ -1,5 +1,5 @@
 """λ per composition: the config's, else the declared one, else the best-yield probe (beyond the paper);
-0 for unsteered rollouts (mode 'none'), which have no schedule to search.
+0 for unsteered and relabeled rollouts (modes 'none', 'relabel'), which have no schedule to search.
 
 Each candidate is probed with the first `probe_attempts` attempts of its own attempt sequence
 (same seeds for every candidate, so the yields are paired); the search keeps the highest yield,
@@ -15,7 +15,7 @@ from typing import Literal, NamedTuple
 
 from schemas.synthesis import CompositionPlan, LambdaProbe, SynthesisConfig
 
-LamSource = Literal["declared", "config", "search", "unsteered"]
+LamSource = Literal["declared", "config", "search", "unsteered", "relabel"]
 
 
 class Candidate(NamedTuple):
@@ -31,8 +31,8 @@ class Candidate(NamedTuple):
 
 def fixed_lambda(plan: CompositionPlan, cfg: SynthesisConfig) -> tuple[int, LamSource] | None:
     """The λ that needs no search, or None."""
-    if not cfg.steered:
-        return 0, "unsteered"
+    if not cfg.uses_latents:
+        return 0, "relabel" if cfg.steered else "unsteered"
     if cfg.lam is not None:
         return cfg.lam, "config"
     if plan.declared_lam is not None:

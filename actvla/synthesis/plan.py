@@ -4,7 +4,7 @@ A composition's base tasks A/B, its declared λ and its id come from the `compos
 table (the compose stage's output, the source evaluation's steering resolver reads first);
 T_A and T_B from the `latents` table of the checkpoint. Refused up front: an OOD suite
 without valid compositions, a base task without accepted original demonstrations, a base
-task without latents (or with latents of another shape; unsteered rollouts read none), a
+task without latents (or with latents of another shape; unsteered and relabeled rollouts read none), a
 declared λ ≤ 0, a recording config whose camera features differ from the originals'.
 """
 from __future__ import annotations
@@ -19,10 +19,12 @@ from actvla.manifest.compositions import read_compositions
 from actvla.manifest.db import Manifest, open_manifest
 from actvla.manifest.episodes import ORIGINAL_ORIGINS, default_base_suite
 from actvla.recording.features import IMAGE_KEYS, dataset_features
+from actvla.sim.suites import load_suite
+from actvla.synthesis.relabel import relabel_names
 from actvla.workspace import compositions_dir, dataset_root
 from schemas.compose import Composition
 from schemas.recording import RecordingConfig
-from schemas.synthesis import CompositionPlan, SynthesisConfig
+from schemas.synthesis import CompositionPlan, RelabelNames, SynthesisConfig
 
 _ORIGINALS = [o.value for o in ORIGINAL_ORIGINS]
 
@@ -68,7 +70,9 @@ def plan_compositions(
                             f"`actvla originals --suite {base.suite} --task '{base.instruction}'` first"
                         )
                 drafts.append((c, target))
-    if not cfg.steered:
+    if cfg.mode == "relabel":
+        return [_plan(c, target, None, relabel=_relabel_names(workspace, c)) for c, target in drafts]
+    if not cfg.uses_latents:
         return [_plan(c, target, None) for c, target in drafts]
     bases = [x for c, _ in drafts for x in (c.base_a.instruction, c.base_b.instruction)]
     latents = latents_for(workspace, checkpoint_sha256, bases)
@@ -82,7 +86,14 @@ def plan_compositions(
     return [_plan(c, target, latents) for c, target in drafts]
 
 
-def _plan(c: Composition, target: int, latents: dict | None) -> CompositionPlan:
+def _relabel_names(workspace: Path, c: Composition) -> RelabelNames:
+    """Mode relabel: the objects the composed task and its base tasks move, from their BDDL files."""
+    composed = load_suite(str(compositions_dir(workspace, c.ood_suite).resolve())).task(c.instruction).bddl_path
+    a, b = (load_suite(t.suite).task(t.instruction).bddl_path for t in (c.base_a, c.base_b))
+    return relabel_names(composed, a, b)
+
+
+def _plan(c: Composition, target: int, latents: dict | None, relabel: RelabelNames | None = None) -> CompositionPlan:
     """The plan of composition `c`; `latents`: {base instruction: (LatentRecord, tensor)}, None when unsteered."""
     steering = {} if latents is None else dict(
         latent_a=latents[c.base_a.instruction][0].latent_id, latent_b=latents[c.base_b.instruction][0].latent_id,
@@ -91,7 +102,7 @@ def _plan(c: Composition, target: int, latents: dict | None) -> CompositionPlan:
     return CompositionPlan(
         composition_id=c.composition_id, ood_suite=c.ood_suite, instruction=c.instruction,
         base_a_suite=c.base_a.suite, base_a=c.base_a.instruction, base_b_suite=c.base_b.suite,
-        base_b=c.base_b.instruction, declared_lam=c.lambda_policy_queries, target=target, **steering,
+        base_b=c.base_b.instruction, declared_lam=c.lambda_policy_queries, target=target, relabel=relabel, **steering,
     )
 
 

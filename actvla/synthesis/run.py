@@ -228,7 +228,7 @@ class _Run:
             have = recorded_attempts(m, plan.composition_id, self.sha, c.steering, c.lam)
         ks = list(_missing(have, n, limit))
         size = self.cfg.envs_per_worker
-        name = "none" if not c.cfg.steered else f"lam{c.lam}"
+        name = c.cfg.mode if not c.cfg.uses_latents else f"lam{c.lam}"
         return [
             ShardJob(workspace=self.workspace, checkpoint_dir=self.checkpoint_dir, checkpoint_sha256=self.sha, plan=plan,
                      lam=c.lam, phase=phase, attempts=tuple(ks[i:i + size]), cfg=c.cfg,

@@ -23,6 +23,7 @@ from actvla.policy.steering import TextSteering
 from actvla.sim.env import LiberoEnv
 from actvla.sim.suites import load_init_states, load_suite
 from actvla.synthesis.lockstep import BatchController, ScriptedBatch, Start, SteeredPolicyBatch, lockstep_rollouts
+from actvla.synthesis.relabel import RelabeledPolicyBatch
 from actvla.trajectories import episode_uid, save_trajectory
 from actvla.workspace import compositions_dir, runs_dir
 from schemas.episode import Origin
@@ -155,6 +156,8 @@ def _controller(job: ShardJob, task: TaskSpec) -> BatchController:
     if cfg.driver == "scripted":
         return ScriptedBatch()
     policy = _CACHE.policy_of(job.checkpoint_dir)
+    if cfg.mode == "relabel":
+        return RelabeledPolicyBatch(policy, job.plan.relabel, job.plan.base_a, job.plan.base_b, cfg.relabel_lift_m)
     if not cfg.steered:
         return SteeredPolicyBatch(policy, task.instruction, None)
     t_a = read_latent_file(job.workspace / job.plan.latent_a_path)[1]
