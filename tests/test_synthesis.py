@@ -262,18 +262,24 @@ def test_smoke_policy_fills_the_budget_and_searches_lambda(ws):
     assert "1 of 1 compositions made no attempt" in again.as_table() and "raise max_attempts" in again.as_table()
 
 
+def without_latents(ws: Path, mode: str) -> tuple[Path, str, SynthesisConfig]:
+    """Deletes the workspace's latents (only text-latent steering reads them); its checkpoint, sha256 and a
+    2-attempt, 7-step config of `mode`, after checking that `mode` refuses a λ."""
+    with pytest.raises(pydantic.ValidationError, match=f"no effect with mode='{mode}'"):
+        SynthesisConfig(mode=mode, lam=4)
+    with open_manifest(ws) as m, m.transaction() as con:
+        con.execute("DELETE FROM latents")
+    shutil.rmtree(ws / "latents")
+    checkpoint = checkpoint_of(ws)
+    cfg = SynthesisConfig(mode=mode, max_attempts=2, step_budget=7, target_per_composition=1, workers=1,
+                          envs_per_worker=2, recording=STATE_ONLY)
+    return checkpoint, read_record(checkpoint).sha256, cfg
+
+
 @needs_reference
 def test_unsteered_rollouts_read_no_latents_and_are_the_plain_policys(ws):
     """mode 'none': the checkpoint on the composed instruction alone, through the same workers and filter."""
-    with pytest.raises(pydantic.ValidationError, match="no effect with mode='none'"):
-        SynthesisConfig(mode="none", lam=4)
-    with open_manifest(ws) as m, m.transaction() as con:
-        con.execute("DELETE FROM latents")  # only steering needs them
-    shutil.rmtree(ws / "latents")
-    checkpoint = checkpoint_of(ws)
-    sha = read_record(checkpoint).sha256
-    cfg = SynthesisConfig(mode="none", max_attempts=2, step_budget=7, target_per_composition=1, workers=1,
-                          envs_per_worker=2, recording=STATE_ONLY)
+    checkpoint, sha, cfg = without_latents(ws, "none")
     (plan,) = plan_compositions(ws, sha, ["libero_goal_ood"], cfg, None)
     assert (plan.latent_a, plan.latent_b, plan.declared_lam) == ("", "", 24)
     job = ShardJob(workspace=ws, checkpoint_dir=checkpoint, checkpoint_sha256=sha, plan=plan, lam=0, phase="main",
@@ -365,15 +371,7 @@ def test_relabel_names_are_the_objects_the_bddl_goals_move():
 def test_relabeled_rollouts_read_no_latents_and_keep_apart_from_other_chains(ws):
     """mode 'relabel': no latents, no λ; the attempts record the composed instruction and their steering key,
     and a chain scoped to another steering does not count them."""
-    with pytest.raises(pydantic.ValidationError, match="no effect with mode='relabel'"):
-        SynthesisConfig(mode="relabel", lam=4)
-    with open_manifest(ws) as m, m.transaction() as con:
-        con.execute("DELETE FROM latents")
-    shutil.rmtree(ws / "latents")
-    checkpoint = checkpoint_of(ws)
-    sha = read_record(checkpoint).sha256
-    cfg = SynthesisConfig(mode="relabel", max_attempts=2, step_budget=7, target_per_composition=1, workers=1,
-                          envs_per_worker=2, recording=STATE_ONLY)
+    checkpoint, sha, cfg = without_latents(ws, "relabel")
     (plan,) = plan_compositions(ws, sha, ["libero_goal_ood"], cfg, None)
     assert (plan.latent_a, plan.relabel) == ("", RelabelNames(obj="cream_cheese_1", a_obj="cream_cheese_1",
                                                               b_obj="akita_black_bowl_1"))
