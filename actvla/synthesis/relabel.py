@@ -2,9 +2,9 @@
 
 Text-latent steering moves the hidden states of the instruction; on our compact policy that
 moves the grasp but not the place: holding the composed object, the policy carries it to
-where A's demonstrations took that object, whatever the text says (docs/results.md §12, §26).
-The skill it lacks is not "carry this object to B's target" but "carry *an object it was never
-shown with that target*". So this mode shows it what its demonstrations showed: until the
+where A's demonstrations took that object, whatever the text says (docs/results.md §12, §26,
+§27). It has both halves, A's grasp of the object and B's carry of B's object to B's target,
+but never saw this object with that target. So this mode shows it what its demonstrations showed: until the
 composed object is lifted, A's instruction with the object named as A's object (A's skill: grasp
 it); from then on, B's instruction with the held object named as B's object (B's skill: carry it
 to B's target). A name swaps with the scene's own instance of that name, so the scene keeps
