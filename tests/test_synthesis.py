@@ -354,17 +354,17 @@ def test_relabeled_batch_prompts_a_until_the_object_is_lifted_then_b_with_the_ob
 
 
 def test_relabel_names_are_the_objects_the_bddl_goals_move():
-    goal = load_suite("libero_goal")
     names = relabel_names(REFERENCE_OOD / "libero_spatial_ood" / "put_the_milk_on_the_plate.bddl",
-                          goal.task("put the wine bottle on top of the cabinet").bddl_path,
-                          load_suite("libero_spatial").task(
-                              "pick up the black bowl on the ramekin and place it on the plate").bddl_path)
+                          TaskRef(suite="libero_goal", instruction="put the wine bottle on top of the cabinet"),
+                          TaskRef(suite="libero_spatial",
+                                  instruction="pick up the black bowl on the ramekin and place it on the plate"))
     # the reference scene calls its milk orange_juice_1; the policy knows it by its category (actvla.sim.naming)
     assert names == RelabelNames(obj="milk_1", a_obj="wine_bottle_1", b_obj="akita_black_bowl_1")
     assert swapped(["a", "b", "c"], "a", "c") == ["c", "b", "a"]
     assert swapped(["a", "b"], "a", "z") == ["z", "b"]
     with pytest.raises(ValueError, match="single pick-and-place goal"):
-        relabel_names(goal.task("open the middle drawer of the cabinet").bddl_path, OOD_BDDL, OOD_BDDL)
+        relabel_names(load_suite("libero_goal").task("open the middle drawer of the cabinet").bddl_path,
+                      TaskRef(suite="libero_goal", instruction=TASK_A), TaskRef(suite="libero_goal", instruction=TASK_B))
 
 
 @needs_reference

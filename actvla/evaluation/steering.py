@@ -15,7 +15,6 @@ from actvla.manifest.compositions import read_compositions
 from actvla.manifest.db import Manifest
 from actvla.policy.controller import PolicyController
 from actvla.policy.steering import TextSteering
-from actvla.sim.suites import load_suite
 from actvla.synthesis.relabel import RelabeledController, relabel_names
 from schemas.compose import TaskRef
 from schemas.evaluation import SteeringSpec, TaskSteering
@@ -59,7 +58,7 @@ def _relabel_names(task: TaskSpec, a: TaskRef, b: TaskRef, suite: SuiteSpec) -> 
             f"say which suites they are from: add task_a_suite and task_b_suite columns to its {PAIRS_FILE}, or "
             "run `actvla compose` for it"
         )
-    return relabel_names(task.bddl_path, *(load_suite(t.suite).task(t.instruction).bddl_path for t in (a, b)))
+    return relabel_names(task.bddl_path, a, b)
 
 
 def _pairs_from_compositions(manifest: Manifest, suite_name: str) -> dict[str, tuple[TaskRef, TaskRef, int | None]]:

@@ -89,8 +89,7 @@ def plan_compositions(
 def _relabel_names(workspace: Path, c: Composition) -> RelabelNames:
     """Mode relabel: the objects the composed task and its base tasks move, from their BDDL files."""
     composed = load_suite(str(compositions_dir(workspace, c.ood_suite).resolve())).task(c.instruction).bddl_path
-    a, b = (load_suite(t.suite).task(t.instruction).bddl_path for t in (c.base_a, c.base_b))
-    return relabel_names(composed, a, b)
+    return relabel_names(composed, c.base_a, c.base_b)
 
 
 def _plan(c: Composition, target: int, latents: dict | None, relabel: RelabelNames | None = None) -> CompositionPlan:

@@ -23,7 +23,9 @@ from actvla.policy.controller import PolicyController, checked_n_execute
 from actvla.recording.features import scene_instances
 from actvla.sim.env import LiberoEnv
 from actvla.sim.naming import canonical_names
+from actvla.sim.suites import load_suite
 from actvla.synthesis.lockstep import Observe, stack_frames
+from schemas.compose import TaskRef
 from schemas.synthesis import RelabelNames
 
 POSE = 7  # x y z qx qy qz qw per instance in observation.objects
@@ -38,7 +40,9 @@ def moved_object(bddl_path: Path) -> str:
     return canonical_names(dict((*scene.fixtures, *scene.objects)))[goal.object]
 
 
-def relabel_names(composed_bddl: Path, a_bddl: Path, b_bddl: Path) -> RelabelNames:
+def relabel_names(composed_bddl: Path, a: TaskRef, b: TaskRef) -> RelabelNames:
+    """What relabel steering swaps for a composed task (its BDDL file) of base tasks A and B."""
+    a_bddl, b_bddl = (load_suite(t.suite).task(t.instruction).bddl_path for t in (a, b))
     return RelabelNames(obj=moved_object(composed_bddl), a_obj=moved_object(a_bddl), b_obj=moved_object(b_bddl))
 
 
