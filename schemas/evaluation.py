@@ -7,7 +7,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from schemas.synthesis import RelabelNames
+from schemas.synthesis import RELABEL_LIFT_M, RelabelNames
 
 
 class EvalPreset(BaseModel):
@@ -70,7 +70,7 @@ class SteeringSpec(BaseModel):
     layers: tuple[int, ...] | None = Field(None, description="steered layers; None = every layer but the first")
     lam: int | None = Field(None, ge=0, description="λ in policy queries; None = the composition's own λ")
     switch_query: int | None = Field(None, ge=0, description="prompt_switch only; None = λ")
-    relabel_lift_m: float = Field(0.05, gt=0, description="relabel only: the lift that hands over to B")
+    relabel_lift_m: float = Field(RELABEL_LIFT_M, gt=0, description="relabel only: the lift that hands over to B")
 
     @model_validator(mode="after")
     def _check(self) -> "SteeringSpec":

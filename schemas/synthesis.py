@@ -60,6 +60,7 @@ class LatentRecord(BaseModel):
 
 
 Driver = Literal["policy", "scripted"]
+RELABEL_LIFT_M = 0.05  # relabel steering hands over to B at this lift (docs/results.md §27), in synthesis and evaluation
 
 
 class TargetScope(BaseModel):
@@ -87,7 +88,7 @@ class SynthesisConfig(BaseModel):
         "(the composed instruction alone; no latents read, λ has no effect and is recorded as 0); relabel: A's "
         "prompt and object name until the composed object is lifted, then B's (no latents, λ recorded as 0)")
     relabel_lift_m: float = Field(
-        0.05, gt=0, description="mode relabel: how far (m) the composed object must rise above its lowest height "
+        RELABEL_LIFT_M, gt=0, description="mode relabel: how far (m) the composed object must rise above its lowest height "
         "so far before the policy is prompted with B's task (docs/results.md §27: 3 and 8 cm switch too early or "
         "too late for the bowl at table center on the cabinet, 0 of 8 each, 5 cm 5 of 8)")
     scale: float = Field(1.0, gt=0)

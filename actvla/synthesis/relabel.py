@@ -20,6 +20,7 @@ import numpy as np
 from actvla.compose.base_tasks import goal_spec
 from actvla.compose.bddl import parse_bddl_file
 from actvla.policy.controller import PolicyController, checked_n_execute
+from actvla.policy.featurize import object_poses
 from actvla.recording.features import scene_instances
 from actvla.sim.env import LiberoEnv
 from actvla.sim.naming import canonical_names
@@ -27,9 +28,6 @@ from actvla.sim.suites import load_suite
 from actvla.synthesis.lockstep import Observe, stack_frames
 from schemas.compose import TaskRef
 from schemas.synthesis import RelabelNames
-
-POSE = 7  # x y z qx qy qz qw per instance in observation.objects
-
 
 def moved_object(bddl_path: Path) -> str:
     """The name (actvla.sim.naming) of the object a pick-and-place BDDL task moves."""
@@ -97,7 +95,7 @@ class RelabeledPolicyBatch:
     def _track_lift(self, i: int, frame: dict) -> None:
         """Phase B from the first query at which the object stands `lift_m` above its lowest height so far."""
         k = list(frame["instances"]).index(self.names.obj)
-        z = float(np.asarray(frame["observation.objects"])[0, POSE * k + 2])
+        z = float(object_poses(frame)[0, k, 2])
         low = self._lowest[i]
         self._lowest[i] = z if low is None else min(low, z)
         if z - self._lowest[i] >= self.lift_m:
