@@ -1,15 +1,14 @@
 """Episode workers: each loads the checkpoint once and builds an env once per task.
 
 `run_episodes` yields (job, trajectory) as episodes finish. With one worker it runs in this
-process; with more it uses a spawn-context process pool (a fork would copy the parent's
-torch threads and GL state), each process holding one `EpisodeRunner` made by the pool
-initializer. Episodes run blind; rendering happens later, by replay, for the few videos.
+process; with more it uses a spawn-context process pool (`actvla.process_pool`), each
+process holding one `EpisodeRunner` made by the pool initializer. Episodes run blind;
+rendering happens later, by replay, for the few videos.
 """
 from __future__ import annotations
 
-import multiprocessing
 from collections.abc import Iterable, Iterator
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,6 +18,7 @@ import torch
 from actvla.evaluation.protocol import EpisodeJob
 from actvla.evaluation.steering import make_controller
 from actvla.policy.checkpoint import load_policy
+from actvla.process_pool import spawn_pool
 from actvla.sim.env import LiberoEnv
 from actvla.sim.rollout import rollout
 from actvla.sim.suites import load_init_states
@@ -106,10 +106,7 @@ def run_episodes(
             runner.close()
             torch.set_num_threads(threads)
         return
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(
-        max_workers=min(workers, len(jobs)), mp_context=context, initializer=_init_worker, initargs=(setup,)
-    ) as pool:
+    with spawn_pool(min(workers, len(jobs)), _init_worker, (setup,)) as pool:
         # a bounded window in job order: a worker never returns to a task it left (one env build each)
         pending, queue = set(), iter(jobs)
         for job in queue:

@@ -20,9 +20,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-import multiprocessing
 import uuid
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Callable, Iterable, Iterator, Sequence
 
@@ -34,6 +32,7 @@ from actvla.manifest.synthesis import (
     rejected_reasons, synthetic_share,
 )
 from actvla.policy.checkpoint import load_policy, read_record
+from actvla.process_pool import spawn_pool
 from actvla.recording.staged import record_staged
 from actvla.sim.outcome import failure_mode_of
 from actvla.sim.suites import load_suite
@@ -134,7 +133,7 @@ class _Run:
         self._recorder = recorder
         self._pool = None
         if map_shards is None and cfg.workers > 1:
-            self._pool = ProcessPoolExecutor(max_workers=cfg.workers, mp_context=multiprocessing.get_context("spawn"))
+            self._pool = spawn_pool(cfg.workers)
 
     # -- λ search -----------------------------------------------------------------------
     def search(
