@@ -92,6 +92,8 @@ def _synthesis_arguments(sy: argparse.ArgumentParser) -> None:
     sy.add_argument("--mode", choices=("add", "replace", "none", "relabel"), default="add",
                     help="how the latents steer; none: unsteered rollouts of the composed instruction (no latents); "
                     "relabel: A's prompt and object name until the object is lifted, then B's (no latents)")
+    sy.add_argument("--relabel-backdrop", action="store_true",
+                    help="mode relabel: in B, the policy sees B's own scene around the held object and the target")
     sy.add_argument("--lam", type=int, help="λ in policy queries for every composition; default: declared or searched")
     sy.add_argument("--layer", dest="layers", type=int, action="append", default=None,
                     help="steered layer (repeatable; 0 = the text embeddings); default: every layer but the first")
@@ -99,6 +101,8 @@ def _synthesis_arguments(sy: argparse.ArgumentParser) -> None:
     sy.add_argument("--probe-unsteered", action="store_true",
                     help="also probe the plain policy (mode none) beside λ (declared ones too); keep the better yield")
     sy.add_argument("--max-attempts", type=int, default=400, help="attempt budget per composition and checkpoint")
+    sy.add_argument("--seed", type=int, default=0,
+                    help="env seed of attempt 0 (attempt k: seed + k); another seed rolls out from other starts")
     sy.add_argument("--workers", type=int, default=2)
     sy.add_argument("--no-cameras", action="store_true", help="record state-only episodes (for state-only originals)")
 
@@ -200,9 +204,9 @@ def _dispatch(args: argparse.Namespace) -> int:
         from schemas.synthesis import SynthesisConfig
 
         recording = RecordingConfig(cameras=()) if args.no_cameras else RecordingConfig()
-        cfg = SynthesisConfig(mode=args.mode, scale=args.scale, layers=args.layers, lam=args.lam,
-                              probe_unsteered=args.probe_unsteered, max_attempts=args.max_attempts,
-                              workers=args.workers, recording=recording)
+        cfg = SynthesisConfig(mode=args.mode, relabel_backdrop=args.relabel_backdrop, scale=args.scale,
+                              layers=args.layers, lam=args.lam, probe_unsteered=args.probe_unsteered,
+                              max_attempts=args.max_attempts, seed=args.seed, workers=args.workers, recording=recording)
         suites = [composed_suite_name(args.workspace, s) for s in args.ood_suite]
         checkpoint = args.checkpoint or newest_checkpoint(args.workspace)
         if args.command == "synthesize":

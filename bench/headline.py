@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/headline.py WORKSPACE [--train-preset default] [--set KEY=VALUE ...]
         [--mix SUITE ...] [--seed 0] [--iterations 1] [--episodes 5] [--max-attempts 24] [--mode add] [--probe-unsteered]
-        [--all-compositions] [--workers 2] [--threads 1] [--out docs]
+        [--relabel-backdrop] [--all-compositions] [--workers 2] [--threads 1] [--out docs]
 
 WORKSPACE must hold scripted originals of libero_goal and libero_spatial and the reference
 compositions (`actvla compose --suite libero_goal --suite libero_spatial --from-table
@@ -100,6 +100,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--max-attempts", type=int, default=24, help="synthesis attempt budget per composition")
     p.add_argument("--mode", choices=("add", "replace", "none", "relabel"), default="add",
                    help="how synthesis steers (SynthesisConfig.mode; arm (b) is text-latent steering whatever this is)")
+    p.add_argument("--relabel-backdrop", action="store_true",
+                   help="with --mode relabel: B's skill sees B's own scene (SynthesisConfig.relabel_backdrop), in (b') too")
     p.add_argument("--probe-unsteered", action="store_true",
                    help="synthesis probes the plain policy beside λ and rolls out the better (SynthesisConfig.probe_unsteered)")
     p.add_argument("--all-compositions", action="store_true",
@@ -126,12 +128,13 @@ def main(argv: list[str]) -> int:
     def run_eval(checkpoint, suites, tasks, steering=None):
         return evaluate(ws, checkpoint, suites, tasks, eval_preset, steering, workers=args.workers)
 
-    synth_cfg = SynthesisConfig(mode=args.mode, max_attempts=args.max_attempts, workers=args.workers,
-                                recording=recording_of(originals[0]), probe_unsteered=args.probe_unsteered)
+    synth_cfg = SynthesisConfig(mode=args.mode, relabel_backdrop=args.relabel_backdrop, max_attempts=args.max_attempts,
+                                workers=args.workers, recording=recording_of(originals[0]),
+                                probe_unsteered=args.probe_unsteered)
     results = {
         "command": "python bench/headline.py " + " ".join(argv),
         "preset": {"train": args.train_preset, "train_overrides": args.set, "seed": args.seed, "mix": args.mix, "evaluate": eval_preset.model_dump(), "synthesis": synth_cfg.model_dump(
-            include={"mode", "scale", "max_attempts", "probe_unsteered", "workers", "envs_per_worker"}),
+            include={"mode", "relabel_backdrop", "scale", "max_attempts", "probe_unsteered", "workers", "envs_per_worker"}),
             "iterations": args.iterations, "all_compositions": args.all_compositions},
         "date": date.today().isoformat(),
         "checkpoints": {},
@@ -175,7 +178,8 @@ def main(argv: list[str]) -> int:
     write_results(args.out, results)
     if synth_cfg.mode == "relabel":  # (c) > (b) asked of the steering that made (c)'s data, too
         print("== arm (b'): original + relabel steering at inference", flush=True)
-        ood_r = run_eval(ckpt_a, ood_dirs, ood_tasks, SteeringSpec(method="relabel", relabel_lift_m=synth_cfg.relabel_lift_m))
+        ood_r = run_eval(ckpt_a, ood_dirs, ood_tasks, SteeringSpec(
+            method="relabel", relabel_lift_m=synth_cfg.relabel_lift_m, relabel_backdrop=synth_cfg.relabel_backdrop))
         results["arms"]["inference_relabel"] = {**{s: arm_a[s] for s in BASE_SUITES}, **success(ood_r)}
         results["failures"]["inference_relabel"] = failures(ood_r)
         write_results(args.out, results)

@@ -71,6 +71,8 @@ class SteeringSpec(BaseModel):
     lam: int | None = Field(None, ge=0, description="λ in policy queries; None = the composition's own λ")
     switch_query: int | None = Field(None, ge=0, description="prompt_switch only; None = λ")
     relabel_lift_m: float = Field(RELABEL_LIFT_M, gt=0, description="relabel only: the lift that hands over to B")
+    relabel_backdrop: bool = Field(False, description="relabel only: in B, B's own scene around the held object and "
+                                   "the target (SynthesisConfig.relabel_backdrop)")
 
     @model_validator(mode="after")
     def _check(self) -> "SteeringSpec":
@@ -78,6 +80,8 @@ class SteeringSpec(BaseModel):
             raise ValueError("steering method 'latents' needs latents_file (a torch file {instruction: latents})")
         if self.method != "latents" and self.latents_file is not None:
             raise ValueError(f"steering method {self.method!r} takes no latents_file")
+        if self.method != "relabel" and self.relabel_backdrop:
+            raise ValueError(f"relabel_backdrop is a part of steering method 'relabel', not of {self.method!r}")
         return self
 
     def describe(self) -> str:
@@ -86,7 +90,7 @@ class SteeringSpec(BaseModel):
             q = "λ" if self.switch_query is None else str(self.switch_query)
             return f"prompt_switch(q={q})"
         if self.method == "relabel":
-            return f"relabel(lift={self.relabel_lift_m:g})"
+            return f"relabel(lift={self.relabel_lift_m:g}{', backdrop=b' if self.relabel_backdrop else ''})"
         layers = "1.." if self.layers is None else ",".join(map(str, self.layers))
         lam = "λ" if self.lam is None else str(self.lam)
         return f"latents({self.mode}, scale={self.scale:g}, layers={layers}, lam={lam}, file={Path(self.latents_file).name})"
@@ -101,7 +105,7 @@ class TaskSteering(BaseModel):
     base_a: str
     base_b: str
     lam: int
-    relabel: RelabelNames | None = Field(None, description="method relabel: the names it swaps")
+    relabel: RelabelNames | None = Field(None, description="method relabel: the names it swaps (and B's scene)")
 
 
 class EpisodeResult(BaseModel):

@@ -9,7 +9,8 @@ composition a retraining already performs); its attempts record λ = 0 and no la
 Mode 'relabel' (beyond the paper, `actvla.synthesis.relabel`) chains the two base skills on
 the policy's inputs instead of its hidden states: A's instruction with the composed object
 named as A's object until that object is lifted, then B's instruction with it named as B's
-object; it reads no latents and has no λ (recorded as 0): the switch is the lift itself.
+object; it reads no latents and has no λ (recorded as 0): the switch is the lift itself. With
+`relabel_backdrop`, B's skill also sees B's own scene around the held object and the target.
 """
 from __future__ import annotations
 
@@ -91,6 +92,10 @@ class SynthesisConfig(BaseModel):
         RELABEL_LIFT_M, gt=0, description="mode relabel: how far (m) the composed object must rise above its lowest height "
         "so far before the policy is prompted with B's task (docs/results.md §27: 3 and 8 cm switch too early or "
         "too late for the bowl at table center on the cabinet, 0 of 8 each, 5 cm 5 of 8)")
+    relabel_backdrop: bool = Field(
+        False, description="mode relabel: once in B, the policy sees B's base scene (its first frame) with the held "
+        "object and the composed target at their true poses, instead of the composed scene (docs/results.md §28: "
+        "the bowl at table center on the stove 8 of 8, without 0 of 8)")
     scale: float = Field(1.0, gt=0)
     layers: tuple[int, ...] | None = Field(None, description="steered layers; None = every layer but the first")
     lam: int | None = Field(None, gt=0, description="λ for every composition (policy queries); None = each one's own")
@@ -131,6 +136,9 @@ class SynthesisConfig(BaseModel):
     def _steering_options_only_when_steered(self) -> "SynthesisConfig":
         if not self.uses_latents and self.lam is not None:
             raise ValueError(f"lam={self.lam} has no effect with mode={self.mode!r}, which steers no latents: leave lam unset")
+        if self.relabel_backdrop and self.mode != "relabel":
+            raise ValueError(f"relabel_backdrop is a part of mode 'relabel', not of mode {self.mode!r}: use "
+                             "mode='relabel' or drop relabel_backdrop")
         if not self.steered and self.probe_unsteered:
             raise ValueError("probe_unsteered compares steering with mode 'none'; with mode='none' there is nothing "
                              "to compare: use mode 'add' or 'replace', or drop probe_unsteered")
@@ -151,9 +159,27 @@ class SynthesisConfig(BaseModel):
         if not self.steered:
             return f"{self.driver}:none"
         if self.mode == "relabel":
-            return f"{self.driver}:relabel:lift={self.relabel_lift_m:g}"
+            backdrop = ":backdrop=b" if self.relabel_backdrop else ""
+            return f"{self.driver}:relabel:lift={self.relabel_lift_m:g}{backdrop}"
         layers = "1.." if self.layers is None else ",".join(map(str, self.layers))
         return f"{self.driver}:{self.mode}:scale={self.scale:g}:layers={layers}"
+
+
+class BaseScene(BaseModel):
+    """A base task's scene as the policy sees it in its first frame (init state 0): recorder names
+    (actvla.sim.naming) and poses."""
+
+    model_config = ConfigDict(frozen=True)
+
+    instances: tuple[str, ...]
+    poses: tuple[tuple[float, float, float, float, float, float, float], ...] = Field(
+        description="x, y, z, qx, qy, qz, qw of each instance, in the world frame")
+
+    @model_validator(mode="after")
+    def _one_pose_each(self) -> "BaseScene":
+        if len(self.poses) != len(self.instances):
+            raise ValueError(f"{len(self.instances)} instances but {len(self.poses)} poses")
+        return self
 
 
 class RelabelNames(BaseModel):
@@ -165,6 +191,9 @@ class RelabelNames(BaseModel):
     obj: str = Field(description="the object the composed task moves, as its scene names it")
     a_obj: str = Field(description="the object A's task moves, as A's scene names it")
     b_obj: str = Field(description="the object B's task moves, as B's scene names it")
+    target: str = Field(description="the instance the composed task puts its object on or in, as its scene names it")
+    b_scene: BaseScene | None = Field(
+        None, description="relabel_backdrop: B's scene, what the policy sees in B but the held object and the target")
 
 
 class CompositionPlan(BaseModel):

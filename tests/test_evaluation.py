@@ -168,16 +168,19 @@ def test_steering_is_part_of_the_key(workspace, checkpoint, tmp_path):
     steered = evaluate(*args, SteeringSpec(method="latents", latents_file=tmp_path / "latents.pt", scale=4.0),
                        workers=1, progress=False)
     relabeled = evaluate(*args, SteeringSpec(method="relabel"), workers=1, progress=False)
-    rows = [r.evaluations[0] for r in (plain, switch, steered, relabeled)]
+    backdropped = evaluate(*args, SteeringSpec(method="relabel", relabel_backdrop=True), workers=1, progress=False)
+    rows = [r.evaluations[0] for r in (plain, switch, steered, relabeled, backdropped)]
     assert [r.steering for r in rows] == [None, "prompt_switch(q=1)", "latents(add, scale=4, layers=1.., lam=λ, file=latents.pt)",
-                                          "relabel(lift=0.05)"]
-    assert [r.steering_lam for r in rows] == [None, 24, 24, 0]  # from the reference pairs.csv next to the BDDL directory
-    assert len({r.evaluation_id for r in rows}) == 4 and not any(r.reused for r in rows)
-    assert len(manifest_table(workspace).splitlines()) == 2 + 4  # header, rule, one row per steering
-    plain_actions, steered_actions, relabeled_actions = (
-        load_trajectory(next((r.run_dir / "trajectories").glob("*.npz")))[1].actions for r in (plain, steered, relabeled)
+                                          "relabel(lift=0.05)", "relabel(lift=0.05, backdrop=b)"]
+    assert [r.steering_lam for r in rows] == [None, 24, 24, 0, 0]  # from the reference pairs.csv next to the BDDL directory
+    assert len({r.evaluation_id for r in rows}) == 5 and not any(r.reused for r in rows)
+    assert len(manifest_table(workspace).splitlines()) == 2 + 5  # header, rule, one row per steering
+    plain_actions, steered_actions, relabeled_actions, backdropped_actions = (
+        load_trajectory(next((r.run_dir / "trajectories").glob("*.npz")))[1].actions
+        for r in (plain, steered, relabeled, backdropped)
     )
     assert not np.allclose(plain_actions, steered_actions)
+    np.testing.assert_allclose(backdropped_actions, relabeled_actions)  # a backdrop is B's: nothing lifts, all is A
     task = load_suite(str(OOD_DIR)).task(OOD_TASK)
     with LiberoEnv(task) as env:  # nothing lifts in 4 steps: relabeled = the policy prompted with A's instruction
         episode, init = rows[3].episode_results[0], load_init_states(task)

@@ -27,6 +27,7 @@ from actvla.manifest.synthesis import accepted_in_dataset, accepted_rollouts_of,
 from actvla.originals import run_originals
 from actvla.policy.checkpoint import load_policy, read_record
 from actvla.policy.controller import PolicyController
+from actvla.policy.featurize import object_poses
 from actvla.policy.steering import TextSteering
 from actvla.policy.train import train
 from actvla.sim.env import LiberoEnv
@@ -39,7 +40,7 @@ from actvla.synthesis.iterate import (
 from actvla.synthesis.lam import best_probe, probe_candidates, searched_source
 from actvla.synthesis.lockstep import ScriptedBatch, Start, SteeredPolicyBatch, lockstep_rollouts
 from actvla.synthesis.plan import plan_compositions
-from actvla.synthesis.relabel import RelabeledPolicyBatch, relabel_names, swapped
+from actvla.synthesis.relabel import RelabeledPolicyBatch, base_scene, relabel_names, shown_in, swapped
 from actvla.recording.features import scene_instances
 from actvla.synthesis.run import next_round_size
 from actvla.synthesis.worker import run_shard, staging_root
@@ -313,39 +314,62 @@ class PromptSpy:
     """The real policy, noting the prompt and instance names of every forward."""
 
     def __init__(self, policy):
-        self.policy, self.calls = policy, []
+        self.policy, self.calls, self.poses = policy, [], []
 
     def __getattr__(self, name):
         return getattr(self.policy, name)
 
     def predict_chunk(self, batch):
         self.calls.append((batch["task"], list(batch["instances"])))
+        self.poses.append(object_poses(batch)[0])
         return self.policy.predict_chunk(batch)
+
+
+def lift_cheese_after_one_query(batch: RelabeledPolicyBatch, task, n_execute: int) -> None:
+    """One query's worth of actions with the cheese where it settled, then the cheese raised 5 cm
+    in the sim and one more query."""
+    with LiberoEnv(task) as env:
+        obs, _ = env.reset(0)
+        batch.begin(1)
+        batch.reset(0, env, obs)
+        for _ in range(n_execute):
+            batch.act([0], lambda i: obs)
+        sim = env.inner.sim
+        qpos = sim.data.get_joint_qpos("cream_cheese_1_joint0").copy()
+        qpos[2] += 0.05
+        sim.data.set_joint_qpos("cream_cheese_1_joint0", qpos)
+        sim.forward()
+        lifted = env.observe()
+        batch.act([0], lambda i: lifted)
 
 
 @needs_reference
 def test_relabeled_batch_prompts_a_until_the_object_is_lifted_then_b_with_the_object_renamed(base):
     policy = PromptSpy(load_policy(checkpoint_of(base)))
     task = load_suite(str(base / "compositions" / "libero_goal_ood")).task(OOD_TASK)
-    names = RelabelNames(obj="cream_cheese_1", a_obj="cream_cheese_1", b_obj="akita_black_bowl_1")
-    batch = RelabeledPolicyBatch(policy, names, TASK_A, TASK_B, lift_m=0.03)
-    with LiberoEnv(task) as env:
-        obs, _ = env.reset(0)
-        batch.begin(1)
-        batch.reset(0, env, obs)
-        for _ in range(policy.n_execute):  # one query's worth of actions: the cheese rests where it settled
-            batch.act([0], lambda i: obs)
-        sim = env.inner.sim
-        qpos = sim.data.get_joint_qpos("cream_cheese_1_joint0").copy()
-        qpos[2] += 0.05  # held 5 cm up: the next query is B's
-        sim.data.set_joint_qpos("cream_cheese_1_joint0", qpos)
-        sim.forward()
-        lifted = env.observe()
-        batch.act([0], lambda i: lifted)
+    names = RelabelNames(obj="cream_cheese_1", a_obj="cream_cheese_1", b_obj="akita_black_bowl_1", target="plate_1")
     scene = sorted(scene_instances(task))
-    assert policy.calls[0] == ([TASK_A], scene)  # the composed object is A's own object here: no rename
-    assert policy.calls[1] == ([TASK_B], swapped(scene, "cream_cheese_1", "akita_black_bowl_1"))
-    assert batch.in_b == [True]
+    b_scene = base_scene("libero_goal", TASK_B)
+    for backdrop in (None, b_scene):
+        policy.calls.clear(), policy.poses.clear()
+        batch = RelabeledPolicyBatch(policy, names.model_copy(update={"b_scene": backdrop}), TASK_A, TASK_B, lift_m=0.03)
+        lift_cheese_after_one_query(batch, task, policy.n_execute)
+        assert policy.calls[0] == ([TASK_A], scene)  # the composed object is A's own object here: no rename
+        assert batch.in_b == [True]
+        if backdrop is None:
+            assert policy.calls[1] == ([TASK_B], swapped(scene, "cream_cheese_1", "akita_black_bowl_1"))
+            # the composed scene at B's first query (the same again below: same seed, same actions)
+            real = dict(zip(swapped(scene, "cream_cheese_1", "akita_black_bowl_1"), policy.poses[1]))
+            continue
+        # B's own scene, but the held cheese (named as B's bowl, lifted) and the plate where they are
+        assert policy.calls[1] == ([TASK_B], list(b_scene.instances))
+        shown = dict(zip(b_scene.instances, policy.poses[1]))
+        home = dict(zip(b_scene.instances, np.asarray(b_scene.poses)))
+        assert real["akita_black_bowl_1"][2] - policy.poses[0][scene.index("cream_cheese_1")][2] >= 0.03
+        for name in b_scene.instances:
+            expected = real[name] if name in ("akita_black_bowl_1", "plate_1") else home[name]
+            np.testing.assert_allclose(shown[name], expected, atol=1e-5, err_msg=name)
+        assert np.abs(home["akita_black_bowl_1"][:3] - real["akita_black_bowl_1"][:3]).max() > 0.05  # not B's bowl
     with pytest.raises(ValueError, match="the scene has no 'butter_1'"):
         other = RelabeledPolicyBatch(policy, names.model_copy(update={"obj": "butter_1"}), TASK_A, TASK_B, 0.03)
         other.begin(1)
@@ -359,12 +383,36 @@ def test_relabel_names_are_the_objects_the_bddl_goals_move():
                           TaskRef(suite="libero_spatial",
                                   instruction="pick up the black bowl on the ramekin and place it on the plate"))
     # the reference scene calls its milk orange_juice_1; the policy knows it by its category (actvla.sim.naming)
-    assert names == RelabelNames(obj="milk_1", a_obj="wine_bottle_1", b_obj="akita_black_bowl_1")
+    assert names == RelabelNames(obj="milk_1", a_obj="wine_bottle_1", b_obj="akita_black_bowl_1", target="plate_1")
     assert swapped(["a", "b", "c"], "a", "c") == ["c", "b", "a"]
     assert swapped(["a", "b"], "a", "z") == ["z", "b"]
     with pytest.raises(ValueError, match="single pick-and-place goal"):
         relabel_names(load_suite("libero_goal").task("open the middle drawer of the cabinet").bddl_path,
                       TaskRef(suite="libero_goal", instruction=TASK_A), TaskRef(suite="libero_goal", instruction=TASK_B))
+
+
+def test_a_backdrop_shows_b_scene_but_the_held_object_and_the_target():
+    b = TaskRef(suite="libero_goal", instruction=TASK_B)
+    names = relabel_names(REFERENCE_OOD / "libero_goal_ood" / "put_the_cream_cheese_in_the_basket.bddl",
+                          TaskRef(suite="libero_goal", instruction=TASK_A), b, backdrop=True)
+    assert (names.target, names.b_scene) == ("basket_1", base_scene(b.suite, b.instruction))
+    assert names.b_scene.instances == scene_instances(load_suite("libero_goal").task(TASK_B))
+    # the composed target need not be in B's scene (B puts the bowl on the plate): it is shown anyway
+    home = dict(zip(names.b_scene.instances, np.asarray(names.b_scene.poses, dtype=np.float32)))
+    composed = ["akita_black_bowl_1", "basket_1", "cookies_1"]
+    real = np.arange(21, dtype=np.float32).reshape(3, 7) + np.array([0, 0, 0, 0, 0, 0, 100], dtype=np.float32)
+    frame = {"task": TASK_B, "instances": composed, "observation.objects": real.reshape(1, -1)}
+    shown = shown_in(frame, names.b_scene, ("akita_black_bowl_1", "basket_1"))
+    assert shown["instances"] == [*names.b_scene.instances, "basket_1"]
+    by_name = dict(zip(shown["instances"], object_poses(shown)[0]))
+    np.testing.assert_allclose(by_name["akita_black_bowl_1"], real[0])
+    np.testing.assert_allclose(by_name["basket_1"], real[1])
+    for other in set(names.b_scene.instances) - {"akita_black_bowl_1"}:
+        np.testing.assert_allclose(by_name[other][:3], home[other][:3], err_msg=other)
+    cfg = SynthesisConfig(mode="relabel", relabel_backdrop=True)
+    assert cfg.steering_key() == "policy:relabel:lift=0.05:backdrop=b" != SynthesisConfig(mode="relabel").steering_key()
+    with pytest.raises(pydantic.ValidationError, match="relabel_backdrop is a part of mode 'relabel'"):
+        SynthesisConfig(mode="add", relabel_backdrop=True)
 
 
 @needs_reference
@@ -374,7 +422,7 @@ def test_relabeled_rollouts_read_no_latents_and_keep_apart_from_other_chains(ws)
     checkpoint, sha, cfg = without_latents(ws, "relabel")
     (plan,) = plan_compositions(ws, sha, ["libero_goal_ood"], cfg, None)
     assert (plan.latent_a, plan.relabel) == ("", RelabelNames(obj="cream_cheese_1", a_obj="cream_cheese_1",
-                                                              b_obj="akita_black_bowl_1"))
+                                                              b_obj="akita_black_bowl_1", target="plate_1"))
     job = ShardJob(workspace=ws, checkpoint_dir=checkpoint, checkpoint_sha256=sha, plan=plan, lam=0, phase="main",
                    attempts=(1,), worker="relabel-k1", cfg=cfg)
     (staged_file,) = run_shard(job).paths

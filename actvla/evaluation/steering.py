@@ -43,7 +43,7 @@ def resolve_steering(
         lam = spec.lam if spec.lam is not None else lam
         if spec.method == "relabel":
             out[t.instruction] = TaskSteering(task=t.instruction, base_a=a.instruction, base_b=b.instruction, lam=0,
-                                              relabel=_relabel_names(t, a, b, suite))
+                                              relabel=_relabel_names(t, a, b, suite, spec.relabel_backdrop))
             continue
         if lam is None:
             raise ValueError(f"the composition {t.instruction!r} of suite {suite.name!r} has no λ; pass SteeringSpec(lam=...)")
@@ -51,14 +51,14 @@ def resolve_steering(
     return out
 
 
-def _relabel_names(task: TaskSpec, a: TaskRef, b: TaskRef, suite: SuiteSpec) -> RelabelNames:
+def _relabel_names(task: TaskSpec, a: TaskRef, b: TaskRef, suite: SuiteSpec, backdrop: bool) -> RelabelNames:
     if not (a.suite and b.suite):
         raise ValueError(
             f"relabel steering reads the goals of {task.instruction!r}'s base tasks, but suite {suite.name!r} does not "
             f"say which suites they are from: add task_a_suite and task_b_suite columns to its {PAIRS_FILE}, or "
             "run `actvla compose` for it"
         )
-    return relabel_names(task.bddl_path, a, b)
+    return relabel_names(task.bddl_path, a, b, backdrop)
 
 
 def _pairs_from_compositions(manifest: Manifest, suite_name: str) -> dict[str, tuple[TaskRef, TaskRef, int | None]]:

@@ -71,7 +71,7 @@ def plan_compositions(
                         )
                 drafts.append((c, target))
     if cfg.mode == "relabel":
-        return [_plan(c, target, None, relabel=_relabel_names(workspace, c)) for c, target in drafts]
+        return [_plan(c, target, None, relabel=_relabel_names(workspace, c, cfg.relabel_backdrop)) for c, target in drafts]
     if not cfg.uses_latents:
         return [_plan(c, target, None) for c, target in drafts]
     bases = [x for c, _ in drafts for x in (c.base_a.instruction, c.base_b.instruction)]
@@ -86,10 +86,11 @@ def plan_compositions(
     return [_plan(c, target, latents) for c, target in drafts]
 
 
-def _relabel_names(workspace: Path, c: Composition) -> RelabelNames:
-    """Mode relabel: the objects the composed task and its base tasks move, from their BDDL files."""
+def _relabel_names(workspace: Path, c: Composition, backdrop: bool) -> RelabelNames:
+    """Mode relabel: the objects the composed task and its base tasks move, from their BDDL files (and
+    B's scene, with `backdrop`)."""
     composed = load_suite(str(compositions_dir(workspace, c.ood_suite).resolve())).task(c.instruction).bddl_path
-    return relabel_names(composed, c.base_a, c.base_b)
+    return relabel_names(composed, c.base_a, c.base_b, backdrop)
 
 
 def _plan(c: Composition, target: int, latents: dict | None, relabel: RelabelNames | None = None) -> CompositionPlan:

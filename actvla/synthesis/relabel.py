@@ -8,11 +8,15 @@ but never saw this object with that target. So this mode shows it what its demon
 composed object is lifted, A's instruction with the object named as A's object (A's skill: grasp
 it); from then on, B's instruction with the held object named as B's object (B's skill: carry it
 to B's target). A name swaps with the scene's own instance of that name, so the scene keeps
-one object per name. Recorded episodes keep the true names and the composed instruction: the
-relabeling is how the rollout is driven, never what is recorded.
+one object per name. With a backdrop (SynthesisConfig.relabel_backdrop), B's skill also sees
+B's own scene: every other instance where B's first frame has it, the held object and the
+composed target where they really are, since B's carry follows the scene it was shown as
+much as the target (docs/results.md §28). Recorded episodes keep the true names, poses and
+the composed instruction: the relabeling is how the rollout is driven, never what is recorded.
 """
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -21,27 +25,49 @@ from actvla.compose.base_tasks import goal_spec
 from actvla.compose.bddl import parse_bddl_file
 from actvla.policy.controller import PolicyController, checked_n_execute
 from actvla.policy.featurize import object_poses
-from actvla.recording.features import scene_instances
+from actvla.recording.features import frame_from_obs, scene_instances
 from actvla.sim.env import LiberoEnv
 from actvla.sim.naming import canonical_names
-from actvla.sim.suites import load_suite
+from actvla.sim.suites import load_init_states, load_suite
 from actvla.synthesis.lockstep import Observe, stack_frames
 from schemas.compose import TaskRef
-from schemas.synthesis import RelabelNames
+from schemas.recording import RecordingConfig
+from schemas.synthesis import BaseScene, RelabelNames
 
-def moved_object(bddl_path: Path) -> str:
-    """The name (actvla.sim.naming) of the object a pick-and-place BDDL task moves."""
+
+def placement_of(bddl_path: Path) -> tuple[str, str]:
+    """The names (actvla.sim.naming) of the object a pick-and-place BDDL task moves and of the instance
+    it puts it on or in."""
     scene = parse_bddl_file(bddl_path)
     goal = goal_spec(scene)
     if isinstance(goal, str):
         raise ValueError(f"{bddl_path}: relabel steering needs a single pick-and-place goal: {goal}")
-    return canonical_names(dict((*scene.fixtures, *scene.objects)))[goal.object]
+    names = canonical_names(dict((*scene.fixtures, *scene.objects)))
+    return names[goal.object], names.get(goal.target_owner, goal.target_owner)
 
 
-def relabel_names(composed_bddl: Path, a: TaskRef, b: TaskRef) -> RelabelNames:
-    """What relabel steering swaps for a composed task (its BDDL file) of base tasks A and B."""
-    a_bddl, b_bddl = (load_suite(t.suite).task(t.instruction).bddl_path for t in (a, b))
-    return RelabelNames(obj=moved_object(composed_bddl), a_obj=moved_object(a_bddl), b_obj=moved_object(b_bddl))
+def relabel_names(composed_bddl: Path, a: TaskRef, b: TaskRef, backdrop: bool = False) -> RelabelNames:
+    """What relabel steering swaps (and, with `backdrop`, shows) for a composed task (its BDDL file) of
+    base tasks A and B."""
+    task_a, task_b = (load_suite(t.suite).task(t.instruction) for t in (a, b))
+    obj, target = placement_of(composed_bddl)
+    return RelabelNames(obj=obj, a_obj=placement_of(task_a.bddl_path)[0], b_obj=placement_of(task_b.bddl_path)[0],
+                        target=target, b_scene=base_scene(b.suite, b.instruction) if backdrop else None)
+
+
+@functools.lru_cache(maxsize=64)
+def base_scene(suite: str, instruction: str) -> BaseScene:
+    """A base task's scene in its first frame from init state 0 (or seed 0 where it has no init states);
+    one env build per task and process."""
+    task = load_suite(suite).task(instruction)
+    init = load_init_states(task)
+    instances = scene_instances(task)
+    with LiberoEnv(task) as env:
+        obs, _ = env.reset(0, None if init is None else init[0])
+        frame = frame_from_obs(env, obs, np.zeros(7, dtype=np.float32), task.instruction, instances,
+                               RecordingConfig(cameras=()))
+    poses = np.asarray(frame["observation.objects"], dtype=np.float64).reshape(len(instances), 7)
+    return BaseScene(instances=instances, poses=tuple(tuple(p) for p in poses.tolist()))
 
 
 def swapped(instances: list[str], name: str, as_name: str) -> list[str]:
@@ -52,6 +78,17 @@ def swapped(instances: list[str], name: str, as_name: str) -> list[str]:
 def relabeled(frame: dict, prompt: str, name: str, as_name: str) -> dict:
     """A frame batch (PolicyController.frame_batch) prompted with `prompt`, its object `name` called `as_name`."""
     return {**frame, "task": prompt, "instances": swapped(list(frame["instances"]), name, as_name)}
+
+
+def shown_in(frame: dict, scene: BaseScene, keep: tuple[str, ...]) -> dict:
+    """A frame batch of one whose instances are `scene`'s at `scene`'s poses, but those named in `keep`
+    (present in the frame) at their poses in `frame`."""
+    real = dict(zip(frame["instances"], object_poses(frame)[0]))
+    kept = [n for n in keep if n in real]
+    names = list(scene.instances) + [n for n in kept if n not in scene.instances]
+    home = dict(zip(scene.instances, np.asarray(scene.poses, dtype=np.float32)))
+    poses = np.stack([real[n] if n in kept else home[n] for n in names])
+    return {**frame, "instances": names, "observation.objects": poses.reshape(1, -1)}
 
 
 class RelabeledPolicyBatch:
@@ -83,14 +120,20 @@ class RelabeledPolicyBatch:
         for i in (i for i in active if not self._plans[i]):
             frame = self._frames[i].frame_batch(observe(i))
             self._track_lift(i, frame)
-            names = (self.names.b_obj, self.prompts[1]) if self.in_b[i] else (self.names.a_obj, self.prompts[0])
-            phases[self.in_b[i]].append((i, relabeled(frame, names[1], self.names.obj, names[0])))
+            phases[self.in_b[i]].append((i, self._relabeled(frame, self.in_b[i])))
         for group in phases.values():
             if group:
                 chunks = self.policy.predict_chunk(stack_frames([f for _, f in group]))
                 for (i, _), chunk in zip(group, chunks):
                     self._plans[i] = list(chunk[: self.n_execute])
         return np.stack([np.clip(self._plans[i].pop(0), -1.0, 1.0) for i in active])
+
+    def _relabeled(self, frame: dict, in_b: bool) -> dict:
+        n = self.names
+        if not in_b:
+            return relabeled(frame, self.prompts[0], n.obj, n.a_obj)
+        frame = relabeled(frame, self.prompts[1], n.obj, n.b_obj)
+        return frame if n.b_scene is None else shown_in(frame, n.b_scene, (n.b_obj, n.target))
 
     def _track_lift(self, i: int, frame: dict) -> None:
         """Phase B from the first query at which the object stands `lift_m` above its lowest height so far."""
