@@ -37,7 +37,7 @@ from actvla.synthesis import synthesize, worker
 from actvla.synthesis.iterate import (
     chain_scope, iteration_data, recorded_retraining, retrainings_of, synthesize_iterations,
 )
-from actvla.synthesis.lam import best_probe, probe_candidates, searched_source
+from actvla.synthesis.lam import best_probe, probe_candidates, searched_source, unsteered
 from actvla.synthesis.lockstep import ScriptedBatch, Start, SteeredPolicyBatch, lockstep_rollouts
 from actvla.synthesis.plan import plan_compositions
 from actvla.synthesis.relabel import RelabeledPolicyBatch, base_scene, relabel_names, shown_in, swapped
@@ -409,8 +409,10 @@ def test_a_backdrop_shows_b_scene_but_the_held_object_and_the_target():
     np.testing.assert_allclose(by_name["basket_1"], real[1])
     for other in set(names.b_scene.instances) - {"akita_black_bowl_1"}:
         np.testing.assert_allclose(by_name[other][:3], home[other][:3], err_msg=other)
-    cfg = SynthesisConfig(mode="relabel", relabel_backdrop=True)
+    cfg = SynthesisConfig(mode="relabel", relabel_backdrop=True, probe_unsteered=True)
     assert cfg.steering_key() == "policy:relabel:lift=0.05:backdrop=b" != SynthesisConfig(mode="relabel").steering_key()
+    # its plain-policy probe is a valid config (shard jobs validate theirs)
+    assert SynthesisConfig.model_validate(unsteered(cfg).model_dump()).steering_key() == "policy:none"
     with pytest.raises(pydantic.ValidationError, match="relabel_backdrop is a part of mode 'relabel'"):
         SynthesisConfig(mode="add", relabel_backdrop=True)
 

@@ -42,7 +42,7 @@ def fixed_lambda(plan: CompositionPlan, cfg: SynthesisConfig) -> tuple[int, LamS
 
 def unsteered(cfg: SynthesisConfig) -> SynthesisConfig:
     """The config's plain-policy variant: same workers, filter and budget, no latent delta."""
-    return cfg.model_copy(update={"mode": "none", "lam": None, "probe_unsteered": False})
+    return cfg.model_copy(update={"mode": "none", "lam": None, "probe_unsteered": False, "relabel_backdrop": False})
 
 
 def steerings(cfg: SynthesisConfig) -> tuple[str, ...]:
