@@ -95,7 +95,7 @@ class SynthesisConfig(BaseModel):
     relabel_backdrop: bool = Field(
         False, description="mode relabel: once in B, the policy sees B's base scene (its first frame) with the held "
         "object and the composed target at their true poses, instead of the composed scene (docs/results.md §28: "
-        "the bowl at table center on the stove 8 of 8, without 0 of 8)")
+        "the bowl at table center on the stove 8 of 8 from one checkpoint, without 0 of 8; 0 of 8 from its retraining)")
     scale: float = Field(1.0, gt=0)
     layers: tuple[int, ...] | None = Field(None, description="steered layers; None = every layer but the first")
     lam: int | None = Field(None, gt=0, description="λ for every composition (policy queries); None = each one's own")
