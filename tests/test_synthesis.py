@@ -344,14 +344,14 @@ def lift_cheese_after_one_query(batch: RelabeledPolicyBatch, task, n_execute: in
 
 
 @needs_reference
-def test_relabeled_batch_prompts_a_until_the_object_is_lifted_then_b_with_the_object_renamed(base):
+def test_relabeled_batch_prompts_a_until_the_object_is_lifted_then_b_with_the_object_renamed_or_in_b_scene(base):
     policy = PromptSpy(load_policy(checkpoint_of(base)))
     task = load_suite(str(base / "compositions" / "libero_goal_ood")).task(OOD_TASK)
     names = RelabelNames(obj="cream_cheese_1", a_obj="cream_cheese_1", b_obj="akita_black_bowl_1", target="plate_1")
     scene = sorted(scene_instances(task))
     b_scene = base_scene("libero_goal", TASK_B)
     for backdrop in (None, b_scene):
-        policy.calls.clear(), policy.poses.clear()
+        policy.calls, policy.poses = [], []
         batch = RelabeledPolicyBatch(policy, names.model_copy(update={"b_scene": backdrop}), TASK_A, TASK_B, lift_m=0.03)
         lift_cheese_after_one_query(batch, task, policy.n_execute)
         assert policy.calls[0] == ([TASK_A], scene)  # the composed object is A's own object here: no rename
