@@ -377,6 +377,7 @@ def test_relabeled_batch_prompts_a_until_the_object_is_lifted_then_b_with_the_ob
             other.reset(0, env, env.reset(0)[0])
 
 
+@needs_reference
 def test_relabel_names_are_the_objects_the_bddl_goals_move():
     names = relabel_names(REFERENCE_OOD / "libero_spatial_ood" / "put_the_milk_on_the_plate.bddl",
                           TaskRef(suite="libero_goal", instruction="put the wine bottle on top of the cabinet"),
@@ -391,6 +392,7 @@ def test_relabel_names_are_the_objects_the_bddl_goals_move():
                       TaskRef(suite="libero_goal", instruction=TASK_A), TaskRef(suite="libero_goal", instruction=TASK_B))
 
 
+@needs_reference
 def test_a_backdrop_shows_b_scene_but_the_held_object_and_the_target():
     b = TaskRef(suite="libero_goal", instruction=TASK_B)
     names = relabel_names(REFERENCE_OOD / "libero_goal_ood" / "put_the_cream_cheese_in_the_basket.bddl",
