@@ -94,6 +94,8 @@ def _synthesis_arguments(sy: argparse.ArgumentParser) -> None:
                     "relabel: A's prompt and object name until the object is lifted, then B's (no latents)")
     sy.add_argument("--relabel-backdrop", action="store_true",
                     help="mode relabel: in B, the policy sees B's own scene around the held object and the target")
+    sy.add_argument("--probe-backdrop", action="store_true",
+                    help="mode relabel: probe with and without the backdrop per composition; keep the better yield")
     sy.add_argument("--lam", type=int, help="λ in policy queries for every composition; default: declared or searched")
     sy.add_argument("--layer", dest="layers", type=int, action="append", default=None,
                     help="steered layer (repeatable; 0 = the text embeddings); default: every layer but the first")
@@ -200,11 +202,12 @@ def _dispatch(args: argparse.Namespace) -> int:
         from actvla.synthesis import synthesize
         from actvla.synthesis.iterate import synthesize_iterations
         from actvla.workspace import composed_suite_name
-        from schemas.recording import RecordingConfig
+        from schemas.recording import STATE_ONLY, RecordingConfig
         from schemas.synthesis import SynthesisConfig
 
-        recording = RecordingConfig(cameras=()) if args.no_cameras else RecordingConfig()
-        cfg = SynthesisConfig(mode=args.mode, relabel_backdrop=args.relabel_backdrop, scale=args.scale,
+        recording = STATE_ONLY if args.no_cameras else RecordingConfig()
+        cfg = SynthesisConfig(mode=args.mode, relabel_backdrop=args.relabel_backdrop, probe_backdrop=args.probe_backdrop,
+                              scale=args.scale,
                               layers=args.layers, lam=args.lam, probe_unsteered=args.probe_unsteered,
                               max_attempts=args.max_attempts, seed=args.seed, workers=args.workers, recording=recording)
         suites = [composed_suite_name(args.workspace, s) for s in args.ood_suite]

@@ -102,6 +102,8 @@ def main(argv: list[str]) -> int:
                    help="how synthesis steers (SynthesisConfig.mode; arm (b) is text-latent steering whatever this is)")
     p.add_argument("--relabel-backdrop", action="store_true",
                    help="with --mode relabel: B's skill sees B's own scene (SynthesisConfig.relabel_backdrop), in (b') too")
+    p.add_argument("--probe-backdrop", action="store_true",
+                   help="with --mode relabel: synthesis probes with and without the backdrop (SynthesisConfig.probe_backdrop)")
     p.add_argument("--probe-unsteered", action="store_true",
                    help="synthesis probes the plain policy beside λ and rolls out the better (SynthesisConfig.probe_unsteered)")
     p.add_argument("--all-compositions", action="store_true",
@@ -128,13 +130,13 @@ def main(argv: list[str]) -> int:
     def run_eval(checkpoint, suites, tasks, steering=None):
         return evaluate(ws, checkpoint, suites, tasks, eval_preset, steering, workers=args.workers)
 
-    synth_cfg = SynthesisConfig(mode=args.mode, relabel_backdrop=args.relabel_backdrop, max_attempts=args.max_attempts,
-                                workers=args.workers, recording=recording_of(originals[0]),
-                                probe_unsteered=args.probe_unsteered)
+    synth_cfg = SynthesisConfig(mode=args.mode, relabel_backdrop=args.relabel_backdrop, probe_backdrop=args.probe_backdrop,
+                                max_attempts=args.max_attempts, workers=args.workers,
+                                recording=recording_of(originals[0]), probe_unsteered=args.probe_unsteered)
     results = {
         "command": "python bench/headline.py " + " ".join(argv),
         "preset": {"train": args.train_preset, "train_overrides": args.set, "seed": args.seed, "mix": args.mix, "evaluate": eval_preset.model_dump(), "synthesis": synth_cfg.model_dump(
-            include={"mode", "relabel_backdrop", "scale", "max_attempts", "probe_unsteered", "workers", "envs_per_worker"}),
+            include={"mode", "relabel_backdrop", "probe_backdrop", "scale", "max_attempts", "probe_unsteered", "workers", "envs_per_worker"}),
             "iterations": args.iterations, "all_compositions": args.all_compositions},
         "date": date.today().isoformat(),
         "checkpoints": {},

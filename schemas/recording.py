@@ -42,6 +42,9 @@ class RecordingConfig(BaseModel):
         return cameras
 
 
+STATE_ONLY = RecordingConfig(cameras=())  # what state-reading policies see and blind rollouts record
+
+
 class IngestResult(BaseModel):
     """What `ingest_lerobot_dataset` registered."""
 

@@ -96,6 +96,10 @@ class SynthesisConfig(BaseModel):
         False, description="mode relabel: once in B, the policy sees B's base scene (its first frame) with the held "
         "object and the composed target at their true poses, instead of the composed scene (docs/results.md §28: "
         "the bowl at table center on the stove 8 of 8 from one checkpoint, without 0 of 8; 0 of 8 from its retraining)")
+    probe_backdrop: bool = Field(
+        False, description="mode relabel: probe B's skill with and without the backdrop (relabel_backdrop's value "
+        "listed first, so it wins a tie) and roll out whichever yields more; the budget counts both (docs/results.md "
+        "§28: the backdrop helps or not by checkpoint)")
     scale: float = Field(1.0, gt=0)
     layers: tuple[int, ...] | None = Field(None, description="steered layers; None = every layer but the first")
     lam: int | None = Field(None, gt=0, description="λ for every composition (policy queries); None = each one's own")
@@ -139,6 +143,9 @@ class SynthesisConfig(BaseModel):
         if self.relabel_backdrop and self.mode != "relabel":
             raise ValueError(f"relabel_backdrop is a part of mode 'relabel', not of mode {self.mode!r}: use "
                              "mode='relabel' or drop relabel_backdrop")
+        if self.probe_backdrop and self.mode != "relabel":
+            raise ValueError(f"probe_backdrop probes a part of mode 'relabel', not of mode {self.mode!r}: use "
+                             "mode='relabel' or drop probe_backdrop")
         if not self.steered and self.probe_unsteered:
             raise ValueError("probe_unsteered compares steering with mode 'none'; with mode='none' there is nothing "
                              "to compare: use mode 'add' or 'replace', or drop probe_unsteered")
@@ -293,10 +300,11 @@ class CompositionOutcome(BaseModel):
 
     @property
     def lam_label(self) -> str:
-        """λ and where it came from; 'unsteered' where the plain policy rolled out, 'relabel' where the relabeled one did."""
+        """λ and where it came from; 'unsteered' where the plain policy rolled out, 'relabel' (+ backdrop) where the
+        relabeled one did."""
         for kind in ("none", "relabel"):
             if f":{kind}" in self.steering:
-                name = "unsteered" if kind == "none" else kind
+                name = "unsteered" if kind == "none" else "relabel + backdrop" if ":backdrop=" in self.steering else kind
                 return name if self.lam_source in ("unsteered", "relabel") else f"{name} ({self.lam_source})"
         return f"{self.lam} ({self.lam_source})"
 

@@ -32,14 +32,12 @@ from actvla.sim.suites import load_init_states, load_suite
 from actvla.trajectories import load_trajectory
 from schemas.compose import Composition, CompositionSource, CompositionVerdict, TaskRef
 from schemas.evaluation import EpisodeResult, EvalPreset, SteeringSpec, TaskEvaluation, get_eval_preset
-from schemas.recording import RecordingConfig
 from reference_data import REFERENCE_OOD, needs_reference
 
 TASK_A = "put the cream cheese in the bowl"
 TASK_B = "put the bowl on the plate"
 OOD_DIR = REFERENCE_OOD / "libero_goal_ood"
 OOD_TASK = "put the cream cheese on the plate"  # A = cream cheese in the bowl, B = bowl on the plate
-STATE_ONLY = RecordingConfig(cameras=())
 # 2 seeds x 2 episodes of 6 steps: enough to see seeds, init states and budgets at work
 TINY = EvalPreset(name="tiny", seeds=2, episodes=2, videos_per_suite=1, step_budget=6)
 ONE = EvalPreset(name="one", seeds=1, episodes=1, videos_per_suite=0, step_budget=4)

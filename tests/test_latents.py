@@ -22,13 +22,11 @@ from actvla.policy.data import load_frames
 from actvla.policy.train import train
 from schemas.compose import TaskRef
 from schemas.evaluation import SteeringSpec
-from schemas.recording import RecordingConfig
 from schemas.synthesis import LatentConfig
 from policy_datasets import write_goal_dataset
 
 TASK_A = "put the cream cheese in the bowl"
 TASK_B = "put the bowl on the plate"
-STATE_ONLY = RecordingConfig(cameras=())
 EPISODES = (TASK_A, TASK_B, TASK_A)  # dataset episodes 0, 1, 2
 FRAMES = 9
 SMALL = LatentConfig(frames_per_episode=4, episodes=1)

@@ -15,11 +15,10 @@ from actvla.recording.features import dataset_features, frame_from_obs, scene_in
 from actvla.sim.env import LiberoEnv
 from actvla.sim.rollout import rollout
 from actvla.sim.suites import load_init_states, load_suite
-from schemas.recording import RecordingConfig
+from schemas.recording import STATE_ONLY
 
 TASK_A = "put the cream cheese in the bowl"
 TASK_B = "put the bowl on the plate"
-STATE_ONLY = RecordingConfig(cameras=())
 
 
 @pytest.fixture(scope="module")

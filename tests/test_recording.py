@@ -31,12 +31,11 @@ from actvla.recording.writer import DatasetMismatch, EpisodeWriter
 from actvla.sim.env import LiberoEnv
 from actvla.sim.suites import load_init_states, load_suite
 from schemas.episode import EpisodeAttempt, Origin, Verdict
-from schemas.recording import RecordingConfig
+from schemas.recording import STATE_ONLY, RecordingConfig
 from reference_data import REFERENCE_OOD, needs_reference
 
 REPO = Path(__file__).resolve().parent.parent
 OOD_GOAL = REFERENCE_OOD / "libero_goal_ood"
-STATE_ONLY = RecordingConfig(cameras=())
 NAMES = ("akita_black_bowl_1", "flat_stove_1")
 
 

@@ -37,7 +37,7 @@ from actvla.synthesis import synthesize, worker
 from actvla.synthesis.iterate import (
     chain_scope, iteration_data, recorded_retraining, retrainings_of, synthesize_iterations,
 )
-from actvla.synthesis.lam import best_probe, probe_candidates, searched_source, unsteered
+from actvla.synthesis.lam import best_probe, probe_candidates, searched_source, steerings, unsteered
 from actvla.synthesis.lockstep import ScriptedBatch, Start, SteeredPolicyBatch, lockstep_rollouts
 from actvla.synthesis.plan import plan_compositions
 from actvla.synthesis.relabel import RelabeledPolicyBatch, base_scene, relabel_names, shown_in, swapped
@@ -47,7 +47,7 @@ from actvla.synthesis.worker import run_shard, staging_root
 from actvla.trajectories import load_trajectory
 from schemas.compose import Composition, CompositionSource, CompositionVerdict, TaskRef
 from schemas.config import OriginalsConfig
-from schemas.recording import RecordingConfig
+from schemas.recording import STATE_ONLY
 from schemas.synthesis import CompositionPlan, LambdaProbe, LatentConfig, RelabelNames, ShardJob, SynthesisConfig
 from reference_data import REFERENCE_OOD, needs_reference
 
@@ -56,7 +56,6 @@ OOD_BDDL = REFERENCE_OOD / "libero_goal_ood" / "put_the_cream_cheese_on_the_plat
 TASK_A = "put the cream cheese in the bowl"
 TASK_B = "put the bowl on the plate"
 OOD_TASK = "put the cream cheese on the plate"
-STATE_ONLY = RecordingConfig(cameras=())
 SCRIPTED = dict(driver="scripted", workers=1, envs_per_worker=2, recording=STATE_ONLY)
 
 
@@ -508,6 +507,39 @@ def test_the_unsteered_candidate_wins_the_search_where_the_plain_policy_yields_m
 
 
 @needs_reference
+def test_the_backdrop_is_probed_against_plain_relabeling_and_the_better_rolls_out(ws, monkeypatch):
+    """probe_backdrop: relabeling without and with B's backdrop are probed on the same starts and the
+    better yield rolls out. The backdrop variant is played by the scripted demonstrator (the smoke
+    policy accepts nothing), so the search has a winner; the plain variant is the real relabeled
+    policy and must not see B's scene, though the plan carries it for the other."""
+    with pytest.raises(pydantic.ValidationError, match="probe_backdrop probes a part of mode 'relabel'"):
+        SynthesisConfig(mode="add", probe_backdrop=True)
+    checkpoint, _, _ = without_latents(ws, "relabel")
+    relabeling, seen = worker._controller, []
+
+    def backdrop_is_scripted(job, task):
+        if job.cfg.relabel_backdrop:
+            return ScriptedBatch()
+        controller = relabeling(job, task)
+        seen.append((job.plan.relabel.b_scene is not None, controller.names.b_scene))
+        return controller
+
+    monkeypatch.setattr(worker, "_controller", backdrop_is_scripted)
+    cfg = SynthesisConfig(mode="relabel", probe_backdrop=True, probe_attempts=2, max_attempts=6,
+                          target_per_composition=2, workers=1, envs_per_worker=2, recording=STATE_ONLY)
+    plain, backdrop = "policy:relabel:lift=0.05", "policy:relabel:lift=0.05:backdrop=b"
+    (o,) = synthesize(ws, checkpoint, ["libero_goal_ood"], cfg, progress=False).compositions
+    assert seen and set(seen) == {(True, None)}
+    assert (o.lam, o.lam_source, o.steering, o.lam_label) == (0, "relabel", backdrop, "relabel + backdrop")
+    assert [(p.steering, p.attempts, p.accepted) for p in o.probes] == [(plain, 2, 0), (backdrop, 2, 2)]
+    assert (o.accepted, o.attempts, o.in_dataset, o.stopped) == (2, 4, 2, "target")
+    assert sql(ws, "SELECT steering, accepted, chosen FROM lambda_probes ORDER BY steering") == [
+        (plain, 0, False), (backdrop, 2, True)]
+    assert sql(ws, "SELECT steering, attempt, seed FROM synthetic_episodes ORDER BY steering, attempt") == [
+        (plain, 0, 0), (plain, 1, 1), (backdrop, 0, 0), (backdrop, 1, 1)]  # paired starts
+
+
+@needs_reference
 def test_bad_input_is_refused_before_any_rollout(ws, tmp_path):
     checkpoint = checkpoint_of(ws)
     with pytest.raises(pydantic.ValidationError, match="greater than 0"):
@@ -622,6 +654,14 @@ def test_a_searched_choice_names_where_its_lambda_came_from():
     searched = probe_candidates(plan(None), cfg)
     assert [c.lam for c in searched] == [8, 16, 0]
     assert {searched_source(plan(None), cfg, c) for c in searched} == {"search"}
+    # probe_backdrop: the configured relabeling first (it wins a tie), then the backdrop switched, then the plain policy
+    relabel = SynthesisConfig(mode="relabel", relabel_backdrop=True, probe_backdrop=True, probe_unsteered=True)
+    keys = ["policy:relabel:lift=0.05:backdrop=b", "policy:relabel:lift=0.05", "policy:none"]
+    both = probe_candidates(plan(24), relabel)
+    assert [c.steering for c in both] == keys == list(steerings(relabel)) and {c.lam for c in both} == {0}
+    assert [searched_source(plan(24), relabel, c) for c in both] == ["relabel", "relabel", "search"]
+    assert probe_candidates(plan(24), relabel.model_copy(update={"probe_backdrop": False, "probe_unsteered": False})) == []
+    assert not unsteered(relabel).probe_backdrop
 
 
 def test_lambda_choice_and_round_size():

@@ -10,7 +10,7 @@ import numpy as np
 
 from actvla.policy.steering import TextSteering
 from actvla.recording.features import frame_from_obs, scene_instances
-from schemas.recording import RecordingConfig
+from schemas.recording import STATE_ONLY, RecordingConfig
 
 _NO_ACTION = np.zeros(7, dtype=np.float32)
 
@@ -54,7 +54,7 @@ class PolicyController:
         self._recording = (
             RecordingConfig(image_size=image_model.image_size)
             if image_model is not None and image_model.observation == "image"
-            else RecordingConfig(cameras=())
+            else STATE_ONLY
         )
 
     def reset(self, env, obs: dict) -> None:

@@ -29,7 +29,7 @@ from actvla.sim.env import LiberoEnv
 from actvla.sim.rollout import Replay
 from actvla.trajectories import load_frames, load_trajectory
 from schemas.episode import EpisodeAttempt, Origin, Trajectory, Verdict
-from schemas.recording import RecordingConfig
+from schemas.recording import STATE_ONLY, RecordingConfig
 from schemas.suite import SuiteSpec
 
 
@@ -71,9 +71,6 @@ def record_staged(
             for env in envs.values():
                 env.close()
     return rows
-
-
-STATE_ONLY = RecordingConfig(cameras=())
 
 
 class FrameCapture:

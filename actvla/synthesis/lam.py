@@ -6,8 +6,10 @@ Each candidate is probed with the first `probe_attempts` attempts of its own att
 ties going to the candidate listed first. With `probe_unsteered`, the plain policy (mode 'none')
 is one more candidate, listed last, beside the λ values or beside a declared or configured λ:
 where the composed words already name a trained target, steering costs yield (results §22), and
-this keeps whichever of the two makes more demonstrations. Probe episodes are real attempts: the
-accepted ones are recorded and count toward parity.
+this keeps whichever of the two makes more demonstrations. With `probe_backdrop` (mode relabel),
+relabeling without and with B's backdrop are two candidates, the configured one first: the backdrop
+helps or not by checkpoint (results §28). Probe episodes are real attempts: the accepted ones are
+recorded and count toward parity.
 """
 from __future__ import annotations
 
@@ -42,30 +44,41 @@ def fixed_lambda(plan: CompositionPlan, cfg: SynthesisConfig) -> tuple[int, LamS
 
 def unsteered(cfg: SynthesisConfig) -> SynthesisConfig:
     """The config's plain-policy variant: same workers, filter and budget, no latent delta."""
-    return cfg.model_copy(update={"mode": "none", "lam": None, "probe_unsteered": False, "relabel_backdrop": False})
+    return cfg.model_copy(update={"mode": "none", "lam": None, "probe_unsteered": False, "relabel_backdrop": False,
+                                  "probe_backdrop": False})
+
+
+def variants(cfg: SynthesisConfig) -> tuple[SynthesisConfig, ...]:
+    """The steered configs a run probes or rolls out: the config itself, then (with `probe_backdrop`)
+    the same relabeling with the backdrop switched."""
+    if not cfg.probe_backdrop:
+        return (cfg,)
+    return cfg, cfg.model_copy(update={"relabel_backdrop": not cfg.relabel_backdrop})
 
 
 def steerings(cfg: SynthesisConfig) -> tuple[str, ...]:
     """The steering keys a run's attempts carry (its budget and tallies count them all)."""
-    return (cfg.steering_key(), unsteered(cfg).steering_key()) if cfg.probe_unsteered else (cfg.steering_key(),)
+    keys = tuple(v.steering_key() for v in variants(cfg))
+    return keys + (unsteered(cfg).steering_key(),) if cfg.probe_unsteered else keys
 
 
 def probe_candidates(plan: CompositionPlan, cfg: SynthesisConfig) -> list[Candidate]:
     """What the search probes for a composition; [] when its λ is fixed and nothing else is probed."""
     fixed = fixed_lambda(plan, cfg)
-    if fixed is not None and not cfg.probe_unsteered:
+    if fixed is not None and not cfg.probe_unsteered and not cfg.probe_backdrop:
         return []
-    out = [Candidate(cfg, lam) for lam in ((fixed[0],) if fixed else cfg.lam_candidates)]
+    lams = (fixed[0],) if fixed else cfg.lam_candidates
+    out = [Candidate(v, lam) for v in variants(cfg) for lam in lams]
     if cfg.probe_unsteered:
         out.append(Candidate(unsteered(cfg), 0))
     return out
 
 
 def searched_source(plan: CompositionPlan, cfg: SynthesisConfig, chosen: Candidate) -> LamSource:
-    """Where a searched choice's λ comes from: a declared or configured λ that beat the plain policy
-    keeps its own source; a λ the search picked, or the plain policy, is the search's."""
+    """Where a searched choice's λ comes from: a declared or configured λ (or relabeling's 0) that beat
+    the plain policy keeps its own source; a λ the search picked, or the plain policy, is the search's."""
     fixed = fixed_lambda(plan, cfg)
-    return fixed[1] if fixed is not None and chosen.steering == cfg.steering_key() else "search"
+    return fixed[1] if fixed is not None and chosen.cfg.steered else "search"
 
 
 def best_probe(probes: list[LambdaProbe]) -> int:

@@ -31,7 +31,7 @@ from actvla.sim.naming import canonical_names
 from actvla.sim.suites import load_init_states, load_suite
 from actvla.synthesis.lockstep import Observe, stack_frames
 from schemas.compose import TaskRef
-from schemas.recording import RecordingConfig
+from schemas.recording import STATE_ONLY
 from schemas.synthesis import BaseScene, RelabelNames
 
 
@@ -64,8 +64,7 @@ def base_scene(suite: str, instruction: str) -> BaseScene:
     instances = scene_instances(task)
     with LiberoEnv(task) as env:
         obs, _ = env.reset(0, None if init is None else init[0])
-        frame = frame_from_obs(env, obs, np.zeros(7, dtype=np.float32), task.instruction, instances,
-                               RecordingConfig(cameras=()))
+        frame = frame_from_obs(env, obs, np.zeros(7, dtype=np.float32), task.instruction, instances, STATE_ONLY)
     poses = np.asarray(frame["observation.objects"], dtype=np.float64).reshape(len(instances), 7)
     return BaseScene(instances=instances, poses=tuple(tuple(p) for p in poses.tolist()))
 
