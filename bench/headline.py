@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/headline.py WORKSPACE [--train-preset default] [--set KEY=VALUE ...]
         [--mix SUITE ...] [--seed 0] [--iterations 1] [--episodes 5] [--max-attempts 24] [--mode add] [--probe-unsteered]
-        [--relabel-backdrop] [--all-compositions] [--workers 2] [--threads 1] [--out docs]
+        [--relabel-backdrop] [--probe-backdrop] [--all-compositions] [--workers 2] [--threads 1] [--out docs]
 
 WORKSPACE must hold scripted originals of libero_goal and libero_spatial and the reference
 compositions (`actvla compose --suite libero_goal --suite libero_spatial --from-table
@@ -11,7 +11,8 @@ demonstrator covers), libero_spatial and the two reference OOD suites:
 (a) `original`: trained on the originals; (b) `inference_tli`: the same checkpoint with
 text-latent steering at inference on the OOD suites (in distribution there is nothing to
 steer, so (b) = (a) there; with `--mode relabel` also (b') `inference_relabel`: the same
-checkpoint relabel-steered at inference); (c) `synthetic`: retrained with the unchanged recipe on
+checkpoint relabel-steered at inference; `--probe-backdrop`: synthesis probes relabeling with and
+without B's backdrop per composition); (c) `synthetic`: retrained with the unchanged recipe on
 originals + the accepted steered rollouts of (a); with `--iterations N`, `actvla iterate`'s
 final checkpoint instead (each pass steers the previous retraining, the recipe unchanged, until
 parity; `--probe-unsteered`: each pass probes the plain policy beside λ and keeps the better, so
@@ -48,7 +49,7 @@ from actvla.synthesis.iterate import synthesize_iterations
 from actvla.workspace import dataset_root
 from schemas.evaluation import EvalPreset, SteeringSpec
 from schemas.policy import PRESETS, with_overrides
-from schemas.recording import RecordingConfig
+from schemas.recording import STATE_ONLY, RecordingConfig
 from schemas.synthesis import SynthesisConfig
 
 REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference" / "libero_ood"
@@ -73,7 +74,7 @@ def mix_root(workspace: Path, suite_or_root: str) -> Path:
 def recording_of(root: Path) -> RecordingConfig:
     """Synthetic episodes are recorded like the originals: state-only originals, state-only synthetic."""
     features = json.loads((root / "meta" / "info.json").read_text())["features"]
-    return RecordingConfig() if any(k.startswith("observation.images.") for k in features) else RecordingConfig(cameras=())
+    return RecordingConfig() if any(k.startswith("observation.images.") for k in features) else STATE_ONLY
 
 
 def success(report) -> dict[str, float]:
