@@ -537,6 +537,8 @@ def test_the_backdrop_is_probed_against_plain_relabeling_and_the_better_rolls_ou
         (plain, 0, False), (backdrop, 2, True)]
     assert sql(ws, "SELECT steering, attempt, seed FROM synthetic_episodes ORDER BY steering, attempt") == [
         (plain, 0, 0), (plain, 1, 1), (backdrop, 0, 0), (backdrop, 1, 1)]  # paired starts
+    assert sql(ws, "SELECT DISTINCT steering, split_part(worker, '@', 1) FROM synthetic_episodes ORDER BY steering") == [
+        (plain, f"{o.composition_id[-8:]}-relabel-k0"), (backdrop, f"{o.composition_id[-8:]}-relabel-backdrop-k0")]
 
 
 @needs_reference

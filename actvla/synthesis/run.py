@@ -227,7 +227,7 @@ class _Run:
             have = recorded_attempts(m, plan.composition_id, self.sha, c.steering, c.lam)
         ks = list(_missing(have, n, limit))
         size = self.cfg.envs_per_worker
-        name = c.cfg.mode if not c.cfg.uses_latents else f"lam{c.lam}"
+        name = f"lam{c.lam}" if c.cfg.uses_latents else "relabel-backdrop" if c.cfg.relabel_backdrop else c.cfg.mode
         return [
             ShardJob(workspace=self.workspace, checkpoint_dir=self.checkpoint_dir, checkpoint_sha256=self.sha, plan=plan,
                      lam=c.lam, phase=phase, attempts=tuple(ks[i:i + size]), cfg=c.cfg,
