@@ -43,6 +43,7 @@ from actvla.evaluation import evaluate
 from actvla.evaluation.results import failure_counts
 from actvla.files import write_atomic
 from actvla.latents import composition_base_tasks, extract_latents, latents_dir
+from actvla.policy.checkpoint import read_record
 from actvla.policy.train import train
 from actvla.sim.suites import load_suite
 from actvla.synthesis.iterate import synthesize_iterations
@@ -141,6 +142,7 @@ def main(argv: list[str]) -> int:
             "iterations": args.iterations, "all_compositions": args.all_compositions},
         "date": date.today().isoformat(),
         "checkpoints": {},
+        "weights_sha256": {},  # the checkpoint id names the recipe and the data, not the weights (results §29)
         "arms": {"original": {}, "inference_tli": {}, "synthetic": {}},
         "yield": {},
         "yield_counts": {},
@@ -151,6 +153,7 @@ def main(argv: list[str]) -> int:
     print("== arm (a): original only", flush=True)
     ckpt_a = Path(train(ws, originals, train_preset, args.seed, num_threads=args.threads).path)
     results["checkpoints"]["original"] = ckpt_a.name
+    results["weights_sha256"]["original"] = read_record(ckpt_a).sha256
     in_a, ood_a = run_eval(ckpt_a, list(BASE_SUITES), in_dist), run_eval(ckpt_a, ood_dirs, ood_tasks)
     arm_a = {**success(in_a), **success(ood_a)}
     results["arms"]["original"] = arm_a
@@ -193,6 +196,7 @@ def main(argv: list[str]) -> int:
         return 0
     ckpt_c = Path(passes.final_checkpoint)
     results["checkpoints"]["synthetic"] = ckpt_c.name
+    results["weights_sha256"]["synthetic"] = read_record(ckpt_c).sha256
     in_c, ood_c = run_eval(ckpt_c, list(BASE_SUITES), in_dist), run_eval(ckpt_c, ood_dirs, ood_tasks)
     results["arms"]["synthetic"] = {**success(in_c), **success(ood_c)}
     results["failures"]["synthetic"] = failures(in_c, ood_c)
