@@ -45,7 +45,7 @@ DEMO_TASKS = ["put the cream cheese in the bowl", "put the bowl on the plate"]  
 DEMO_COMPOSITION = "put the cream cheese on the plate"
 ORIGINAL_ORIGINS = ["scripted", "ingested"]
 WITH_SYNTHETIC = [*ORIGINAL_ORIGINS, "synthetic"]  # the ACT-VLA arm: the same recipe on originals + synthetic
-STATE_ONLY = {"cameras": []}
+NO_CAMERAS = {"cameras": []}  # schemas.recording.STATE_ONLY as preset data (presets merge as dicts)
 
 # Values each preset puts under the caller's (compose's field defaults are the `default` preset's).
 # `originals` entries name no workspace: they get the pipeline's.
@@ -54,7 +54,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # 1 ten-step evaluation episode per task, synthesis by the scripted driver (the accept path) with
     # λ fixed (no search) and a 4-attempt budget, shards in the flow's process.
     "smoke": {
-        "originals": [{"suite": "libero_goal", "tasks": DEMO_TASKS, "episodes": 1, "recording": STATE_ONLY}],
+        "originals": [{"suite": "libero_goal", "tasks": DEMO_TASKS, "episodes": 1, "recording": NO_CAMERAS}],
         "compose": {"suites": ["libero_goal"], "from_table": None},
         "train": {"preset": "smoke", "origins": ORIGINAL_ORIGINS},
         "evaluate": {
@@ -68,7 +68,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "ood_suites": ["libero_goal_ood"],
             "tasks": [DEMO_COMPOSITION],
             "config": {"driver": "scripted", "lam": 24, "workers": 1, "envs_per_worker": 2, "max_attempts": 4,
-                       "recording": STATE_ONLY},
+                       "recording": NO_CAMERAS},
         },
         "retrain": {"preset": "smoke", "origins": WITH_SYNTHETIC},
         "runner": {"kind": "threads"},

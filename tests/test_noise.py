@@ -8,7 +8,7 @@ from pydantic import ValidationError
 from actvla.manifest.db import open_manifest
 from actvla.manifest.episodes import get_attempt
 from actvla.originals import ORIGIN, attempt, stage_demonstrations, staging_dir
-from actvla.recording.staged import STATE_ONLY, record_staged
+from actvla.recording.staged import record_staged
 from actvla.sim.env import LiberoEnv
 from actvla.sim.noise import ExecutionNoise
 from actvla.sim.rollout import verify_replay
@@ -16,6 +16,7 @@ from actvla.sim.suites import load_suite
 from actvla.trajectories import load_trajectory, save_trajectory
 from schemas.config import ActionNoise, OriginalsConfig
 from schemas.episode import Verdict
+from schemas.recording import STATE_ONLY
 from test_recording import dataset_matches_manifest, read_dataset
 
 NOISE = ActionNoise(translation_std=0.1, hold_steps=4)
