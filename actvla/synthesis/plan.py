@@ -71,7 +71,8 @@ def plan_compositions(
                         )
                 drafts.append((c, target))
     if cfg.mode == "relabel":
-        return [_plan(c, target, None, relabel=_relabel_names(workspace, c, cfg.relabel_backdrop or cfg.probe_backdrop)) for c, target in drafts]
+        backdrop = cfg.relabel_backdrop or cfg.probe_backdrop  # B's scene, for the variant that shows it
+        return [_plan(c, target, None, relabel=_relabel_names(workspace, c, backdrop)) for c, target in drafts]
     if not cfg.uses_latents:
         return [_plan(c, target, None) for c, target in drafts]
     bases = [x for c, _ in drafts for x in (c.base_a.instruction, c.base_b.instruction)]
