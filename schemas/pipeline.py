@@ -13,6 +13,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from schemas.config import EvaluateConfig, OriginalsConfig, TrainConfig
+from schemas.recording import STATE_ONLY
 from schemas.runner import RunnerConfig
 from schemas.synthesis import LatentConfig, SynthesizeStage
 
@@ -45,7 +46,7 @@ DEMO_TASKS = ["put the cream cheese in the bowl", "put the bowl on the plate"]  
 DEMO_COMPOSITION = "put the cream cheese on the plate"
 ORIGINAL_ORIGINS = ["scripted", "ingested"]
 WITH_SYNTHETIC = [*ORIGINAL_ORIGINS, "synthetic"]  # the ACT-VLA arm: the same recipe on originals + synthetic
-NO_CAMERAS = {"cameras": []}  # schemas.recording.STATE_ONLY as preset data (presets merge as dicts)
+NO_CAMERAS = {"cameras": list(STATE_ONLY.cameras)}  # STATE_ONLY as preset data (presets merge as dicts)
 
 # Values each preset puts under the caller's (compose's field defaults are the `default` preset's).
 # `originals` entries name no workspace: they get the pipeline's.
