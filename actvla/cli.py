@@ -96,6 +96,13 @@ def _synthesis_arguments(sy: argparse.ArgumentParser) -> None:
                     help="mode relabel: in B, the policy sees B's own scene around the held object and the target")
     sy.add_argument("--probe-backdrop", action="store_true",
                     help="mode relabel: probe with and without the backdrop per composition; keep the better yield")
+    sy.add_argument("--grasp-map", choices=("off", "a", "ab"), default="off",
+                    help="mode relabel: A's skill sees the composed object at A's grasp; once the fingers stop closing "
+                    "they are shown as A's originals held them (a), in B's phase too as B's (ab)")
+    sy.add_argument("--hide-a-object", action="store_true",
+                    help="mode relabel: in A's phase, hide the scene's own instance of A's object")
+    sy.add_argument("--probe-grasp", action="store_true",
+                    help="mode relabel: also probe --grasp-map ab --hide-a-object per composition; keep the better yield")
     sy.add_argument("--lam", type=int, help="λ in policy queries for every composition; default: declared or searched")
     sy.add_argument("--layer", dest="layers", type=int, action="append", default=None,
                     help="steered layer (repeatable; 0 = the text embeddings); default: every layer but the first")
@@ -207,6 +214,7 @@ def _dispatch(args: argparse.Namespace) -> int:
 
         recording = STATE_ONLY if args.no_cameras else RecordingConfig()
         cfg = SynthesisConfig(mode=args.mode, relabel_backdrop=args.relabel_backdrop, probe_backdrop=args.probe_backdrop,
+                              grasp_map=args.grasp_map, hide_a_object=args.hide_a_object, probe_grasp=args.probe_grasp,
                               scale=args.scale,
                               layers=args.layers, lam=args.lam, probe_unsteered=args.probe_unsteered,
                               max_attempts=args.max_attempts, seed=args.seed, workers=args.workers, recording=recording)

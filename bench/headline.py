@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/headline.py WORKSPACE [--train-preset default] [--set KEY=VALUE ...]
         [--mix SUITE ...] [--seed 0] [--iterations 1] [--episodes 5] [--max-attempts 24] [--mode add] [--probe-unsteered]
-        [--relabel-backdrop] [--probe-backdrop] [--all-compositions] [--workers 2] [--threads 1] [--out docs]
+        [--relabel-backdrop] [--probe-backdrop] [--probe-grasp] [--all-compositions] [--workers 2] [--threads 1] [--out docs]
 
 WORKSPACE must hold scripted originals of libero_goal and libero_spatial and the reference
 compositions (`actvla compose --suite libero_goal --suite libero_spatial --from-table
@@ -12,7 +12,7 @@ demonstrator covers), libero_spatial and the two reference OOD suites:
 text-latent steering at inference on the OOD suites (in distribution there is nothing to
 steer, so (b) = (a) there; with `--mode relabel` also (b') `inference_relabel`: the same
 checkpoint relabel-steered at inference; `--probe-backdrop`: synthesis probes relabeling with and
-without B's backdrop per composition); (c) `synthetic`: retrained with the unchanged recipe on
+without B's backdrop per composition, `--probe-grasp` with the grasp mapping too); (c) `synthetic`: retrained with the unchanged recipe on
 originals + the accepted steered rollouts of (a); with `--iterations N`, `actvla iterate`'s
 final checkpoint instead (each pass steers the previous retraining, the recipe unchanged, until
 parity; `--probe-unsteered`: each pass probes the plain policy beside λ and keeps the better, so
@@ -106,6 +106,8 @@ def main(argv: list[str]) -> int:
                    help="with --mode relabel: B's skill sees B's own scene (SynthesisConfig.relabel_backdrop), in (b') too")
     p.add_argument("--probe-backdrop", action="store_true",
                    help="with --mode relabel: synthesis probes with and without the backdrop (SynthesisConfig.probe_backdrop)")
+    p.add_argument("--probe-grasp", action="store_true",
+                   help="with --mode relabel: synthesis also probes the grasp mapping (SynthesisConfig.probe_grasp)")
     p.add_argument("--probe-unsteered", action="store_true",
                    help="synthesis probes the plain policy beside λ and rolls out the better (SynthesisConfig.probe_unsteered)")
     p.add_argument("--all-compositions", action="store_true",
@@ -133,12 +135,13 @@ def main(argv: list[str]) -> int:
         return evaluate(ws, checkpoint, suites, tasks, eval_preset, steering, workers=args.workers)
 
     synth_cfg = SynthesisConfig(mode=args.mode, relabel_backdrop=args.relabel_backdrop, probe_backdrop=args.probe_backdrop,
+                                probe_grasp=args.probe_grasp,
                                 max_attempts=args.max_attempts, workers=args.workers,
                                 recording=recording_of(originals[0]), probe_unsteered=args.probe_unsteered)
     results = {
         "command": "python bench/headline.py " + " ".join(argv),
         "preset": {"train": args.train_preset, "train_overrides": args.set, "seed": args.seed, "mix": args.mix, "evaluate": eval_preset.model_dump(), "synthesis": synth_cfg.model_dump(
-            include={"mode", "relabel_backdrop", "probe_backdrop", "scale", "max_attempts", "probe_unsteered", "workers", "envs_per_worker"}),
+            include={"mode", "relabel_backdrop", "probe_backdrop", "probe_grasp", "scale", "max_attempts", "probe_unsteered", "workers", "envs_per_worker"}),
             "iterations": args.iterations, "all_compositions": args.all_compositions},
         "date": date.today().isoformat(),
         "checkpoints": {},

@@ -10,7 +10,9 @@ Mode 'relabel' (beyond the paper, `actvla.synthesis.relabel`) chains the two bas
 the policy's inputs instead of its hidden states: A's instruction with the composed object
 named as A's object until that object is lifted, then B's instruction with it named as B's
 object; it reads no latents and has no λ (recorded as 0): the switch is the lift itself. With
-`relabel_backdrop`, B's skill also sees B's own scene around the held object and the target.
+`relabel_backdrop`, B's skill also sees B's own scene around the held object and the target. With
+`grasp_map` (`actvla.synthesis.grasp_map`), A's skill sees the composed object where A's grasp of A's object
+would take it, and each skill sees the closed hand as its own demonstrations held theirs.
 """
 from __future__ import annotations
 
@@ -61,6 +63,7 @@ class LatentRecord(BaseModel):
 
 
 Driver = Literal["policy", "scripted"]
+GraspMapping = Literal["off", "a", "ab"]
 RELABEL_LIFT_M = 0.05  # relabel steering hands over to B at this lift (docs/results.md §27), in synthesis and evaluation
 
 
@@ -100,6 +103,18 @@ class SynthesisConfig(BaseModel):
         False, description="mode relabel: probe B's skill with and without the backdrop (relabel_backdrop's value "
         "listed first, so it wins a tie) and roll out whichever yields more; the budget counts both (docs/results.md "
         "§28: the backdrop helps or not by checkpoint)")
+    grasp_map: GraspMapping = Field(
+        "off", description="mode relabel: 'a': in A's phase the composed object is shown at A's object's orientation, "
+        "shifted by the difference of the two grasp points (the demonstrator's grasp model), and once the closing "
+        "fingers stop they are shown at A's originals' median held finger state; 'ab': in B's phase too, at B's "
+        "(docs/results.md §30: the milk and the orange juice on the plate 2 and 3 of 8 with 'ab', never lifted without)")
+    hide_a_object: bool = Field(
+        False, description="mode relabel: in A's phase, hide the composed scene's own instance of A's object (the swap "
+        "shows it under the composed object's name) where it is another object than the composed one")
+    probe_grasp: bool = Field(
+        False, description="mode relabel: probe one more variant, grasp_map='ab' with hide_a_object and no backdrop, "
+        "beside the others, and roll out whichever yields more; the budget counts it (docs/results.md §30: it wins "
+        "some compositions and loses others)")
     scale: float = Field(1.0, gt=0)
     layers: tuple[int, ...] | None = Field(None, description="steered layers; None = every layer but the first")
     lam: int | None = Field(None, gt=0, description="λ for every composition (policy queries); None = each one's own")
@@ -143,9 +158,12 @@ class SynthesisConfig(BaseModel):
         if self.relabel_backdrop and self.mode != "relabel":
             raise ValueError(f"relabel_backdrop is a part of mode 'relabel', not of mode {self.mode!r}: use "
                              "mode='relabel' or drop relabel_backdrop")
-        if self.probe_backdrop and self.mode != "relabel":
-            raise ValueError(f"probe_backdrop probes a part of mode 'relabel', not of mode {self.mode!r}: use "
-                             "mode='relabel' or drop probe_backdrop")
+        relabel_only = {"probe_backdrop": self.probe_backdrop, "grasp_map": self.grasp_map != "off",
+                         "hide_a_object": self.hide_a_object, "probe_grasp": self.probe_grasp}
+        for name, used in relabel_only.items():
+            if used and self.mode != "relabel":
+                raise ValueError(f"{name} is a part of mode 'relabel', not of mode {self.mode!r}: use "
+                                 f"mode='relabel' or drop {name}")
         if not self.steered and self.probe_unsteered:
             raise ValueError("probe_unsteered compares steering with mode 'none'; with mode='none' there is nothing "
                              "to compare: use mode 'add' or 'replace', or drop probe_unsteered")
@@ -167,7 +185,9 @@ class SynthesisConfig(BaseModel):
             return f"{self.driver}:none"
         if self.mode == "relabel":
             backdrop = ":backdrop=b" if self.relabel_backdrop else ""
-            return f"{self.driver}:relabel:lift={self.relabel_lift_m:g}{backdrop}"
+            grasp = f":grasp={self.grasp_map}" if self.grasp_map != "off" else ""
+            hide = ":hide=a" if self.hide_a_object else ""
+            return f"{self.driver}:relabel:lift={self.relabel_lift_m:g}{backdrop}{grasp}{hide}"
         layers = "1.." if self.layers is None else ",".join(map(str, self.layers))
         return f"{self.driver}:{self.mode}:scale={self.scale:g}:layers={layers}"
 
@@ -189,6 +209,21 @@ class BaseScene(BaseModel):
         return self
 
 
+class BaseGrasps(BaseModel):
+    """Mode relabel with grasp_map: A's object's grasp as A's first frame shows it and the closed hand of A's and
+    B's originals (actvla.synthesis.grasp_map)."""
+
+    model_config = ConfigDict(frozen=True)
+
+    a_category: str = Field(description="A's object's category; an object of the same category is not realigned")
+    a_offset: tuple[float, float, float] = Field(
+        description="A's object's grasp point minus its body origin (m, world frame) in A's first frame")
+    a_quat: tuple[float, float, float, float] = Field(description="A's object's orientation there (x, y, z, w)")
+    a_held: tuple[float, float] = Field(
+        description="median finger joint positions over the frames of A's originals that command the gripper closed")
+    b_held: tuple[float, float] = Field(description="the same of B's originals")
+
+
 class RelabelNames(BaseModel):
     """Mode relabel: the composed task's moved object and the names A's and B's scenes give their moved objects
     (recorder names, actvla.sim.naming), so A's and B's skills see the composed object as their own."""
@@ -201,6 +236,7 @@ class RelabelNames(BaseModel):
     target: str = Field(description="the instance the composed task puts its object on or in, as its scene names it")
     b_scene: BaseScene | None = Field(
         None, description="relabel_backdrop: B's scene, what the policy sees in B but the held object and the target")
+    grasp: BaseGrasps | None = Field(None, description="grasp_map: how A's and B's originals grasp their objects")
 
 
 class CompositionPlan(BaseModel):
@@ -300,13 +336,18 @@ class CompositionOutcome(BaseModel):
 
     @property
     def lam_label(self) -> str:
-        """λ and where it came from; 'unsteered' where the plain policy rolled out, 'relabel' (+ backdrop) where the
-        relabeled one did."""
+        """λ and where it came from; 'unsteered' where the plain policy rolled out, 'relabel' (+ backdrop, + grasp
+        map, + hidden A object) where the relabeled one did."""
         for kind in ("none", "relabel"):
             if f":{kind}" in self.steering:
-                name = "unsteered" if kind == "none" else "relabel + backdrop" if ":backdrop=" in self.steering else kind
+                name = "unsteered" if kind == "none" else " + ".join(
+                    [kind] + [RELABEL_PARTS[part] for part in self.steering.split(":") if part in RELABEL_PARTS])
                 return name if self.lam_source in ("unsteered", "relabel") else f"{name} ({self.lam_source})"
         return f"{self.lam} ({self.lam_source})"
+
+
+# the optional parts of a relabel steering key (SynthesisConfig.steering_key) in words (lam_label)
+RELABEL_PARTS = {"backdrop=b": "backdrop", "grasp=a": "grasp map a", "grasp=ab": "grasp map ab", "hide=a": "A object hidden"}
 
 
 class SynthesisReport(BaseModel):

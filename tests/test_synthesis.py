@@ -37,18 +37,21 @@ from actvla.synthesis import synthesize, worker
 from actvla.synthesis.iterate import (
     chain_scope, iteration_data, recorded_retraining, retrainings_of, synthesize_iterations,
 )
-from actvla.synthesis.lam import best_probe, probe_candidates, searched_source, steerings, unsteered
+from actvla.synthesis.lam import best_probe, probe_candidates, searched_source, steerings, unsteered, variants
 from actvla.synthesis.lockstep import ScriptedBatch, Start, SteeredPolicyBatch, lockstep_rollouts
 from actvla.synthesis.plan import plan_compositions
-from actvla.synthesis.relabel import RelabeledPolicyBatch, base_scene, relabel_names, shown_in, swapped
-from actvla.recording.features import scene_instances
+from actvla.synthesis.grasp_map import first_frame_grasp, grasp_offset, held_fingers
+from actvla.synthesis.relabel import RelabeledPolicyBatch, base_scene, hidden, relabel_names, shown_in, swapped
+from actvla.recording.features import object_poses as recorded_poses, scene_instances
 from actvla.synthesis.run import next_round_size
 from actvla.synthesis.worker import run_shard, staging_root
 from actvla.trajectories import load_trajectory
 from schemas.compose import Composition, CompositionSource, CompositionVerdict, TaskRef
 from schemas.config import OriginalsConfig
 from schemas.recording import STATE_ONLY
-from schemas.synthesis import CompositionPlan, LambdaProbe, LatentConfig, RelabelNames, ShardJob, SynthesisConfig
+from schemas.synthesis import (
+    BaseGrasps, CompositionPlan, LambdaProbe, LatentConfig, RelabelNames, ShardJob, SynthesisConfig,
+)
 from reference_data import REFERENCE_OOD, needs_reference
 
 REPO = Path(__file__).resolve().parent.parent
@@ -512,7 +515,7 @@ def test_the_backdrop_is_probed_against_plain_relabeling_and_the_better_rolls_ou
     better yield rolls out. The backdrop variant is played by the scripted demonstrator (the smoke
     policy accepts nothing), so the search has a winner; the plain variant is the real relabeled
     policy and must not see B's scene, though the plan carries it for the other."""
-    with pytest.raises(pydantic.ValidationError, match="probe_backdrop probes a part of mode 'relabel'"):
+    with pytest.raises(pydantic.ValidationError, match="probe_backdrop is a part of mode 'relabel'"):
         SynthesisConfig(mode="add", probe_backdrop=True)
     checkpoint, _, _ = without_latents(ws, "relabel")
     relabeling, seen = worker._controller, []
@@ -539,6 +542,99 @@ def test_the_backdrop_is_probed_against_plain_relabeling_and_the_better_rolls_ou
         (plain, 0, 0), (plain, 1, 1), (backdrop, 0, 0), (backdrop, 1, 1)]  # paired starts
     assert sql(ws, "SELECT DISTINCT steering, split_part(worker, '@', 1) FROM synthetic_episodes ORDER BY steering") == [
         (plain, f"{o.composition_id[-8:]}-relabel-k0"), (backdrop, f"{o.composition_id[-8:]}-relabel-backdrop-k0")]
+
+
+MILK_A = TaskRef(suite="libero_goal", instruction="put the wine bottle on top of the cabinet")
+MILK_B = TaskRef(suite="libero_spatial", instruction="pick up the black bowl on the ramekin and place it on the plate")
+
+
+@needs_reference
+def test_grasp_map_shows_a_grasp_on_the_composed_object_and_the_originals_held_fingers_once_they_stop(base):
+    """The milk (taken near its top) is shown as A's wine bottle (taken by the neck, 16 cm above its origin) at
+    the bottle's orientation, shifted so that the bottle's grasp point is the milk's; the fingers are shown as
+    the originals held theirs only once they close and stop, B's in B's phase with 'ab' alone."""
+    task = load_suite(str(REFERENCE_OOD / "libero_spatial_ood")).task("put the milk on the plate")
+    names = relabel_names(task.bddl_path, MILK_A, MILK_B)
+    category, offset, quat = first_frame_grasp(MILK_A.suite, MILK_A.instruction)
+    assert category == "wine_bottle" and offset[2] > 0.1
+    grasps = BaseGrasps(a_category=category, a_offset=offset, a_quat=quat, a_held=(0.01, -0.01), b_held=(0.02, -0.02))
+    policy = PromptSpy(load_policy(checkpoint_of(base)))
+    batch = RelabeledPolicyBatch(policy, names.model_copy(update={"grasp": grasps}), MILK_A.instruction,
+                                 MILK_B.instruction, lift_m=0.05, grasp_map="ab", hide_a_object=True)
+    with LiberoEnv(task) as env:
+        obs, _ = env.reset(0)
+        batch.begin(1)
+        batch.reset(0, env, obs)
+        batch.act([0], lambda i: obs)
+        view = batch._grasps[0]
+        milk = recorded_poses(env, ("milk_1",))
+        (prompt,), instances = policy.calls[0]
+        shown = dict(zip(instances, policy.poses[0]))["wine_bottle_1"]  # the milk under A's object's name
+        expected = milk[:3] + grasp_offset(view.scene, view.instance) - np.asarray(offset)
+        assert prompt == MILK_A.instruction and shown[2] < milk[2] - 0.08  # the bottle's neck is where the milk's top is
+        np.testing.assert_allclose(shown[:3], expected, atol=1e-5)
+        np.testing.assert_allclose(np.abs(shown[3:]), np.abs(quat), atol=1e-5)
+
+    state = np.array([0.5, 0.0, 1.0, 3.1, 0.0, 0.0, 0.03, -0.03], dtype=np.float32)
+    frame = {"observation.state": state[None], "observation.objects": np.zeros((1, 7), np.float32), "instances": ["x"]}
+    moving = state.copy()
+    moving[6:] = (0.035, -0.035)
+    # held: the last action closed the gripper and the gap moved less than half a millimetre since the last query
+    for finger_state, closing, held in ((moving, False, False), (state, True, False), (state, True, True),
+                                        (state, True, True), (state, False, False), (moving, True, False)):
+        view.observe(finger_state, closing)
+        assert view.held is held
+    view.observe(moving, True)
+    assert view.held
+    for in_b, fingers, want in ((False, "ab", (0.01, -0.01)), (True, "ab", (0.02, -0.02)), (True, "a", (0.03, -0.03))):
+        view.fingers = fingers
+        np.testing.assert_allclose(view.shown(frame, in_b, 0)["observation.state"][0, 6:], want)
+    two = {"instances": ["a", "b"], "observation.objects": np.ones((1, 14), np.float32)}
+    np.testing.assert_array_equal(object_poses(hidden(two, "b"))[0], [[1] * 7, [0] * 7])
+    assert hidden(two, "c") is two
+
+
+@needs_reference
+def test_held_fingers_are_the_median_closed_hand_of_the_originals(base):
+    cheese, bowl = (held_fingers(base, TaskRef(suite="libero_goal", instruction=t)) for t in (TASK_A, TASK_B))
+    for left, right in (cheese, bowl):
+        assert 0 < left < 0.04 and -0.04 < right < 0  # the Panda's fingers open to 0.04 each
+    assert cheese[0] - cheese[1] > bowl[0] - bowl[1]  # the cheese block holds them wider than the bowl's rim
+    with pytest.raises(ValueError, match="no originals .* close the gripper on it: record them first"):
+        held_fingers(base, TaskRef(suite="libero_goal", instruction="put the wine bottle on top of the cabinet"))
+
+
+@needs_reference
+def test_the_grasp_map_is_probed_beside_relabeling_and_the_better_rolls_out(ws, monkeypatch):
+    """probe_grasp: relabeling with the grasp map 'ab' and the scene's own A object hidden is one more candidate
+    (played by the scripted demonstrator, so it wins); its plan carries the base tasks' grasps."""
+    with pytest.raises(pydantic.ValidationError, match="probe_grasp is a part of mode 'relabel'"):
+        SynthesisConfig(mode="none", probe_grasp=True)
+    checkpoint, _, _ = without_latents(ws, "relabel")
+    relabeling, seen = worker._controller, []
+
+    def grasp_is_scripted(job, task):
+        if job.cfg.grasp_map != "off":
+            seen.append(job.plan.relabel.grasp)
+            return ScriptedBatch()
+        return relabeling(job, task)
+
+    monkeypatch.setattr(worker, "_controller", grasp_is_scripted)
+    cfg = SynthesisConfig(mode="relabel", probe_backdrop=True, probe_grasp=True, probe_attempts=2, max_attempts=8,
+                          target_per_composition=2, workers=1, envs_per_worker=2, recording=STATE_ONLY)
+    plain, backdrop = "policy:relabel:lift=0.05", "policy:relabel:lift=0.05:backdrop=b"
+    grasp = "policy:relabel:lift=0.05:grasp=ab:hide=a"
+    assert [v.steering_key() for v in variants(cfg)] == [plain, backdrop, grasp]
+    assert [v.steering_key() for v in variants(cfg.model_copy(update={"grasp_map": "ab", "hide_a_object": True}))] == [
+        grasp, "policy:relabel:lift=0.05:backdrop=b:grasp=ab:hide=a"]  # the grasp variant is the config itself: once
+    (o,) = synthesize(ws, checkpoint, ["libero_goal_ood"], cfg, progress=False).compositions
+    (grasps,) = set(seen)
+    assert grasps.a_category == "cream_cheese" and grasps.a_held == held_fingers(ws, TaskRef(suite="libero_goal",
+                                                                                            instruction=TASK_A))
+    assert (o.steering, o.lam_label) == (grasp, "relabel + grasp map ab + A object hidden")
+    assert [(p.steering, p.accepted) for p in o.probes] == [(plain, 0), (backdrop, 0), (grasp, 2)]
+    assert sql(ws, "SELECT DISTINCT split_part(worker, '@', 1) FROM synthetic_episodes WHERE steering = ?", [grasp]) == [
+        (f"{o.composition_id[-8:]}-relabel-grasp-ab-hide-k0",)]
 
 
 @needs_reference

@@ -8,7 +8,8 @@ is one more candidate, listed last, beside the λ values or beside a declared or
 where the composed words already name a trained target, steering costs yield (results §22), and
 this keeps whichever of the two makes more demonstrations. With `probe_backdrop` (mode relabel),
 relabeling without and with B's backdrop are two candidates, the configured one first: the backdrop
-helps or not by checkpoint (results §28). Probe episodes are real attempts: the accepted ones are
+helps or not by checkpoint (results §28). With `probe_grasp`, relabeling with the grasp mapping is one
+more (results §30: it wins where the composed object is not lifted otherwise, and loses elsewhere). Probe episodes are real attempts: the accepted ones are
 recorded and count toward parity.
 """
 from __future__ import annotations
@@ -45,15 +46,30 @@ def fixed_lambda(plan: CompositionPlan, cfg: SynthesisConfig) -> tuple[int, LamS
 def unsteered(cfg: SynthesisConfig) -> SynthesisConfig:
     """The config's plain-policy variant: same workers, filter and budget, no latent delta."""
     return cfg.model_copy(update={"mode": "none", "lam": None, "probe_unsteered": False, "relabel_backdrop": False,
-                                  "probe_backdrop": False})
+                                  "probe_backdrop": False, "grasp_map": "off", "hide_a_object": False,
+                                  "probe_grasp": False})
 
 
 def variants(cfg: SynthesisConfig) -> tuple[SynthesisConfig, ...]:
     """The steered configs a run probes or rolls out: the config itself, then (with `probe_backdrop`)
-    the same relabeling with the backdrop switched."""
-    if not cfg.probe_backdrop:
-        return (cfg,)
-    return cfg, cfg.model_copy(update={"relabel_backdrop": not cfg.relabel_backdrop})
+    the same relabeling with the backdrop switched, then (with `probe_grasp`) relabeling with grasp_map 'ab'
+    and the scene's own A object hidden, without the backdrop; each steering once."""
+    out = [cfg]
+    if cfg.probe_backdrop:
+        out.append(cfg.model_copy(update={"relabel_backdrop": not cfg.relabel_backdrop}))
+    if cfg.probe_grasp:
+        out.append(cfg.model_copy(update={"grasp_map": "ab", "hide_a_object": True, "relabel_backdrop": False}))
+    unique: dict[str, SynthesisConfig] = {}
+    for v in out:
+        unique.setdefault(v.steering_key(), v)
+    return tuple(unique.values())
+
+
+def relabel_variant(cfg: SynthesisConfig) -> str:
+    """A short name of a relabel variant (shard names): 'relabel', 'relabel-backdrop', 'relabel-grasp-ab-hide', ..."""
+    parts = ["relabel", "backdrop" if cfg.relabel_backdrop else "",
+             f"grasp-{cfg.grasp_map}" if cfg.grasp_map != "off" else "", "hide" if cfg.hide_a_object else ""]
+    return "-".join(p for p in parts if p)
 
 
 def steerings(cfg: SynthesisConfig) -> tuple[str, ...]:
@@ -65,7 +81,7 @@ def steerings(cfg: SynthesisConfig) -> tuple[str, ...]:
 def probe_candidates(plan: CompositionPlan, cfg: SynthesisConfig) -> list[Candidate]:
     """What the search probes for a composition; [] when its λ is fixed and nothing else is probed."""
     fixed = fixed_lambda(plan, cfg)
-    if fixed is not None and not cfg.probe_unsteered and not cfg.probe_backdrop:
+    if fixed is not None and not cfg.probe_unsteered and len(variants(cfg)) == 1:
         return []
     lams = (fixed[0],) if fixed else cfg.lam_candidates
     out = [Candidate(v, lam) for v in variants(cfg) for lam in lams]

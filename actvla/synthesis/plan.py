@@ -5,7 +5,8 @@ table (the compose stage's output, the source evaluation's steering resolver rea
 T_A and T_B from the `latents` table of the checkpoint. Refused up front: an OOD suite
 without valid compositions, a base task without accepted original demonstrations, a base
 task without latents (or with latents of another shape; unsteered and relabeled rollouts read none), a
-declared λ ≤ 0, a recording config whose camera features differ from the originals'.
+declared λ ≤ 0, a recording config whose camera features differ from the originals', and (grasp
+mapping) a base task whose originals never close the gripper.
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ from actvla.manifest.db import Manifest, open_manifest
 from actvla.manifest.episodes import ORIGINAL_ORIGINS, default_base_suite
 from actvla.recording.features import IMAGE_KEYS, dataset_features
 from actvla.sim.suites import load_suite
+from actvla.synthesis.grasp_map import base_grasps
 from actvla.synthesis.relabel import relabel_names
 from actvla.workspace import compositions_dir, dataset_root
 from schemas.compose import Composition
@@ -72,7 +74,8 @@ def plan_compositions(
                 drafts.append((c, target))
     if cfg.mode == "relabel":
         backdrop = cfg.relabel_backdrop or cfg.probe_backdrop  # B's scene, for the variant that shows it
-        return [_plan(c, target, None, relabel=_relabel_names(workspace, c, backdrop)) for c, target in drafts]
+        grasp = cfg.grasp_map != "off" or cfg.probe_grasp  # the base tasks' grasps, for the variant that maps them
+        return [_plan(c, target, None, relabel=_relabel_names(workspace, c, backdrop, grasp)) for c, target in drafts]
     if not cfg.uses_latents:
         return [_plan(c, target, None) for c, target in drafts]
     bases = [x for c, _ in drafts for x in (c.base_a.instruction, c.base_b.instruction)]
@@ -87,11 +90,12 @@ def plan_compositions(
     return [_plan(c, target, latents) for c, target in drafts]
 
 
-def _relabel_names(workspace: Path, c: Composition, backdrop: bool) -> RelabelNames:
+def _relabel_names(workspace: Path, c: Composition, backdrop: bool, grasp: bool) -> RelabelNames:
     """Mode relabel: the objects the composed task and its base tasks move, from their BDDL files (and
-    B's scene, with `backdrop`)."""
+    B's scene, with `backdrop`; the base tasks' grasps, with `grasp`)."""
     composed = load_suite(str(compositions_dir(workspace, c.ood_suite).resolve())).task(c.instruction).bddl_path
-    return relabel_names(composed, c.base_a, c.base_b, backdrop)
+    names = relabel_names(composed, c.base_a, c.base_b, backdrop)
+    return names.model_copy(update={"grasp": base_grasps(workspace, c.base_a, c.base_b)}) if grasp else names
 
 
 def _plan(c: Composition, target: int, latents: dict | None, relabel: RelabelNames | None = None) -> CompositionPlan:

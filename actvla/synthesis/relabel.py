@@ -11,7 +11,9 @@ to B's target). A name swaps with the scene's own instance of that name, so the 
 one object per name. With a backdrop (SynthesisConfig.relabel_backdrop), B's skill also sees
 B's own scene: every other instance where B's first frame has it, the held object and the
 composed target where they really are, since B's carry follows the scene it was shown as
-much as the target (docs/results.md §28). Recorded episodes keep the true names, poses and
+much as the target (docs/results.md §28). With a grasp mapping (SynthesisConfig.grasp_map,
+actvla.synthesis.grasp_map), A's skill sees the composed object where its grasp of A's object lands on
+it, and each skill sees the closed hand as its originals held theirs. Recorded episodes keep the true names, poses and
 the composed instruction: the relabeling is how the rollout is driven, never what is recorded.
 """
 from __future__ import annotations
@@ -29,10 +31,11 @@ from actvla.recording.features import frame_from_obs, scene_instances
 from actvla.sim.env import LiberoEnv
 from actvla.sim.naming import canonical_names
 from actvla.sim.suites import load_init_states, load_suite
+from actvla.synthesis.grasp_map import GraspView
 from actvla.synthesis.lockstep import Observe, stack_frames
 from schemas.compose import TaskRef
 from schemas.recording import STATE_ONLY
-from schemas.synthesis import BaseScene, RelabelNames
+from schemas.synthesis import BaseScene, GraspMapping, RelabelNames
 
 
 def placement_of(bddl_path: Path) -> tuple[str, str]:
@@ -79,6 +82,16 @@ def relabeled(frame: dict, prompt: str, name: str, as_name: str) -> dict:
     return {**frame, "task": prompt, "instances": swapped(list(frame["instances"]), name, as_name)}
 
 
+def hidden(frame: dict, name: str) -> dict:
+    """A frame batch of one with instance `name` (where present) shown absent (the recorder's zero pose)."""
+    names = list(frame["instances"])
+    if name not in names:
+        return frame
+    poses = np.array(frame["observation.objects"], dtype=np.float32).reshape(len(names), 7)
+    poses[names.index(name)] = 0.0
+    return {**frame, "observation.objects": poses.reshape(1, -1)}
+
+
 def shown_in(frame: dict, scene: BaseScene, keep: tuple[str, ...]) -> dict:
     """A frame batch of one whose instances are `scene`'s at `scene`'s poses, but those named in `keep`
     (present in the frame) at their poses in `frame`."""
@@ -96,14 +109,19 @@ class RelabeledPolicyBatch:
     Envs in different phases share a query but not a prompt, so each phase gets its own batched forward."""
 
     def __init__(self, policy, names: RelabelNames, prompt_a: str, prompt_b: str, lift_m: float,
-                 n_execute: int | None = None):
+                 n_execute: int | None = None, grasp_map: GraspMapping = "off", hide_a_object: bool = False):
+        if grasp_map != "off" and names.grasp is None:
+            raise ValueError("grasp_map needs the base tasks' grasps: plan with RelabelNames.grasp (grasp_map.base_grasps)")
         self.policy, self.names, self.prompts, self.lift_m = policy, names, (prompt_a, prompt_b), lift_m
+        self.grasp_map, self.hide_a_object = grasp_map, hide_a_object
         self.n_execute = checked_n_execute(policy, n_execute, None)
 
     def begin(self, n: int) -> None:
         self._frames: list[PolicyController | None] = [None] * n
         self._plans: list[list[np.ndarray]] = [[] for _ in range(n)]
         self._lowest: list[float | None] = [None] * n
+        self._grasps: list[GraspView | None] = [None] * n
+        self._closing = [False] * n  # whether the last executed action closed the gripper
         self.in_b = [False] * n
 
     def reset(self, i: int, env: LiberoEnv, obs: dict) -> None:
@@ -113,26 +131,38 @@ class RelabeledPolicyBatch:
         frames = PolicyController(self.policy, self.prompts[0], n_execute=self.n_execute)
         frames.reset(env, obs)
         self._frames[i] = frames
+        if self.grasp_map != "off":
+            self._grasps[i] = GraspView(self.names.grasp, env, self.names.obj, self.grasp_map)
 
     def act(self, active: list[int], observe: Observe) -> np.ndarray:
         phases: dict[bool, list[tuple[int, dict]]] = {False: [], True: []}
         for i in (i for i in active if not self._plans[i]):
             frame = self._frames[i].frame_batch(observe(i))
             self._track_lift(i, frame)
-            phases[self.in_b[i]].append((i, self._relabeled(frame, self.in_b[i])))
+            phases[self.in_b[i]].append((i, self._relabeled(i, frame, self.in_b[i])))
         for group in phases.values():
             if group:
                 chunks = self.policy.predict_chunk(stack_frames([f for _, f in group]))
                 for (i, _), chunk in zip(group, chunks):
                     self._plans[i] = list(chunk[: self.n_execute])
-        return np.stack([np.clip(self._plans[i].pop(0), -1.0, 1.0) for i in active])
+        actions = np.stack([np.clip(self._plans[i].pop(0), -1.0, 1.0) for i in active])
+        for i, action in zip(active, actions):
+            self._closing[i] = bool(action[-1] > 0)
+        return actions
 
-    def _relabeled(self, frame: dict, in_b: bool) -> dict:
+    def _relabeled(self, i: int, frame: dict, in_b: bool) -> dict:
         n = self.names
+        grasp = self._grasps[i]
+        if grasp is not None:
+            grasp.observe(frame["observation.state"][0], self._closing[i])
         if not in_b:
-            return relabeled(frame, self.prompts[0], n.obj, n.a_obj)
+            frame = relabeled(frame, self.prompts[0], n.obj, n.a_obj)
+            if self.hide_a_object and n.obj != n.a_obj:
+                frame = hidden(frame, n.obj)  # after the swap, the scene's own A object goes by the composed one's name
+            return frame if grasp is None else grasp.shown(frame, False, list(frame["instances"]).index(n.a_obj))
         frame = relabeled(frame, self.prompts[1], n.obj, n.b_obj)
-        return frame if n.b_scene is None else shown_in(frame, n.b_scene, (n.b_obj, n.target))
+        frame = frame if n.b_scene is None else shown_in(frame, n.b_scene, (n.b_obj, n.target))
+        return frame if grasp is None else grasp.shown(frame, True, list(frame["instances"]).index(n.b_obj))
 
     def _track_lift(self, i: int, frame: dict) -> None:
         """Phase B from the first query at which the object stands `lift_m` above its lowest height so far."""

@@ -37,7 +37,7 @@ from actvla.recording.staged import record_staged
 from actvla.sim.outcome import failure_mode_of
 from actvla.sim.suites import load_suite
 from actvla.synthesis.lam import (
-    Candidate, LamSource, best_probe, fixed_lambda, probe_candidates, searched_source, steerings,
+    Candidate, LamSource, best_probe, fixed_lambda, probe_candidates, relabel_variant, searched_source, steerings,
 )
 from actvla.synthesis.plan import base_suite_of, plan_compositions
 from actvla.synthesis.worker import ORIGIN, ShardResult, close_worker, run_shard, staging_root
@@ -227,7 +227,7 @@ class _Run:
             have = recorded_attempts(m, plan.composition_id, self.sha, c.steering, c.lam)
         ks = list(_missing(have, n, limit))
         size = self.cfg.envs_per_worker
-        name = f"lam{c.lam}" if c.cfg.uses_latents else "relabel-backdrop" if c.cfg.relabel_backdrop else c.cfg.mode
+        name = f"lam{c.lam}" if c.cfg.uses_latents else relabel_variant(c.cfg) if c.cfg.mode == "relabel" else c.cfg.mode
         return [
             ShardJob(workspace=self.workspace, checkpoint_dir=self.checkpoint_dir, checkpoint_sha256=self.sha, plan=plan,
                      lam=c.lam, phase=phase, attempts=tuple(ks[i:i + size]), cfg=c.cfg,

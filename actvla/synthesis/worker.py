@@ -160,7 +160,8 @@ def _controller(job: ShardJob, task: TaskSpec) -> BatchController:
         names = job.plan.relabel  # carries B's scene whenever the run may use the backdrop (probe_backdrop)
         if not cfg.relabel_backdrop:
             names = names.model_copy(update={"b_scene": None})
-        return RelabeledPolicyBatch(policy, names, job.plan.base_a, job.plan.base_b, cfg.relabel_lift_m)
+        return RelabeledPolicyBatch(policy, names, job.plan.base_a, job.plan.base_b, cfg.relabel_lift_m,
+                                    grasp_map=cfg.grasp_map, hide_a_object=cfg.hide_a_object)
     if not cfg.steered:
         return SteeredPolicyBatch(policy, task.instruction, None)
     t_a = read_latent_file(job.workspace / job.plan.latent_a_path)[1]
