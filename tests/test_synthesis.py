@@ -567,6 +567,7 @@ def test_grasp_map_shows_a_grasp_on_the_composed_object_and_the_originals_held_f
         batch.reset(0, env, obs)
         batch.act([0], lambda i: obs)
         view = batch._grasps[0]
+        assert view.align  # a milk carton is not a wine bottle: the two grasps differ
         milk = recorded_poses(env, ("milk_1",))
         (prompt,), instances = policy.calls[0]
         shown = dict(zip(instances, policy.poses[0]))["wine_bottle_1"]  # the milk under A's object's name
@@ -588,7 +589,7 @@ def test_grasp_map_shows_a_grasp_on_the_composed_object_and_the_originals_held_f
     assert view.held
     for in_b, fingers, want in ((False, "ab", (0.01, -0.01)), (True, "ab", (0.02, -0.02)), (True, "a", (0.03, -0.03))):
         view.fingers = fingers
-        np.testing.assert_allclose(view.shown(frame, in_b, 0)["observation.state"][0, 6:], want)
+        np.testing.assert_allclose(view.with_fingers(frame, in_b)["observation.state"][0, 6:], want)
     two = {"instances": ["a", "b"], "observation.objects": np.ones((1, 14), np.float32)}
     np.testing.assert_array_equal(object_poses(hidden(two, "b"))[0], [[1] * 7, [0] * 7])
     assert hidden(two, "c") is two

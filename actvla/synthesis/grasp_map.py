@@ -96,7 +96,7 @@ def _held_states(root: Path, instruction: str) -> np.ndarray:
 
 
 class GraspView:
-    """One env's grasp mapping: shifts the composed object in A's phase, shows held fingers once they stop."""
+    """One env's grasp mapping: the composed object aligned to A's grasp in A's phase, held fingers once they stop."""
 
     def __init__(self, grasps: BaseGrasps, env: LiberoEnv, obj: str, fingers: str):
         self.grasps, self.fingers = grasps, fingers
@@ -112,17 +112,22 @@ class GraspView:
         self.held = closing and self._gap is not None and abs(gap - self._gap) < STOPPED_M
         self._gap = gap
 
-    def shown(self, frame: dict, in_b: bool, index: int) -> dict:
-        """The frame batch (of one) as the phase's skill sees it; `index`: the composed object's slot."""
-        frame = dict(frame)
-        if not in_b and self.align:
-            poses = np.array(frame["observation.objects"], dtype=np.float32).reshape(-1, 7)
-            shift = grasp_offset(self.scene, self.instance) - np.asarray(self.grasps.a_offset)
-            poses[index, :3] += shift.astype(np.float32)
-            poses[index, 3:] = self.grasps.a_quat
-            frame["observation.objects"] = poses.reshape(1, -1)
-        if self.held and (not in_b or self.fingers == "ab"):
-            state = np.array(frame["observation.state"], dtype=np.float32).reshape(1, -1)
-            state[0, GRIPPER] = self.grasps.b_held if in_b else self.grasps.a_held
-            frame["observation.state"] = state
-        return frame
+    def aligned(self, frame: dict, index: int) -> dict:
+        """A's phase: the frame batch (of one) with the composed object, in slot `index`, where A's grasp of A's
+        object lands on it (unchanged where it is of A's object's category)."""
+        if not self.align:
+            return frame
+        poses = np.array(frame["observation.objects"], dtype=np.float32).reshape(-1, 7)
+        shift = grasp_offset(self.scene, self.instance) - np.asarray(self.grasps.a_offset)
+        poses[index, :3] += shift.astype(np.float32)
+        poses[index, 3:] = self.grasps.a_quat
+        return {**frame, "observation.objects": poses.reshape(1, -1)}
+
+    def with_fingers(self, frame: dict, in_b: bool) -> dict:
+        """The frame batch with the fingers, once held, as the phase's base task's originals held theirs (B's phase:
+        only with fingers 'ab')."""
+        if not self.held or (in_b and self.fingers != "ab"):
+            return frame
+        state = np.array(frame["observation.state"], dtype=np.float32).reshape(1, -1)
+        state[0, GRIPPER] = self.grasps.b_held if in_b else self.grasps.a_held
+        return {**frame, "observation.state": state}

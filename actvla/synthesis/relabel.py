@@ -159,10 +159,12 @@ class RelabeledPolicyBatch:
             frame = relabeled(frame, self.prompts[0], n.obj, n.a_obj)
             if self.hide_a_object and n.obj != n.a_obj:
                 frame = hidden(frame, n.obj)  # after the swap, the scene's own A object goes by the composed one's name
-            return frame if grasp is None else grasp.shown(frame, False, list(frame["instances"]).index(n.a_obj))
+            if grasp is not None:
+                frame = grasp.with_fingers(grasp.aligned(frame, list(frame["instances"]).index(n.a_obj)), False)
+            return frame
         frame = relabeled(frame, self.prompts[1], n.obj, n.b_obj)
         frame = frame if n.b_scene is None else shown_in(frame, n.b_scene, (n.b_obj, n.target))
-        return frame if grasp is None else grasp.shown(frame, True, list(frame["instances"]).index(n.b_obj))
+        return frame if grasp is None else grasp.with_fingers(frame, True)
 
     def _track_lift(self, i: int, frame: dict) -> None:
         """Phase B from the first query at which the object stands `lift_m` above its lowest height so far."""
