@@ -116,6 +116,12 @@ def data_files(root: Path) -> list[Path]:
     return files
 
 
+def task_names(root: Path) -> dict[int, str]:
+    """{task_index: task} of a dataset (meta/tasks.parquet)."""
+    tasks = pq.read_table(Path(root) / "meta" / "tasks.parquet").to_pandas()
+    return {int(i): str(t) for t, i in zip(tasks.index, tasks["task_index"])}
+
+
 def fingerprint(root: Path) -> str:
     h = hashlib.sha256()
     for f in [Path(root) / "meta" / "info.json", *data_files(root)]:
@@ -139,8 +145,7 @@ def load_frames(root: Path, model: ModelConfig, episodes: Iterable[int] | None =
     table = table.take(order)
     if episodes is not None:
         table = _only_episodes(root, table, episodes)
-    tasks_table = pq.read_table(root / "meta" / "tasks.parquet").to_pandas()
-    task_by_index = {int(i): str(t) for t, i in zip(tasks_table.index, tasks_table["task_index"])}
+    task_by_index = task_names(root)
 
     def matrix(name: str) -> np.ndarray:
         col = table.column(name).combine_chunks()

@@ -21,7 +21,8 @@ import pyarrow.parquet as pq
 from actvla.compose.base_tasks import goal_spec
 from actvla.compose.bddl import parse_bddl_file
 from actvla.demonstrator.grasps import CENTRE, grasp_point, grasp_spec
-from actvla.policy.data import data_files
+from actvla.manifest.episodes import ORIGINAL_ORIGINS
+from actvla.policy.data import data_files, task_names
 from actvla.recording.features import object_poses as recorded_poses
 from actvla.sim.env import LiberoEnv
 from actvla.sim.scene import Scene
@@ -32,7 +33,6 @@ from schemas.synthesis import BaseGrasps
 
 GRIPPER = slice(6, 8)  # observation.state: hand position 3, axis-angle 3, the two finger joints
 STOPPED_M = 5e-4  # the closing fingers have stopped when their gap moves less than this between two queries
-ORIGINS = ("scripted", "ingested")
 
 
 def grasp_offset(scene: Scene, instance: str) -> np.ndarray:
@@ -69,8 +69,8 @@ def first_frame_grasp(suite: str, instruction: str) -> tuple[str, tuple[float, .
 def held_fingers(workspace: Path, ref: TaskRef) -> tuple[float, float]:
     """Median finger joint positions over the frames of a base task's originals that command the gripper closed."""
     looked = []
-    for origin in ORIGINS:
-        root = dataset_root(workspace, ref.suite, origin)
+    for origin in ORIGINAL_ORIGINS:
+        root = dataset_root(workspace, ref.suite, origin.value)
         looked.append(str(root))
         if not (root / "meta" / "info.json").exists():
             continue
@@ -85,8 +85,7 @@ def held_fingers(workspace: Path, ref: TaskRef) -> tuple[float, float]:
 
 def _held_states(root: Path, instruction: str) -> np.ndarray:
     """(F, 2) finger joint positions of the task's frames whose action closes the gripper."""
-    tasks = pq.read_table(Path(root) / "meta" / "tasks.parquet").to_pandas()
-    ids = {int(i) for t, i in zip(tasks.index, tasks["task_index"]) if str(t) == instruction}
+    ids = {i for i, t in task_names(root).items() if t == instruction}
     table = pq.ParquetDataset([str(f) for f in data_files(root)]).read(
         columns=["observation.state", "action", "task_index"])
     mine = np.isin(table.column("task_index").to_numpy(), list(ids))
