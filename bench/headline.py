@@ -17,7 +17,7 @@ originals + the accepted steered rollouts of (a); with `--iterations N`, `actvla
 final checkpoint instead (each pass steers the previous retraining, the recipe unchanged, until
 parity; `--probe-unsteered`: each pass probes the plain policy beside λ and keeps the better, so
 arm (c) learns from both). Writes OUT/results.json (the format of the
-synthesis issue) and OUT/headline.md; every stage is the library's own, so a rerun reuses
+synthesis issue, plus `per_task`: {arm: {suite: {task: success}}}) and OUT/headline.md; every stage is the library's own, so a rerun reuses
 every checkpoint, latent, synthetic episode and evaluation already recorded. Arm (c) trains on
 the rollouts of this chain only (those steered from (a) and its retrainings, `chain_scope`), so
 the workspace may hold other experiments' synthetic episodes: they neither train arm (c) nor
@@ -80,6 +80,17 @@ def recording_of(root: Path) -> RecordingConfig:
 
 def success(report) -> dict[str, float]:
     return {s.suite: s.success_rate for s in report.suites}
+
+
+def per_task(*reports) -> dict[str, dict[str, float]]:
+    """{suite: {task: success}} over the reports' evaluations, a task's seeds pooled."""
+    counts: dict[str, dict[str, list[int]]] = {}
+    for r in reports:
+        for e in r.evaluations:
+            c = counts.setdefault(e.suite, {}).setdefault(e.task, [0, 0])
+            c[0] += e.successes
+            c[1] += e.episodes
+    return {suite: {task: k / n if n else 0.0 for task, (k, n) in tasks.items()} for suite, tasks in counts.items()}
 
 
 def failures(*reports) -> dict[str, dict[str, int]]:
@@ -151,6 +162,7 @@ def main(argv: list[str]) -> int:
         "yield_counts": {},
         "iterations": [],
         "failures": {"original": {}, "inference_tli": {}, "synthetic": {}},
+        "per_task": {"original": {}, "inference_tli": {}, "synthetic": {}},  # {arm: {suite: {task: success}}}
     }
 
     print("== arm (a): original only", flush=True)
@@ -161,6 +173,7 @@ def main(argv: list[str]) -> int:
     arm_a = {**success(in_a), **success(ood_a)}
     results["arms"]["original"] = arm_a
     results["failures"]["original"] = failures(in_a, ood_a)
+    results["per_task"]["original"] = per_task(in_a, ood_a)
     write_results(args.out, results)
 
     print(f"== latents + synthesis with (a), then retraining the recipe ({args.iterations} iteration(s))", flush=True)
@@ -184,6 +197,7 @@ def main(argv: list[str]) -> int:
     ood_b = run_eval(ckpt_a, ood_dirs, ood_tasks, steering)
     results["arms"]["inference_tli"] = {**{s: arm_a[s] for s in BASE_SUITES}, **success(ood_b)}
     results["failures"]["inference_tli"] = failures(ood_b)
+    results["per_task"]["inference_tli"] = per_task(ood_b)
     write_results(args.out, results)
     if synth_cfg.mode == "relabel":  # (c) > (b) asked of the steering that made (c)'s data, too
         print("== arm (b'): original + relabel steering at inference", flush=True)
@@ -191,6 +205,7 @@ def main(argv: list[str]) -> int:
             method="relabel", relabel_lift_m=synth_cfg.relabel_lift_m, relabel_backdrop=synth_cfg.relabel_backdrop))
         results["arms"]["inference_relabel"] = {**{s: arm_a[s] for s in BASE_SUITES}, **success(ood_r)}
         results["failures"]["inference_relabel"] = failures(ood_r)
+        results["per_task"]["inference_relabel"] = per_task(ood_r)
         write_results(args.out, results)
 
     print("== arm (c): original + synthetic, same recipe", flush=True)
@@ -203,6 +218,7 @@ def main(argv: list[str]) -> int:
     in_c, ood_c = run_eval(ckpt_c, list(BASE_SUITES), in_dist), run_eval(ckpt_c, ood_dirs, ood_tasks)
     results["arms"]["synthetic"] = {**success(in_c), **success(ood_c)}
     results["failures"]["synthetic"] = failures(in_c, ood_c)
+    results["per_task"]["synthetic"] = per_task(in_c, ood_c)
     write_results(args.out, results)
     print(headline_markdown(results))
     return 0
@@ -258,6 +274,7 @@ def headline_markdown(results: dict) -> str:
                   "| arm | suite | " + " | ".join(modes) + " |", "|---|---" + "|---:" * len(modes) + "|"]
         lines += [f"| {arm} | {suite} | " + " | ".join(str(c.get(m, 0)) for m in modes) + " |"
                   for arm, per_suite in results["failures"].items() for suite, c in sorted(per_suite.items())]
+    lines += per_task_markdown(results.get("per_task", {}))
     passes = results.get("iterations") or [{"yield_counts": results["yield_counts"]}]
     lines += ["", "| composition | " + " | ".join(f"accepted / attempts, pass {i}" for i in range(1, len(passes) + 1)) + " |",
               "|---" + "|---:" * len(passes) + "|"]
@@ -265,6 +282,19 @@ def headline_markdown(results: dict) -> str:
         cells = ["{}/{}".format(*p["yield_counts"][k]) if k in p["yield_counts"] else "—" for p in passes]
         lines.append(f"| {k} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def per_task_markdown(per_task_arms: dict) -> list[str]:
+    """Success per task (rows) and arm (columns); an arm not evaluated on a suite shows —."""
+    arms = [a for a, suites in per_task_arms.items() if suites]
+    if not arms:
+        return []
+    rows = sorted({(s, t) for a in arms for s, tasks in per_task_arms[a].items() for t in tasks})
+    lines = ["", "| suite | task | " + " | ".join(arms) + " |", "|---|---" + "|---:" * len(arms) + "|"]
+    for suite, task in rows:
+        cells = [f"{per_task_arms[a][suite][task]:.0%}" if task in per_task_arms[a].get(suite, {}) else "—" for a in arms]
+        lines.append(f"| {suite} | {task} | " + " | ".join(cells) + " |")
+    return lines
 
 
 if __name__ == "__main__":
