@@ -98,6 +98,12 @@ def failures(*reports) -> dict[str, dict[str, int]]:
     return {k: v for r in reports for k, v in failure_counts(list(r.evaluations)).items()}
 
 
+def record_details(results: dict, arm: str, *reports) -> None:
+    """An arm's failure modes and per-task success, beside its suite scores in `results["arms"]`."""
+    results["failures"][arm] = failures(*reports)
+    results["per_task"][arm] = per_task(*reports)
+
+
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="bench/headline.py", description=__doc__.split("\n")[0])
     p.add_argument("workspace", type=Path)
@@ -172,8 +178,7 @@ def main(argv: list[str]) -> int:
     in_a, ood_a = run_eval(ckpt_a, list(BASE_SUITES), in_dist), run_eval(ckpt_a, ood_dirs, ood_tasks)
     arm_a = {**success(in_a), **success(ood_a)}
     results["arms"]["original"] = arm_a
-    results["failures"]["original"] = failures(in_a, ood_a)
-    results["per_task"]["original"] = per_task(in_a, ood_a)
+    record_details(results, "original", in_a, ood_a)
     write_results(args.out, results)
 
     print(f"== latents + synthesis with (a), then retraining the recipe ({args.iterations} iteration(s))", flush=True)
@@ -196,16 +201,14 @@ def main(argv: list[str]) -> int:
     steering = SteeringSpec(method="latents", latents_file=latents_dir(ws, ckpt_a.name))
     ood_b = run_eval(ckpt_a, ood_dirs, ood_tasks, steering)
     results["arms"]["inference_tli"] = {**{s: arm_a[s] for s in BASE_SUITES}, **success(ood_b)}
-    results["failures"]["inference_tli"] = failures(ood_b)
-    results["per_task"]["inference_tli"] = per_task(ood_b)
+    record_details(results, "inference_tli", ood_b)
     write_results(args.out, results)
     if synth_cfg.mode == "relabel":  # (c) > (b) asked of the steering that made (c)'s data, too
         print("== arm (b'): original + relabel steering at inference", flush=True)
         ood_r = run_eval(ckpt_a, ood_dirs, ood_tasks, SteeringSpec(
             method="relabel", relabel_lift_m=synth_cfg.relabel_lift_m, relabel_backdrop=synth_cfg.relabel_backdrop))
         results["arms"]["inference_relabel"] = {**{s: arm_a[s] for s in BASE_SUITES}, **success(ood_r)}
-        results["failures"]["inference_relabel"] = failures(ood_r)
-        results["per_task"]["inference_relabel"] = per_task(ood_r)
+        record_details(results, "inference_relabel", ood_r)
         write_results(args.out, results)
 
     print("== arm (c): original + synthetic, same recipe", flush=True)
@@ -217,8 +220,7 @@ def main(argv: list[str]) -> int:
     results["weights_sha256"]["synthetic"] = read_record(ckpt_c).sha256
     in_c, ood_c = run_eval(ckpt_c, list(BASE_SUITES), in_dist), run_eval(ckpt_c, ood_dirs, ood_tasks)
     results["arms"]["synthetic"] = {**success(in_c), **success(ood_c)}
-    results["failures"]["synthetic"] = failures(in_c, ood_c)
-    results["per_task"]["synthetic"] = per_task(in_c, ood_c)
+    record_details(results, "synthetic", in_c, ood_c)
     write_results(args.out, results)
     print(headline_markdown(results))
     return 0
