@@ -137,16 +137,7 @@ def _frame_index(frames: DatasetFrames, instruction: str, episodes: tuple[int, .
 
 def _batches(frames: DatasetFrames, instruction: str, index: np.ndarray, size: int) -> Iterator[dict]:
     for start in range(0, len(index), size):
-        rows = index[start:start + size]
-        batch = {
-            "observation.state": frames.state[rows],
-            "observation.objects": frames.objects[rows],
-            "instances": list(frames.instances),
-            "task": instruction,
-        }
-        if frames.joint_pos is not None:
-            batch["observation.joint_pos"] = frames.joint_pos[rows]
-        yield batch
+        yield frames.batch(index[start:start + size], instruction)
 
 
 def _latent_id(sha: str, ref: TaskRef, fingerprint: str, episodes: tuple[int, ...], k: int) -> str:

@@ -31,11 +31,7 @@ def main(argv: list[str]) -> None:
     phase, error, demo_grip, pred_grip = [], [], [], []
     for e in episodes:
         idx = np.flatnonzero(frames.episode_index == e)
-        batch = {"task": instruction, "observation.state": frames.state[idx],
-                 "observation.objects": frames.objects[idx], "instances": frames.instances}
-        if frames.joint_pos is not None:
-            batch["observation.joint_pos"] = frames.joint_pos[idx]
-        pred = policy.predict_chunk(batch)[:, 0]
+        pred = policy.predict_chunk(frames.batch(idx, instruction))[:, 0]
         phase.append(np.arange(len(idx)) / len(idx))
         error.append(np.abs(pred - frames.action[idx]))
         demo_grip.append(frames.action[idx, -1])

@@ -60,6 +60,13 @@ class ModelConfig(BaseModel):
         "executed as -1/+1 (a rare release step is otherwise averaged away under L1/L2); 'regress': like "
         "the other channels",
     )
+    finger_motion: bool = Field(
+        False,
+        description="the proprio token also carries how far each finger moved since the previous control step "
+        "(observation.state's finger values minus the previous frame's; 0 at an episode's first frame): one frame "
+        "cannot tell a grip that has settled from one still closing when one object's settled width is a width "
+        "another passes through while closing (the wine bottle's neck and the cream cheese, docs/results.md §33)",
+    )
     image_size: int = Field(128, gt=0)
     image_patch_grid: int = Field(4, ge=1, description="image tokens per camera = grid²")
     chunk_len: int = Field(10, ge=1, description="actions predicted per policy query")

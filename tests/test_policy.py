@@ -106,6 +106,47 @@ def test_load_frames_takes_only_the_episodes_asked_for_and_names_a_missing_one(r
         load_frames(roots[0], ModelConfig(), episodes=[1, 32, 40])
 
 
+def test_each_frames_previous_state_is_the_step_before_it_and_its_own_at_an_episodes_start(roots):
+    frames = load_frames(roots[0], ModelConfig(), episodes=[2, 5])
+    previous = frames.previous_state()
+    starts = np.flatnonzero(np.r_[True, np.diff(frames.episode_index) != 0])
+    assert starts.tolist() == [0, 10]
+    np.testing.assert_array_equal(previous[starts], frames.state[starts])
+    inner = np.setdiff1d(np.arange(len(frames)), starts)
+    np.testing.assert_array_equal(previous[inner], frames.state[inner - 1])
+    batch = frames.batch(np.array([10, 11]), "reach the plate")
+    np.testing.assert_array_equal(batch["previous.observation.state"], frames.state[[10, 10]])
+    assert batch["task"] == "reach the plate" and batch["instances"] == list(SCENE_A)
+
+
+def test_finger_motion_is_the_fingers_change_since_the_previous_step_and_a_batch_without_it_is_named():
+    from actvla.policy.featurize import PREVIOUS_STATE, proprio_array, proprio_feature_count
+
+    model = ModelConfig(finger_motion=True)
+    batch = frame([0.1, 0.2, 0.9], np.zeros((1, 7)), ["plate_1"], "reach the plate")
+    batch[PREVIOUS_STATE] = np.r_[0.1, 0.2, 0.9, 0, 0, 0, 0.039, -0.039].astype(np.float32)[None]
+    proprio = proprio_array(batch, model)
+    assert proprio.shape == (1, proprio_feature_count(model)) == (1, proprio_feature_count(ModelConfig()) + 2)
+    np.testing.assert_allclose(proprio[0, -2:], [0.001, -0.001], atol=1e-6)
+    np.testing.assert_array_equal(proprio[0, :-2], proprio_array(batch, ModelConfig())[0])
+    policy = untrained("text", finger_motion=True)
+    assert policy.predict_chunk(batch).shape == (1, 4, 7)
+    del batch[PREVIOUS_STATE]
+    with pytest.raises(ValueError, match=r"lacks \['previous.observation.state'\]"):
+        policy.predict_chunk(batch)
+
+
+def test_finger_motion_names_its_own_checkpoint_and_leaves_the_ids_of_checkpoints_without_it_as_they_were():
+    from actvla.policy.train import _checkpoint_id
+
+    smoke = get_preset("smoke")
+    moving = smoke.model_copy(update={"model": smoke.model.model_copy(update={"finger_motion": True})})
+    # the ids these recipes had before the field existed (no datasets hashed)
+    assert (_checkpoint_id(smoke, 0, []), _checkpoint_id(get_preset("default"), 3, [])) == \
+        ("smoke-seed0-9022e0b26f", "default-seed3-a73a13eed0")
+    assert _checkpoint_id(moving, 0, []) != _checkpoint_id(smoke, 0, [])
+
+
 # -- training stage and checkpoints --------------------------------------------------------
 def test_smoke_training_writes_a_recorded_checkpoint_and_reruns_idempotently(workspace, roots):
     record = train(workspace, roots, "smoke", seed=3, progress=False)
@@ -196,17 +237,19 @@ def test_checkpoint_round_trip_and_mismatch_errors(learned, tmp_path):
 
 
 # -- capture and steering --------------------------------------------------------------
-def untrained(text_attends_to: str) -> ActVlaPolicy:
+def untrained(text_attends_to: str, **model_fields) -> ActVlaPolicy:
+    from actvla.policy.featurize import proprio_feature_count
     from schemas.policy import FeatureStats, PolicyConfig
 
     torch.manual_seed(0)
     tok = WordTokenizer.build(TASKS, SCENE_B, max_text_len=6)
+    model = ModelConfig(d_model=32, n_layers=3, n_heads=2, max_text_len=6, chunk_len=4, n_execute=2,
+                        text_attends_to=text_attends_to, **model_fields)
+    width = proprio_feature_count(model)
     stats = FeatureStats(
-        proprio_mean=(0.0,) * 15, proprio_std=(1.0,) * 15, object_pos_mean=(0, 0, 0), object_pos_std=(1, 1, 1),
+        proprio_mean=(0.0,) * width, proprio_std=(1.0,) * width, object_pos_mean=(0, 0, 0), object_pos_std=(1, 1, 1),
         action_mean=(0.0,) * 7, action_std=(1.0,) * 7,
     )
-    model = ModelConfig(d_model=32, n_layers=3, n_heads=2, max_text_len=6, chunk_len=4, n_execute=2,
-                        text_attends_to=text_attends_to)
     return ActVlaPolicy(PolicyConfig(model=model, vocab=tuple(tok.vocab), instances=SCENE_B, stats=stats))
 
 

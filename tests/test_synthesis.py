@@ -27,7 +27,7 @@ from actvla.manifest.synthesis import accepted_in_dataset, accepted_rollouts_of,
 from actvla.originals import run_originals
 from actvla.policy.checkpoint import load_policy, read_record
 from actvla.policy.controller import PolicyController
-from actvla.policy.featurize import object_poses
+from actvla.policy.featurize import PREVIOUS_STATE, object_poses
 from actvla.policy.steering import TextSteering
 from actvla.policy.train import train
 from actvla.sim.env import LiberoEnv
@@ -590,6 +590,11 @@ def test_grasp_map_shows_a_grasp_on_the_composed_object_and_the_originals_held_f
     for in_b, fingers, want in ((False, "ab", (0.01, -0.01)), (True, "ab", (0.02, -0.02)), (True, "a", (0.03, -0.03))):
         view.fingers = fingers
         np.testing.assert_allclose(view.with_fingers(frame, in_b)["observation.state"][0, 6:], want)
+    previous = {**frame, PREVIOUS_STATE: moving[None]}  # a policy reading finger motion: held fingers do not move
+    view.fingers = "ab"
+    mapped = view.with_fingers(previous, False)
+    np.testing.assert_allclose(mapped[PREVIOUS_STATE][0, 6:], (0.01, -0.01))
+    np.testing.assert_array_equal(mapped[PREVIOUS_STATE][0, :6], moving[:6])
     two = {"instances": ["a", "b"], "observation.objects": np.ones((1, 14), np.float32)}
     np.testing.assert_array_equal(object_poses(hidden(two, "b"))[0], [[1] * 7, [0] * 7])
     assert hidden(two, "c") is two

@@ -2,17 +2,26 @@
 
 Observation features come from the recorder's `frame_from_obs`, so the policy sees at
 test time exactly the numbers it was trained on. The adapter re-plans every `n_execute`
-steps and counts policy queries i (0-based) for the steering schedule α(i).
+steps and counts policy queries i (0-based) for the steering schedule α(i). A policy that
+reads the fingers' motion (ModelConfig.finger_motion) also gets the state of the step before
+each query, as its training frames did.
 """
 from __future__ import annotations
 
 import numpy as np
 
+from actvla.policy.featurize import PREVIOUS_STATE
 from actvla.policy.steering import TextSteering
-from actvla.recording.features import frame_from_obs, scene_instances
+from actvla.recording.features import frame_from_obs, scene_instances, state_from_obs
 from schemas.recording import STATE_ONLY, RecordingConfig
 
 _NO_ACTION = np.zeros(7, dtype=np.float32)
+
+
+def reads_previous_state(policy) -> bool:
+    """Whether the policy's frames need PREVIOUS_STATE (our policy with finger_motion; a plug-in never does)."""
+    model = getattr(getattr(policy, "config", None), "model", None)
+    return bool(getattr(model, "finger_motion", False))
 
 
 def checked_n_execute(policy, n_execute: int | None, steering: TextSteering | None) -> int:
@@ -50,6 +59,8 @@ class PolicyController:
         self._env = None
         self._plan: list[np.ndarray] = []
         self.queries = 0
+        self.reads_previous = reads_previous_state(policy)
+        self._previous: np.ndarray | None = None
         image_model = getattr(getattr(policy, "config", None), "model", None)
         self._recording = (
             RecordingConfig(image_size=image_model.image_size)
@@ -63,6 +74,7 @@ class PolicyController:
         self._plan = []
         self.queries = 0
         self.gave_up = ""
+        self._previous = None
 
     def prompt(self, query: int) -> str:
         if self.switch is not None and query >= self.switch[0]:
@@ -76,7 +88,15 @@ class PolicyController:
             chunk = self._query(obs)
             self._plan = list(chunk[: self.n_execute])
             self.queries += 1
-        return np.clip(self._plan.pop(0), -1.0, 1.0)
+        action = self._plan.pop(0)
+        if not self._plan:
+            self.remember(obs)
+        return np.clip(action, -1.0, 1.0)
+
+    def remember(self, obs: dict) -> None:
+        """Keep the state of the step before a query (`obs`: the observation the last planned action is taken from)."""
+        if self.reads_previous:
+            self._previous = state_from_obs(obs)
 
     def _query(self, obs: dict) -> np.ndarray:
         batch = self.frame_batch(obs)
@@ -93,4 +113,7 @@ class PolicyController:
             batch[key] = batch[key].transpose(0, 3, 1, 2).astype(np.float32) / 255.0
         batch["task"] = frame["task"]
         batch["instances"] = list(self._instances)
+        if self.reads_previous:  # an episode's first query has no step before it: no motion yet, as in training
+            previous = frame["observation.state"] if self._previous is None else self._previous
+            batch[PREVIOUS_STATE] = np.asarray(previous, dtype=np.float32)[None]
         return batch

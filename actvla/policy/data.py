@@ -17,7 +17,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from actvla.policy.featurize import POSE_DIM
+from actvla.policy.featurize import POSE_DIM, PREVIOUS_STATE
 from schemas.policy import DatasetSlice, ModelConfig
 
 POSE_SUFFIXES = ("x", "y", "z", "qx", "qy", "qz", "qw")
@@ -39,6 +39,25 @@ class DatasetFrames:
 
     def __len__(self) -> int:
         return len(self.action)
+
+    def previous_state(self) -> np.ndarray:
+        """(F, 8) each frame's state one step earlier; an episode's first frame gets its own (no motion yet)."""
+        previous = np.roll(self.state, 1, axis=0)
+        first = np.ones(len(self), dtype=bool)
+        first[1:] = self.episode_index[1:] != self.episode_index[:-1]
+        previous[first] = self.state[first]
+        return previous
+
+    def batch(self, rows: np.ndarray | None = None, task: str | None = None) -> dict:
+        """A frame batch (actvla.policy.featurize) of these rows (None: every frame), with `task` when given."""
+        take = slice(None) if rows is None else rows
+        batch = {"observation.state": self.state[take], "observation.objects": self.objects[take],
+                 PREVIOUS_STATE: self.previous_state()[take], "instances": list(self.instances)}
+        if self.joint_pos is not None:
+            batch["observation.joint_pos"] = self.joint_pos[take]
+        if task is not None:
+            batch["task"] = task
+        return batch
 
     def describe(self) -> DatasetSlice:
         return DatasetSlice(

@@ -4,7 +4,8 @@ One code path for training (whole datasets at once) and acting (one frame), so t
 policy sees the same numbers in both. A frame batch is a mapping with
 `task` (str or list of str), `observation.state` (B, 8), `observation.joint_pos` (B, 7),
 `observation.objects` (B, 7·N) and `instances` (the N instance names of
-`observation.objects`, in feature order). Optional `observation.images.image` /
+`observation.objects`, in feature order); with `finger_motion`, also `previous.observation.state`
+(B, 8): the state one control step earlier (the frame's own at an episode's first frame). Optional `observation.images.image` /
 `observation.images.wrist_image` (B, 3, H, W) floats in [0, 1] for image models.
 """
 from __future__ import annotations
@@ -19,6 +20,8 @@ from schemas.policy import FeatureStats, ModelConfig, PolicyConfig
 
 POSE_DIM = 7  # x, y, z, qx, qy, qz, qw
 CAMERA_KEYS = ("observation.images.image", "observation.images.wrist_image")
+PREVIOUS_STATE = "previous.observation.state"
+FINGERS = slice(6, 8)  # observation.state: hand position 3, axis-angle 3, the two finger joints
 _STD_FLOOR = 1e-3
 BASE_OBJECT_FEATURES = 10  # normalised position 3 + quaternion 4 + position relative to the hand 3
 
@@ -33,7 +36,8 @@ def object_feature_count(model: ModelConfig) -> int:
 def proprio_feature_count(model: ModelConfig) -> int:
     """Width of the proprio token's features (see proprio_array)."""
     hand_pos = 3 if model.positions == "hand" else 0
-    return model.state_dim - hand_pos + (model.joint_dim if model.use_joint_pos else 0)
+    fingers = FINGERS.stop - FINGERS.start if model.finger_motion else 0
+    return model.state_dim - hand_pos + (model.joint_dim if model.use_joint_pos else 0) + fingers
 
 
 def band_frequencies(bands: int) -> np.ndarray:
@@ -51,11 +55,14 @@ def fourier_features(positions: np.ndarray, bands: int) -> np.ndarray:
 
 def proprio_array(batch: Mapping, model: ModelConfig) -> np.ndarray:
     """observation.state (its first 3 values, the hand's position, dropped when positions='hand'), then
-    observation.joint_pos when use_joint_pos."""
+    observation.joint_pos when use_joint_pos, then the fingers' motion since the previous step when finger_motion."""
     state = np.atleast_2d(np.asarray(batch["observation.state"], dtype=np.float32))
     parts = [state[:, 3:] if model.positions == "hand" else state]
     if model.use_joint_pos:
         parts.append(np.atleast_2d(np.asarray(batch["observation.joint_pos"], dtype=np.float32)))
+    if model.finger_motion:
+        previous = np.atleast_2d(np.asarray(batch[PREVIOUS_STATE], dtype=np.float32))
+        parts.append(state[:, FINGERS] - previous[:, FINGERS])
     return np.concatenate(parts, axis=-1)
 
 
@@ -138,6 +145,8 @@ class Featurizer:
         missing = [k for k in ("observation.state", "observation.objects", "instances") if k not in batch]
         if m.use_joint_pos and "observation.joint_pos" not in batch:
             missing.append("observation.joint_pos")
+        if m.finger_motion and PREVIOUS_STATE not in batch:
+            missing.append(PREVIOUS_STATE)
         if missing:
             raise ValueError(f"frame batch lacks {missing}; build it like PolicyController.frame_batch")
         proprio = proprio_array(batch, m)
@@ -145,7 +154,7 @@ class Featurizer:
             raise ValueError(
                 f"proprio has {proprio.shape[-1]} values but the checkpoint expects {len(self._proprio[0])} "
                 "(observation.state 8, less the hand's position 3 when positions='hand', + observation.joint_pos 7 "
-                "when use_joint_pos)"
+                "when use_joint_pos, + the fingers' motion 2 when finger_motion)"
             )
         poses = object_poses(batch)
         instances = list(batch["instances"])

@@ -99,7 +99,12 @@ def train(
 
 def _checkpoint_id(preset: TrainPreset, seed: int, datasets: list[DatasetFrames]) -> str:
     # a recipe field added later is hashed only when set, so checkpoints trained before it keep their ids
-    h = hashlib.sha256(preset.model_dump_json(exclude={"distractors"} if preset.distractors == 0 else None).encode())
+    exclude: dict = {}
+    if preset.distractors == 0:
+        exclude["distractors"] = True
+    if not preset.model.finger_motion:
+        exclude["model"] = {"finger_motion"}
+    h = hashlib.sha256(preset.model_dump_json(exclude=exclude or None).encode())
     h.update(str(seed).encode())
     for d in datasets:
         h.update(d.describe().model_dump_json(include={"fingerprint", "episodes"}).encode())
@@ -112,7 +117,7 @@ def build_config(preset: TrainPreset, datasets: list[DatasetFrames]) -> PolicyCo
     tasks = sorted({t for d in datasets for t in d.tasks})
     instances = sorted({i for d in datasets for i in d.instances})
     vocab = WordTokenizer.build(tasks, instances, m.max_text_len).vocab
-    proprio = np.concatenate([proprio_array(_frame_batch(d), m) for d in datasets])
+    proprio = np.concatenate([proprio_array(d.batch(), m) for d in datasets])
     poses = np.concatenate([_present_positions(d) for d in datasets])
     actions = np.concatenate([d.action for d in datasets])
     stats = compute_stats(proprio, poses, actions)
@@ -125,15 +130,8 @@ def build_config(preset: TrainPreset, datasets: list[DatasetFrames]) -> PolicyCo
 
 def _present_positions(d: DatasetFrames) -> np.ndarray:
     """(M, 3) positions of the instances present in their frames (absent ones are written as zeros)."""
-    poses = object_poses(_frame_batch(d))
+    poses = object_poses(d.batch())
     return poses[placed(poses)][:, :3]
-
-
-def _frame_batch(d: DatasetFrames) -> dict:
-    batch = {"observation.state": d.state, "observation.objects": d.objects, "instances": d.instances}
-    if d.joint_pos is not None:
-        batch["observation.joint_pos"] = d.joint_pos
-    return batch
 
 
 class TrainingTensors:
@@ -152,7 +150,7 @@ class TrainingTensors:
         actions, chunk_idx, chunk_pad, offset, n_texts = [], [], [], 0, 0
         for i, d in enumerate(datasets):
             identity = featurizer.instance_tensors(d.instances)
-            obs = featurizer.observation(_frame_batch(d))
+            obs = featurizer.observation(d.batch())
             frames.append({k: _pad_objects(k, v, n_max) for k, v in obs.items() if k not in identity})
             identities.append({k: _pad_objects(k, v[None], n_max)[0] for k, v in identity.items()})
             unique = sorted(set(d.tasks))

@@ -96,14 +96,19 @@ def frame_from_obs(
                 f"{config.image_size}x{config.image_size}x3; build LiberoEnv with image_size={config.image_size}"
             )
         frame[IMAGE_KEYS[camera]] = np.ascontiguousarray(image[::-1, ::-1])  # upright, as the public datasets
-    frame["observation.state"] = np.concatenate(
-        [obs["robot0_eef_pos"], quat_to_axis_angle(obs["robot0_eef_quat"]), obs["robot0_gripper_qpos"]]
-    ).astype(np.float32)
+    frame["observation.state"] = state_from_obs(obs)
     frame["observation.joint_pos"] = np.asarray(obs["robot0_joint_pos"], dtype=np.float32)
     frame["observation.objects"] = object_poses(env, object_names)
     frame["action"] = np.asarray(action, dtype=np.float32).reshape(7)
     frame["task"] = task
     return frame
+
+
+def state_from_obs(obs: dict) -> np.ndarray:
+    """(8,) float32 observation.state: hand position, hand axis-angle, the two finger joints."""
+    return np.concatenate(
+        [obs["robot0_eef_pos"], quat_to_axis_angle(obs["robot0_eef_quat"]), obs["robot0_gripper_qpos"]]
+    ).astype(np.float32)
 
 
 def object_poses(env, object_names: tuple[str, ...]) -> np.ndarray:

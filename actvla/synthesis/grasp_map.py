@@ -23,6 +23,7 @@ from actvla.compose.bddl import parse_bddl_file
 from actvla.demonstrator.grasps import CENTRE, grasp_point, grasp_spec
 from actvla.manifest.episodes import ORIGINAL_ORIGINS
 from actvla.policy.data import data_files, task_names
+from actvla.policy.featurize import FINGERS, PREVIOUS_STATE
 from actvla.recording.features import object_poses as recorded_poses
 from actvla.sim.env import LiberoEnv
 from actvla.sim.scene import Scene
@@ -31,7 +32,6 @@ from actvla.workspace import dataset_root
 from schemas.compose import TaskRef
 from schemas.synthesis import BaseGrasps
 
-GRIPPER = slice(6, 8)  # observation.state: hand position 3, axis-angle 3, the two finger joints
 STOPPED_M = 5e-4  # the closing fingers have stopped when their gap moves less than this between two queries
 
 
@@ -91,7 +91,7 @@ def _held_states(root: Path, instruction: str) -> np.ndarray:
     mine = np.isin(table.column("task_index").to_numpy(), list(ids))
     state = np.stack(table.column("observation.state").to_numpy(zero_copy_only=False))[mine]
     action = np.stack(table.column("action").to_numpy(zero_copy_only=False))[mine]
-    return state[action[:, -1] > 0][:, GRIPPER]
+    return state[action[:, -1] > 0][:, FINGERS]
 
 
 class GraspView:
@@ -107,7 +107,7 @@ class GraspView:
 
     def observe(self, state: np.ndarray, closing: bool) -> None:
         """Called once per query with the true state and whether the last executed action closed the gripper."""
-        gap = float(state[GRIPPER.start] - state[GRIPPER.start + 1])
+        gap = float(state[FINGERS.start] - state[FINGERS.start + 1])
         self.held = closing and self._gap is not None and abs(gap - self._gap) < STOPPED_M
         self._gap = gap
 
@@ -127,6 +127,11 @@ class GraspView:
         only with fingers 'ab')."""
         if not self.held or (in_b and self.fingers != "ab"):
             return frame
-        state = np.array(frame["observation.state"], dtype=np.float32).reshape(1, -1)
-        state[0, GRIPPER] = self.grasps.b_held if in_b else self.grasps.a_held
-        return {**frame, "observation.state": state}
+        held = self.grasps.b_held if in_b else self.grasps.a_held
+        out = dict(frame)
+        for key in ("observation.state", PREVIOUS_STATE):  # held fingers have stopped: no motion either
+            if key in frame:
+                state = np.array(frame[key], dtype=np.float32).reshape(1, -1)
+                state[0, FINGERS] = held
+                out[key] = state
+        return out

@@ -73,7 +73,9 @@ class SteeredPolicyBatch:
             for i, chunk in zip(replan, chunks):
                 self._plans[i] = list(chunk[: self.n_execute])
             self.queries += 1
-        return np.stack([np.clip(self._plans[i].pop(0), -1.0, 1.0) for i in active])
+        actions = np.stack([np.clip(self._plans[i].pop(0), -1.0, 1.0) for i in active])
+        remember_before_replans(self._frames, self._plans, active, observe)
+        return actions
 
     def _query(self, frames: list[dict]) -> np.ndarray:
         batch = stack_frames(frames)
@@ -100,6 +102,16 @@ class ScriptedBatch:
 
     def gave_up(self, i: int) -> str:
         return self._controllers[i].gave_up
+
+
+def remember_before_replans(
+    frames: Sequence[PolicyController], plans: Sequence[list], active: list[int], observe: Observe
+) -> None:
+    """Each env that re-plans at the next step keeps this step's state (PolicyController.remember); the
+    observation is built only for a policy that reads it."""
+    for i in active:
+        if not plans[i] and frames[i].reads_previous:
+            frames[i].remember(observe(i))
 
 
 def stack_frames(frames: list[dict]) -> dict:

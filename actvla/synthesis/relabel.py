@@ -32,7 +32,7 @@ from actvla.sim.env import LiberoEnv
 from actvla.sim.naming import canonical_names
 from actvla.sim.suites import load_init_states, load_suite
 from actvla.synthesis.grasp_map import GraspView
-from actvla.synthesis.lockstep import Observe, stack_frames
+from actvla.synthesis.lockstep import Observe, remember_before_replans, stack_frames
 from schemas.compose import TaskRef
 from schemas.recording import STATE_ONLY
 from schemas.synthesis import BaseScene, GraspMapping, RelabelNames
@@ -148,6 +148,7 @@ class RelabeledPolicyBatch:
         actions = np.stack([np.clip(self._plans[i].pop(0), -1.0, 1.0) for i in active])
         for i, action in zip(active, actions):
             self._closing[i] = bool(action[-1] > 0)
+        remember_before_replans(self._frames, self._plans, active, observe)
         return actions
 
     def _relabeled(self, i: int, frame: dict, in_b: bool) -> dict:
