@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from actvla.policy.data import load_frames
+from actvla.policy.featurize import FINGERS
 from actvla.trajectories import load_trajectory
 from schemas.policy import ModelConfig
 
@@ -36,14 +37,18 @@ def lift_wait(actions: np.ndarray) -> int:
     return int(lifted[0]) if len(lifted) else -1
 
 
-def dataset_waits(root: Path) -> dict[str, list[int]]:
-    """{task: the wait of each of its episodes} of a LeRobot dataset."""
+def dataset_waits(root: Path) -> dict[str, list[tuple[int, float]]]:
+    """{task: (wait, finger gap in metres when the hand starts to lift) of each of its episodes} of a dataset."""
     frames = load_frames(root, ModelConfig(use_joint_pos=False))
     tasks = np.asarray(frames.tasks)
-    out: dict[str, list[int]] = {}
+    out: dict[str, list[tuple[int, float]]] = {}
     for e in np.unique(frames.episode_index):
-        rows = frames.episode_index == e
-        out.setdefault(str(tasks[rows][0]), []).append(lift_wait(frames.action[rows]))
+        rows = np.flatnonzero(frames.episode_index == e)
+        actions = frames.action[rows]
+        wait = lift_wait(actions)
+        at = rows[np.flatnonzero(actions[:, -1] > 0)[0] + wait] if wait >= 0 else rows[-1]
+        gap = float(frames.state[at, FINGERS.start] - frames.state[at, FINGERS.start + 1])
+        out.setdefault(str(tasks[rows[0]]), []).append((wait, gap))
     return out
 
 
@@ -74,12 +79,14 @@ def main(argv: list[str]) -> int:
     if not args.dataset and not args.checkpoint:
         raise SystemExit("nothing to measure: name a --dataset SUITE/ORIGIN or a --checkpoint ID")
     if args.dataset:
-        print("| dataset | task | episodes | median wait | p10 | min |\n|---|---|---:|---:|---:|---:|")
+        print("| dataset | task | episodes | median wait | p10 | min | median finger gap at the lift (cm) |\n"
+              "|---|---|---:|---:|---:|---:|---:|")
     for name in args.dataset:
-        for task, waits in sorted(dataset_waits(args.workspace / "datasets" / name).items()):
+        for task, episodes in sorted(dataset_waits(args.workspace / "datasets" / name).items()):
             if args.match in task:
-                w = np.asarray(waits)
-                print(f"| {name} | {task} | {len(w)} | {np.median(w):.0f} | {np.percentile(w, 10):.0f} | {w.min()} |")
+                w, gap = np.asarray([e[0] for e in episodes]), np.asarray([e[1] for e in episodes])
+                print(f"| {name} | {task} | {len(w)} | {np.median(w):.0f} | {np.percentile(w, 10):.0f} | {w.min()} "
+                      f"| {100 * np.median(gap):.1f} |")
     if args.checkpoint:
         print("\n| checkpoint | suite | task | seed | waits of successes | waits of failures |\n|---|---|---|---:|---|---|")
     for checkpoint in args.checkpoint:
