@@ -18,10 +18,14 @@ from schemas.recording import STATE_ONLY, RecordingConfig
 _NO_ACTION = np.zeros(7, dtype=np.float32)
 
 
+def model_config_of(policy):
+    """Our policy's ModelConfig; None for a plug-in policy, which builds its own inputs from the frame."""
+    return getattr(getattr(policy, "config", None), "model", None)
+
+
 def reads_previous_state(policy) -> bool:
-    """Whether the policy's frames need PREVIOUS_STATE (our policy with finger_motion; a plug-in never does)."""
-    model = getattr(getattr(policy, "config", None), "model", None)
-    return bool(getattr(model, "finger_motion", False))
+    """Whether the policy's frames need PREVIOUS_STATE (our policy with finger_motion)."""
+    return bool(getattr(model_config_of(policy), "finger_motion", False))
 
 
 def checked_n_execute(policy, n_execute: int | None, steering: TextSteering | None) -> int:
@@ -61,7 +65,7 @@ class PolicyController:
         self.queries = 0
         self.reads_previous = reads_previous_state(policy)
         self._previous: np.ndarray | None = None
-        image_model = getattr(getattr(policy, "config", None), "model", None)
+        image_model = model_config_of(policy)
         self._recording = (
             RecordingConfig(image_size=image_model.image_size)
             if image_model is not None and image_model.observation == "image"
