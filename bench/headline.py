@@ -66,6 +66,26 @@ def covered_tasks(workspace: Path, suite: str) -> list[str]:
     return sorted(str(t) for t in tasks.index)
 
 
+def headline_eval_preset(episodes: int) -> EvalPreset:
+    """The arms' evaluation preset: one seed, `episodes` per task; its name keys the evaluations the manifest reuses."""
+    return EvalPreset(name=f"headline-{episodes}", seeds=1, episodes=episodes, videos_per_suite=1)
+
+
+def reference_ood() -> tuple[list[str], list[str]]:
+    """(BDDL directories, instructions) of the two reference OOD suites the arms are evaluated on."""
+    dirs = [str(REFERENCE / s) for s in OOD_SUITES]
+    return dirs, [t.instruction for d in dirs for t in load_suite(d).tasks]
+
+
+def inference_steering(workspace: Path, checkpoint: str, cfg: SynthesisConfig) -> dict[str, SteeringSpec]:
+    """Arms (b) and (b'): text-latent steering with the checkpoint's latents, relabel steering as `cfg` relabels."""
+    return {
+        "inference_tli": SteeringSpec(method="latents", latents_file=latents_dir(workspace, checkpoint)),
+        "inference_relabel": SteeringSpec(method="relabel", relabel_lift_m=cfg.relabel_lift_m,
+                                          relabel_backdrop=cfg.relabel_backdrop),
+    }
+
+
 def mix_root(workspace: Path, suite_or_root: str) -> Path:
     """A `--mix` entry: a LeRobot dataset root as given, else the suite's scripted originals here."""
     root = Path(suite_or_root)
@@ -136,7 +156,7 @@ def main(argv: list[str]) -> int:
     if args.iterations < 1:
         raise SystemExit(f"--iterations {args.iterations}: arm (c) needs at least 1 synthesis pass")
     ws = args.workspace
-    eval_preset = EvalPreset(name=f"headline-{args.episodes}", seeds=1, episodes=args.episodes, videos_per_suite=1)
+    eval_preset = headline_eval_preset(args.episodes)
     if args.train_preset not in PRESETS:
         raise SystemExit(f"unknown training preset {args.train_preset!r}: use one of {', '.join(PRESETS)}")
     train_preset = with_overrides(PRESETS[args.train_preset], args.set)
@@ -144,8 +164,7 @@ def main(argv: list[str]) -> int:
     missing = [str(r) for r in originals if not (r / "meta" / "info.json").exists()]
     if missing:
         raise SystemExit(f"no scripted originals at {missing}: record them with `actvla originals --suite ...` first")
-    ood_dirs = [str(REFERENCE / s) for s in OOD_SUITES]
-    ood_tasks = [t.instruction for d in ood_dirs for t in load_suite(d).tasks]
+    ood_dirs, ood_tasks = reference_ood()
     in_dist = [t for s in BASE_SUITES for t in covered_tasks(ws, s)]
 
     def run_eval(checkpoint, suites, tasks, steering=None):
@@ -198,15 +217,14 @@ def main(argv: list[str]) -> int:
     print("== arm (b): original + steering at inference", flush=True)
     if not synth_cfg.uses_latents:  # the synthesis read none; arm (b) needs (a)'s
         extract_latents(ws, ckpt_a, composition_base_tasks(ws, list(OOD_SUITES), ood_tasks))
-    steering = SteeringSpec(method="latents", latents_file=latents_dir(ws, ckpt_a.name))
-    ood_b = run_eval(ckpt_a, ood_dirs, ood_tasks, steering)
+    steering = inference_steering(ws, ckpt_a.name, synth_cfg)
+    ood_b = run_eval(ckpt_a, ood_dirs, ood_tasks, steering["inference_tli"])
     results["arms"]["inference_tli"] = {**{s: arm_a[s] for s in BASE_SUITES}, **success(ood_b)}
     record_details(results, "inference_tli", ood_b)
     write_results(args.out, results)
     if synth_cfg.mode == "relabel":  # (c) > (b) asked of the steering that made (c)'s data, too
         print("== arm (b'): original + relabel steering at inference", flush=True)
-        ood_r = run_eval(ckpt_a, ood_dirs, ood_tasks, SteeringSpec(
-            method="relabel", relabel_lift_m=synth_cfg.relabel_lift_m, relabel_backdrop=synth_cfg.relabel_backdrop))
+        ood_r = run_eval(ckpt_a, ood_dirs, ood_tasks, steering["inference_relabel"])
         results["arms"]["inference_relabel"] = {**{s: arm_a[s] for s in BASE_SUITES}, **success(ood_r)}
         record_details(results, "inference_relabel", ood_r)
         write_results(args.out, results)

@@ -19,11 +19,9 @@ from pathlib import Path
 
 from actvla.evaluation import evaluate
 from actvla.files import write_atomic
-from actvla.latents import composition_base_tasks, extract_latents, latents_dir
-from actvla.sim.suites import load_suite
+from actvla.latents import composition_base_tasks, extract_latents
 from actvla.workspace import checkpoints_dir
-from bench.headline import OOD_SUITES, REFERENCE, per_task, success
-from schemas.evaluation import EvalPreset, SteeringSpec
+from bench.headline import OOD_SUITES, headline_eval_preset, inference_steering, per_task, reference_ood, success
 from schemas.synthesis import SynthesisConfig
 
 
@@ -38,15 +36,10 @@ def main(argv: list[str]) -> int:
     ws, checkpoint = args.workspace, checkpoints_dir(args.workspace) / args.checkpoint
     if not checkpoint.is_dir():
         raise SystemExit(f"no checkpoint {args.checkpoint!r} under {checkpoints_dir(ws)}: give one of its ids")
-    preset = EvalPreset(name=f"headline-{args.episodes}", seeds=1, episodes=args.episodes, videos_per_suite=1)
-    ood_dirs = [str(REFERENCE / s) for s in OOD_SUITES]
-    ood_tasks = [t.instruction for d in ood_dirs for t in load_suite(d).tasks]
+    preset = headline_eval_preset(args.episodes)
+    ood_dirs, ood_tasks = reference_ood()
     extract_latents(ws, checkpoint, composition_base_tasks(ws, list(OOD_SUITES), ood_tasks))
-    relabel = SynthesisConfig()
-    steerings = {
-        "inference_tli": SteeringSpec(method="latents", latents_file=latents_dir(ws, checkpoint.name)),
-        "inference_relabel": SteeringSpec(method="relabel", relabel_lift_m=relabel.relabel_lift_m, relabel_backdrop=False),
-    }
+    steerings = inference_steering(ws, checkpoint.name, SynthesisConfig())
     results = {"command": "python bench/inference_arms.py " + " ".join(argv), "date": date.today().isoformat(),
                "checkpoint": args.checkpoint, "arms": {}, "per_task": {}}
     for arm, steering in steerings.items():

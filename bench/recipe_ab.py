@@ -24,10 +24,9 @@ from actvla.evaluation import evaluate
 from actvla.files import write_atomic
 from actvla.policy.checkpoint import read_record
 from actvla.policy.train import train
-from actvla.sim.suites import load_suite
 from actvla.workspace import checkpoints_dir
-from bench.headline import BASE_SUITES, OOD_SUITES, REFERENCE, covered_tasks, per_task, per_task_markdown, success
-from schemas.evaluation import EvalPreset
+from bench.headline import (BASE_SUITES, OOD_SUITES, covered_tasks, headline_eval_preset, per_task, per_task_markdown,
+                            reference_ood, success)
 from schemas.policy import with_overrides
 
 
@@ -46,9 +45,8 @@ def main(argv: list[str]) -> int:
     records = [read_record(checkpoints_dir(ws) / c) for c in args.checkpoints]
     if missing := [r.checkpoint_id for r in records if r.recipe is None]:
         raise SystemExit(f"checkpoints {missing} do not record their recipe: nothing to repeat with an override")
-    preset = EvalPreset(name=f"headline-{args.episodes}", seeds=1, episodes=args.episodes, videos_per_suite=1)
-    ood_dirs = [str(REFERENCE / s) for s in OOD_SUITES]
-    ood_tasks = [t.instruction for d in ood_dirs for t in load_suite(d).tasks]
+    preset = headline_eval_preset(args.episodes)
+    ood_dirs, ood_tasks = reference_ood()
     in_dist = [t for s in BASE_SUITES for t in covered_tasks(ws, s)]
 
     def scores(checkpoint: Path) -> tuple[dict, dict]:
