@@ -39,6 +39,7 @@ import sys
 from datetime import date
 from pathlib import Path
 
+import headline_plot
 from actvla.evaluation import evaluate
 from actvla.evaluation.results import failure_counts
 from actvla.files import write_atomic
@@ -273,9 +274,10 @@ def probe_counts(compositions) -> dict[str, dict[str, list[int]]]:
 
 
 def write_results(out: Path, results: dict) -> None:
-    """OUT/results.json and OUT/headline.md with the arms finished so far (a stopped run keeps them)."""
+    """OUT/results.json, OUT/headline.md and OUT/headline.png with the arms finished so far (a stopped run keeps them)."""
     write_atomic(out / "results.json", json.dumps(results, indent=2) + "\n")
     write_atomic(out / "headline.md", headline_markdown(results))
+    headline_plot.plot(results, out / "headline.png")
 
 
 def headline_markdown(results: dict) -> str:
