@@ -78,6 +78,8 @@ def _parser() -> argparse.ArgumentParser:
     _synthesis_arguments(it)
     it.add_argument("--iterations", type=int, default=3, help="passes at most (each: latents, synthesize, retrain)")
     it.add_argument("--threads", type=int, default=1, help=THREADS_HELP.format(what="of each retraining"))
+    it.add_argument("--allow-imbalance", action="store_true",
+                    help="retrain even when the chain's synthetic episodes exceed parity with the base suite's originals")
 
     a = sub.add_parser("audit", help="parity and per-task episode counts from the manifest")
     a.add_argument("--json", action="store_true", help="machine-readable output")
@@ -224,7 +226,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             report = synthesize(args.workspace, checkpoint, suites, cfg, tasks=args.task)
         else:
             report = synthesize_iterations(args.workspace, checkpoint, suites, cfg, args.iterations, tasks=args.task,
-                                           train_threads=args.threads)
+                                           train_threads=args.threads, allow_imbalance=args.allow_imbalance)
         print(report.as_table())
         return 0
     if args.command == "audit":

@@ -150,6 +150,8 @@ def main(argv: list[str]) -> int:
                    help="synthesis probes the plain policy beside λ and rolls out the better (SynthesisConfig.probe_unsteered)")
     p.add_argument("--all-compositions", action="store_true",
                    help="synthesize every composition in the workspace's OOD suites, not only the evaluated reference tasks")
+    p.add_argument("--allow-imbalance", action="store_true",
+                   help="retrain even when the chain's synthetic episodes exceed parity with the base suite's originals")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--threads", type=int, default=1, help="torch threads of arm (a)'s training and every retraining")
     p.add_argument("--out", type=Path, default=Path("docs"))
@@ -179,7 +181,7 @@ def main(argv: list[str]) -> int:
         "command": "python bench/headline.py " + " ".join(argv),
         "preset": {"train": args.train_preset, "train_overrides": args.set, "seed": args.seed, "mix": args.mix, "evaluate": eval_preset.model_dump(), "synthesis": synth_cfg.model_dump(
             include={"mode", "relabel_backdrop", "probe_backdrop", "probe_grasp", "scale", "max_attempts", "probe_unsteered", "workers", "envs_per_worker"}),
-            "iterations": args.iterations, "all_compositions": args.all_compositions},
+            "iterations": args.iterations, "all_compositions": args.all_compositions, "allow_imbalance": args.allow_imbalance},
         "date": date.today().isoformat(),
         "checkpoints": {},
         "weights_sha256": {},  # the checkpoint id names the recipe and the data, not the weights (results §29)
@@ -203,7 +205,8 @@ def main(argv: list[str]) -> int:
 
     print(f"== latents + synthesis with (a), then retraining the recipe ({args.iterations} iteration(s))", flush=True)
     passes = synthesize_iterations(ws, ckpt_a, list(OOD_SUITES), synth_cfg, args.iterations,
-                                   tasks=None if args.all_compositions else ood_tasks, train_threads=args.threads)
+                                   tasks=None if args.all_compositions else ood_tasks, train_threads=args.threads,
+                                   allow_imbalance=args.allow_imbalance)
     print(passes.as_table(), flush=True)
     first = passes.iterations[0].synthesis  # the paper's yield: the original-only policy, steered (and plain, if probed)
     results["yield_counts"] = yield_counts(first.compositions)

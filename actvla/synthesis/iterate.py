@@ -39,11 +39,12 @@ from schemas.synthesis import (
 def synthesize_iterations(
     workspace: Path, checkpoint_dir: Path, ood_suites: Sequence[str], cfg: SynthesisConfig, iterations: int,
     *, tasks: Sequence[str] | None = None, latents: LatentConfig = LatentConfig(), progress: bool = True,
-    train_threads: int = 1,
+    train_threads: int = 1, allow_imbalance: bool = False,
 ) -> IterationsReport:
     """Up to `iterations` passes of synthesize -> retrain, starting from the checkpoint at `checkpoint_dir`.
 
-    `train_threads`: torch threads of each retraining (`actvla.policy.train.train`'s num_threads)."""
+    `train_threads`: torch threads of each retraining (`actvla.policy.train.train`'s num_threads);
+    `allow_imbalance`: retrain above parity (`actvla.policy.train.check_parity`), which is refused otherwise."""
     if iterations < 1:
         raise ValueError(f"iterations is {iterations}: ask for at least 1 (one synthesis, one retraining)")
     workspace = Path(workspace)
@@ -67,7 +68,7 @@ def synthesize_iterations(
             done.append(SynthesisIteration(iteration=i, checkpoint_id=record.checkpoint_id, synthesis=report, retrained=None))
             return IterationsReport(iterations=tuple(done), stopped="no_yield", final_checkpoint=str(current))
         retraining = retrain_chain(workspace, start, ood_suites, steered, report, progress=progress,
-                                   num_threads=train_threads, steerings=steerings(cfg))
+                                   num_threads=train_threads, allow_imbalance=allow_imbalance, steerings=steerings(cfg))
         if retraining.recorded and progress:
             print(f"iteration {i}: its retraining is recorded, {retraining.checkpoint.checkpoint_id}", flush=True)
         done.append(SynthesisIteration(iteration=i, checkpoint_id=record.checkpoint_id, synthesis=report,
