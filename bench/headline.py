@@ -17,7 +17,8 @@ originals + the accepted steered rollouts of (a); with `--iterations N`, `actvla
 final checkpoint instead (each pass steers the previous retraining, the recipe unchanged, until
 parity; `--probe-unsteered`: each pass probes the plain policy beside λ and keeps the better, so
 arm (c) learns from both). Writes OUT/results.json (the format of the
-synthesis issue, plus `per_task`: {arm: {suite: {task: success}}}) and OUT/headline.md; every stage is the library's own, so a rerun reuses
+synthesis issue, plus `per_task`: {arm: {suite: {task: success}}}), OUT/headline.md and OUT/headline.png
+(bench/headline_plot.py); every stage is the library's own, so a rerun reuses
 every checkpoint, latent, synthetic episode and evaluation already recorded. Arm (c) trains on
 the rollouts of this chain only (those steered from (a) and its retrainings, `chain_scope`), so
 the workspace may hold other experiments' synthetic episodes: they neither train arm (c) nor
