@@ -235,6 +235,16 @@ def test_iterations_retrain_the_recipe_on_the_accepted_rollouts_and_steer_the_ne
     assert (o.accepted, o.attempts, o.in_dataset, o.stopped, mine.stopped) == (1, 1, 1, "budget", "iterations")
     record = read_record(ws / "checkpoints" / mine.iterations[0].retrained)
     assert [(Path(d.root), d.episodes) for d in record.datasets] == [(scripted.resolve(), (0, 1)), (synthetic.resolve(), (2,))]
+    # from second's retraining (2 synthetic per 2 originals) a third rollout would take the mix above parity
+    # (3 per 2 > 1.25): the retraining is refused, and trained when the chain is told to pass the guard
+    above = cfg.model_copy(update={"target_per_composition": 3})
+    with pytest.raises(ValueError, match=r"1\.50 synthetic episodes per original episode.*allow_imbalance"):
+        synthesize_iterations(ws, ws / "checkpoints" / second.retrained, ["libero_goal_ood"], above,
+                              iterations=1, progress=False)
+    told = synthesize_iterations(ws, ws / "checkpoints" / second.retrained, ["libero_goal_ood"], above,
+                                 iterations=1, progress=False, allow_imbalance=True)
+    record = read_record(Path(told.final_checkpoint))
+    assert [(Path(d.root), len(d.episodes)) for d in record.datasets] == [(scripted.resolve(), 2), (synthetic.resolve(), 3)]
     with pytest.raises(ValueError, match="iterations is 0: ask for at least 1"):
         synthesize_iterations(ws, Path(start.path), ["libero_goal_ood"], cfg, iterations=0, progress=False)
 
