@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
+
+from actvla.files import save_figure
 
 ARM_LABELS = {
     "original": "(a) original",
@@ -36,8 +37,8 @@ def plot(results: dict, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ran = {a: scores for a, scores in results["arms"].items() if scores}
-    arms = {a: ran[a] for a in sorted(ran, key=lambda a: list(ARM_LABELS).index(a) if a in ARM_LABELS else len(ARM_LABELS))}
+    order = [*ARM_LABELS, *(a for a in results["arms"] if a not in ARM_LABELS)]
+    arms = {a: results["arms"][a] for a in order if results["arms"].get(a)}
     suites = list(next(iter(arms.values()))) if arms else []
     demos = accepted_per_pass(results)
     fig, (left, right) = plt.subplots(1, 2, figsize=(15, 6), gridspec_kw={"width_ratios": [1, 1.3]})
@@ -60,12 +61,7 @@ def plot(results: dict, path: Path) -> Path:
     right.legend(fontsize=8, loc="lower right")
     fig.suptitle(results.get("command", ""), fontsize=6, wrap=True)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return save_figure(fig, path)
 
 
 def main(argv: list[str]) -> int:

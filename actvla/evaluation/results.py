@@ -10,6 +10,7 @@ import os
 from collections import defaultdict
 from pathlib import Path
 
+from actvla.files import save_figure
 from actvla.manifest.db import open_manifest
 from actvla.manifest.evaluations import list_evaluations
 from actvla.sim.outcome import failure_mode_of
@@ -134,11 +135,7 @@ def bar_plot(report: EvaluationReport, path: Path) -> Path:
     ax.set(ylabel="success rate (%)", ylim=(0, 105), title=f"{report.checkpoint_id} ({report.preset})")
     ax.tick_params(axis="x", labelrotation=15)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return save_figure(fig, path)
 
 
 def write_text(path: Path, text: str) -> Path:
