@@ -6,12 +6,14 @@ PYTHON312 ?= $(shell for p in $$(ls -d $(HOME)/.pyenv/versions/3.12*/bin/python3
 VENV := .venv
 BIN := $(VENV)/bin
 WORKSPACE ?= workspace
+# WORKSPACE may be relative (to the checkout) or absolute; the caches below need its absolute path.
+WORKSPACE_DIR = $(abspath $(WORKSPACE))
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 export HF_HUB_OFFLINE := 1
-export HF_DATASETS_CACHE := $(CURDIR)/$(WORKSPACE)/.cache/hf-datasets
-export PREFECT_HOME ?= $(CURDIR)/$(WORKSPACE)/.prefect
+export HF_DATASETS_CACHE := $(WORKSPACE_DIR)/.cache/hf-datasets
+export PREFECT_HOME ?= $(WORKSPACE_DIR)/.prefect
 export PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS ?= 180
 
 .PHONY: setup apt demo test bench audit originals clean-workspace server worker deploy run pipeline
