@@ -5,7 +5,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from actvla.manifest.db import ManifestBusy
+from actvla.manifest.db import MANIFEST_FILE, ManifestBusy, open_manifest
 
 
 THREADS_HELP = ("torch threads {what}: 1 (default) leaves a core to other work; 2 trains ~1.5x faster on an "
@@ -120,11 +120,27 @@ def _synthesis_arguments(sy: argparse.ArgumentParser) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    had_workspace, had_manifest = args.workspace.exists(), (args.workspace / MANIFEST_FILE).exists()
+    status = 1  # what an unexpected exception leaves
     try:
-        return _dispatch(args)
+        status = _dispatch(args)
     except (ValueError, FileNotFoundError, PermissionError, ManifestBusy) as exc:
         print(f"actvla {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+        status = 2
+    finally:
+        if status != 0 and not had_manifest:
+            _undo_empty_workspace(args.workspace, had_workspace)
+    return status
+
+
+def _undo_empty_workspace(workspace: Path, had_workspace: bool) -> None:
+    """After a failed command: remove the manifest it created if it holds no rows, and the workspace
+    directory if the command created it and nothing else is in it (a stage that recorded rows before
+    failing keeps them)."""
+    if (workspace / MANIFEST_FILE).exists():
+        open_manifest(workspace).discard_if_empty()
+    if not had_workspace and workspace.is_dir() and not any(workspace.iterdir()):
+        workspace.rmdir()
 
 
 def _dispatch(args: argparse.Namespace) -> int:

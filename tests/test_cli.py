@@ -16,6 +16,7 @@ from actvla.cli import main
         (["originals", "--suite", "libero_goal", "--task", "turn on the stove"], "cannot record 'turn on the stove': the scripted demonstrator cannot do it"),
         (["compose"], "give at least one --suite"),
         (["train", "--dataset", "/tmp", "--threads", "0"], "num_threads is 0: torch needs at least 1 thread"),
+        (["train"], "no scripted/ingested datasets under"),
         (["audit"], "no manifest at"),
         (["evaluate", "--suite", "libero_goal"], "no checkpoint in"),
         (["latents"], "no checkpoint in"),
@@ -29,6 +30,25 @@ def test_bad_input_is_a_clear_error(tmp_path, capsys, argv, message):
     assert main(["--workspace", str(tmp_path / "ws"), *argv]) == 2
     (line,) = [l for l in capsys.readouterr().err.splitlines() if l.startswith(f"actvla {argv[0]}: error: ")]
     assert message in line
+    assert not (tmp_path / "ws").exists()  # a failed command leaves no (empty) manifest, nor a workspace it made
+
+
+def test_a_failed_command_keeps_the_directory_it_was_given_and_any_manifest_with_rows(tmp_path, capsys):
+    from actvla.manifest import open_manifest
+    from actvla.manifest.episodes import register_named_suite
+
+    ws = tmp_path / "ws"
+    ws.mkdir()
+    (ws / "notes.txt").write_text("mine")
+    assert main(["--workspace", str(ws), "latents"]) == 2
+    assert sorted(p.name for p in ws.iterdir()) == ["notes.txt"]
+
+    manifest = open_manifest(ws)
+    assert not main(["--workspace", str(ws), "audit"])  # an empty manifest a user made stays: the command succeeded
+    register_named_suite(manifest, "libero_goal", kind="libero", source="libero_goal", step_budget=300, instructions=[])
+    assert not manifest.discard_if_empty()
+    assert main(["--workspace", str(ws), "latents"]) == 2
+    assert manifest.fetchone("SELECT count(*) FROM suites")[0] == 1
 
 
 def test_train_takes_the_originals_unless_told_to_add_the_synthetic_demos(tmp_path, capsys):

@@ -191,6 +191,27 @@ class Manifest:
         time.sleep(min(left, pause * random.uniform(0.5, 1.5)))
         return min(2 * pause, 0.2)
 
+    def discard_if_empty(self) -> bool:
+        """Delete the file (and its WAL and turn lock) when no table holds a row; True if deleted.
+
+        For a command that failed in a workspace without a manifest: the empty file it created would
+        tell later readers that a stage ran there. Checked and deleted inside our turn, so a writer
+        that is adding the first row meanwhile keeps its file."""
+        deadline = time.monotonic() + self.lock_wait_s
+        with self._turn(deadline):
+            con = self._open(deadline)
+            try:
+                tables = con.execute(
+                    "SELECT table_name FROM duckdb_tables() WHERE table_name <> 'schema_version'").fetchall()
+                if any(con.execute(f'SELECT count(*) FROM "{t}"').fetchone()[0] for (t,) in tables):
+                    return False
+            finally:
+                con.close()
+            for leftover in (self.path, self.path.with_name(self.path.name + ".wal"),
+                             self.path.with_name(self.path.name + TURN_LOCK_SUFFIX)):
+                leftover.unlink(missing_ok=True)
+        return True
+
     def _migrate(self, con: duckdb.DuckDBPyConnection) -> None:
         _load_table_modules()
         con.execute(
