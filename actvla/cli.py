@@ -36,6 +36,15 @@ def _parser() -> argparse.ArgumentParser:
     co = sub.add_parser("copy-originals", help="seed this workspace with another one's original datasets")
     co.add_argument("--from", dest="source", type=Path, required=True, help="workspace to copy the originals from")
 
+    ig = sub.add_parser("ingest", help="enter your own LeRobot v3 LIBERO dataset as a suite's original demos")
+    ig.add_argument("--from", dest="source", type=Path, required=True, help="dataset root (holds meta/ and data/)")
+    ig.add_argument("--repo-id", required=True, help="the dataset's name, e.g. someone/libero_goal_demos")
+    ig.add_argument("--suite", required=True, help="suite whose tasks the episodes show, e.g. libero_goal")
+    ig.add_argument("--reingest", action="store_true",
+                    help="replace a different dataset ingested into this suite before (and its episode rows)")
+    ig.add_argument("--register-unknown-tasks", action="store_true",
+                    help="enter instructions the suite lacks as new tasks (without a BDDL file) instead of refusing")
+
     ss = sub.add_parser("subset", help="a suite of chosen tasks of a LIBERO suite, as a BDDL directory")
     ss.add_argument("--from", dest="source", required=True, help="LIBERO suite, e.g. libero_90")
     ss.add_argument("--task", action="append", required=True, help="BDDL name or instruction (repeatable)")
@@ -168,6 +177,13 @@ def _dispatch(args: argparse.Namespace) -> int:
         from actvla.copy_originals import copy_originals
 
         print(copy_originals(args.source, args.workspace).as_table())
+        return 0
+    if args.command == "ingest":
+        from actvla.recording.ingest import ingest_lerobot_dataset
+
+        result = ingest_lerobot_dataset(args.source, args.repo_id, args.workspace, args.suite, reingest=args.reingest,
+                                        register_unknown_tasks=args.register_unknown_tasks)
+        print(result.summary())
         return 0
     if args.command == "subset":
         from actvla.sim.suites import write_subset

@@ -64,6 +64,8 @@ def _original_rows(m: Manifest) -> dict[str, tuple[list[str], list[tuple]]]:
     }
     out = {}
     with m.connect() as con:
+        if con.execute("SELECT count(*) FROM duckdb_tables() WHERE table_name = 'ingests'").fetchone()[0]:
+            queries["ingests"] = "SELECT * FROM ingests"  # what each ingested root holds (absent before v10)
         for table, sql in queries.items():
             cur = con.execute(sql)
             out[table] = ([d[0] for d in cur.description], cur.fetchall())

@@ -56,3 +56,20 @@ class IngestResult(BaseModel):
     tasks: tuple[str, ...]
     renamed_features: dict[str, str] = Field(default_factory=dict, description="source name -> our name")
     already_ingested: bool = False
+    content_sha256: str = Field(description="the source's identity: its data parquet files and meta, hashed")
+    unregistered_tasks: tuple[str, ...] = Field(
+        default=(), description="instructions the suite did not have, entered as new tasks on request")
+    trainable_presets: tuple[str, ...] = Field(description="training presets whose model finds every feature it needs")
+    training_note: str = Field(description="which policies can train on the dataset, or what they miss")
+
+    def summary(self) -> str:
+        """What the CLI prints: where the episodes went, from which source, and who can train on them."""
+        verb = "already ingested" if self.already_ingested else "ingested"
+        lines = [f"{self.repo_id}: {verb} as {self.dataset_root} ({self.episodes} episodes, {self.frames} frames, "
+                 f"{len(self.tasks)} tasks of {self.suite}; content sha256 {self.content_sha256[:12]})"]
+        if self.renamed_features:
+            lines.append("renamed features: " + ", ".join(f"{a} -> {b}" for a, b in self.renamed_features.items()))
+        if self.unregistered_tasks:
+            lines.append(f"new tasks of {self.suite} (no BDDL file): " + "; ".join(self.unregistered_tasks))
+        lines.append(self.training_note)
+        return "\n".join(lines)

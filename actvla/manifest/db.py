@@ -56,10 +56,10 @@ def code_schema_version() -> int:
     return max((v for v, _, _ in MIGRATIONS), default=0)
 
 
-# Modules that register migrations; version ranges: episodes/suites/tasks 1-19,
+# Modules that register migrations; version ranges: episodes/suites/tasks 1-19 (ingests 10-14),
 # compositions 20-29, checkpoints/evaluations 30-39, latents/synthesis 40-49.
 TABLE_MODULES = (
-    "actvla.manifest.tables",
+    "actvla.manifest.tables", "actvla.manifest.ingests",
     "actvla.manifest.compositions",
     "actvla.manifest.checkpoints",
     "actvla.manifest.evaluations",

@@ -30,6 +30,9 @@ def register_suite(manifest: Manifest, suite: SuiteSpec, *, base_suite: str | No
 
     `base_suite`: the original suite whose volume this (synthetic) suite's is compared with
     in the parity view; defaults to `default_base_suite(suite.name)`.
+
+    A suite first entered by name only (kind 'ingested') takes this spec's kind and source, and
+    its tasks without a name / BDDL file get them: the spec is what the suite is.
     """
     base_suite = base_suite or default_base_suite(suite.name)
     if base_suite == suite.name:
@@ -37,13 +40,18 @@ def register_suite(manifest: Manifest, suite: SuiteSpec, *, base_suite: str | No
     with manifest.transaction() as con:
         con.execute(
             "INSERT INTO suites (name, kind, source, step_budget, base_suite) VALUES (?, ?, ?, ?, ?) "
-            "ON CONFLICT (name) DO UPDATE SET base_suite = coalesce(excluded.base_suite, suites.base_suite)",
+            "ON CONFLICT (name) DO UPDATE SET base_suite = coalesce(excluded.base_suite, suites.base_suite), "
+            "kind = CASE WHEN suites.kind = 'ingested' THEN excluded.kind ELSE suites.kind END, "
+            "source = CASE WHEN suites.kind = 'ingested' THEN excluded.source ELSE suites.source END",
             [suite.name, suite.kind, suite.source, suite.step_budget, base_suite],
         )
         for t in suite.tasks:
             con.execute(
                 "INSERT INTO tasks (suite, instruction, name, task_index, bddl_path, step_budget) "
-                "VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT DO NOTHING",
+                "VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT (suite, instruction) DO UPDATE SET "
+                "name = coalesce(tasks.name, excluded.name), "
+                "task_index = coalesce(tasks.task_index, excluded.task_index), "
+                "bddl_path = coalesce(tasks.bddl_path, excluded.bddl_path)",
                 [suite.name, t.instruction, t.name, t.index, str(t.bddl_path), t.step_budget],
             )
 
@@ -51,7 +59,8 @@ def register_suite(manifest: Manifest, suite: SuiteSpec, *, base_suite: str | No
 def register_named_suite(
     manifest: Manifest, name: str, *, kind: str, source: str, step_budget: int, instructions: list[str]
 ) -> None:
-    """Enter a suite known only by name and instructions (e.g. an ingested dataset's)."""
+    """Enter a suite known only by name and instructions (e.g. an ingested dataset's), or add
+    instructions to a suite already entered (whose row is kept as it is)."""
     with manifest.transaction() as con:
         con.execute(
             "INSERT INTO suites (name, kind, source, step_budget) VALUES (?, ?, ?, ?) ON CONFLICT DO NOTHING",
