@@ -1,9 +1,9 @@
-"""`actvla audit`: parity of synthetic vs original volume and per-task counts, from the manifest."""
+"""`actvla audit`: parity of synthetic vs original volume, per-task counts and the held-out check, from the manifest."""
 from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import BaseModel, computed_field
+from pydantic import BaseModel, Field, computed_field
 
 from actvla.manifest.db import open_manifest
 
@@ -35,6 +35,15 @@ class VerdictCount(BaseModel):
     episodes: int
 
 
+class SceneOverlapRow(BaseModel):
+    """Per evaluated suite: its evaluation scenes and the training episodes that start from one (0 = held out)."""
+
+    suite: str
+    evaluation_scenes: int
+    overlapping_episodes: int
+    by_origin: dict[str, int]
+
+
 class AuditReport(BaseModel):
     workspace: str
     schema_version: int
@@ -43,6 +52,8 @@ class AuditReport(BaseModel):
     parity: list[ParityRow]
     tasks: list[TaskCount]
     verdicts: list[VerdictCount]
+    scene_overlap: list[SceneOverlapRow]
+    unknown_scenes: int = Field(description="accepted episodes without a scene fingerprint (ingested, or older rows)")
 
     def as_text(self) -> str:
         """Plain-text tables for a terminal (`actvla audit`); `model_dump_json()` is the `--json` form."""
@@ -58,6 +69,15 @@ SELECT coalesce(c.suite, t.suite), coalesce(c.task, t.instruction), c.origin,
        coalesce(c.attempted, 0), coalesce(c.accepted, 0)
 FROM tasks t FULL OUTER JOIN counts c ON c.suite = t.suite AND c.task = t.instruction
 ORDER BY 1, 2, 3 NULLS FIRST
+"""
+
+
+SCENE_OVERLAP_SQL = """
+WITH scenes AS (SELECT suite, count(DISTINCT scene) AS n FROM evaluation_scene_set GROUP BY suite),
+     overlap AS (SELECT evaluated_suite AS suite, origin, count(*) AS n FROM scene_overlap GROUP BY ALL)
+SELECT s.suite, s.n, coalesce(list(o.origin ORDER BY o.origin) FILTER (WHERE o.origin IS NOT NULL), []),
+       coalesce(list(o.n ORDER BY o.origin) FILTER (WHERE o.origin IS NOT NULL), [])
+FROM scenes s LEFT JOIN overlap o USING (suite) GROUP BY s.suite, s.n ORDER BY s.suite
 """
 
 
@@ -83,9 +103,16 @@ def audit(workspace: Path) -> AuditReport:
                 "SELECT suite, origin, verdict, count(*) FROM episodes GROUP BY ALL ORDER BY ALL"
             ).fetchall()
         ]
+        overlap = [
+            SceneOverlapRow(suite=s, evaluation_scenes=n, overlapping_episodes=sum(counts),
+                            by_origin=dict(zip(origins, counts)))
+            for s, n, origins, counts in con.execute(SCENE_OVERLAP_SQL).fetchall()
+        ]
+        unknown = con.execute("SELECT count(*) FROM episodes WHERE verdict = 'accepted' AND scene IS NULL").fetchone()[0]
         return AuditReport(
             workspace=str(Path(workspace).resolve()), schema_version=m.version(), attempted=attempted,
-            accepted=accepted, parity=parity, tasks=tasks, verdicts=verdicts,
+            accepted=accepted, parity=parity, tasks=tasks, verdicts=verdicts, scene_overlap=overlap,
+            unknown_scenes=unknown,
         )
 
 
@@ -110,7 +137,15 @@ def render_text(report: AuditReport) -> str:
         "verdicts",
         _table(["suite", "origin", "verdict", "episodes"],
                [[v.suite, v.origin, v.verdict, v.episodes] for v in report.verdicts]),
+        "",
+        "held out: training episodes (accepted, any origin) that start from a scene an evaluation uses (0 expected)",
+        _table(["evaluated suite", "scenes", "overlapping", "by origin"],
+               [[o.suite, o.evaluation_scenes, o.overlapping_episodes,
+                 ", ".join(f"{k} {v}" for k, v in o.by_origin.items()) or "-"] for o in report.scene_overlap]),
     ]
+    if report.unknown_scenes:
+        parts.append(f"  {report.unknown_scenes} accepted episodes have no scene fingerprint (ingested, or recorded "
+                     "before fingerprints): the check cannot see them")
     return "\n".join(parts) + "\n"
 
 

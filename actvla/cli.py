@@ -24,8 +24,9 @@ def _parser() -> argparse.ArgumentParser:
     o.add_argument("--seed", type=int, default=0)
     o.add_argument("--tries-per-init", type=int, default=3,
                    help="attempts in a row at one shipped init state before the next (1: move on at once)")
-    o.add_argument("--sampled-placements", action="store_true",
-                   help="start from placements sampled from the BDDL, not the shipped init states evaluation runs")
+    o.add_argument("--placements", choices=["auto", "sampled", "perturbed", "shipped"], default="auto",
+                   help="where demonstrations start: auto (default) = perturbed shipped scenes for libero_spatial, "
+                   "sampled placements elsewhere; shipped = the evaluation's own init states (not held out)")
     o.add_argument("--image-size", type=int, default=128)
     o.add_argument("--no-cameras", action="store_true", help="state-only dataset (fast CPU experiments)")
     o.add_argument("--stock-render", action="store_true", help="render with robosuite's renderer, not the fast profile")
@@ -75,6 +76,12 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--workers", type=int, default=2)
     e.add_argument("--n-execute", type=int, default=None,
                    help="actions executed before re-planning (1..chunk_len); default: the checkpoint's")
+    e.add_argument("--steering", choices=["latents", "prompt_switch", "relabel"], default=None,
+                   help="steer the composed tasks at inference (arm b); latents: the checkpoint's own (`actvla latents`)")
+    e.add_argument("--steer", action="append", default=[], metavar="KEY=VALUE",
+                   help="a steering setting, e.g. lam=24, scale=2, layers=1,2, relabel_backdrop=true (repeatable)")
+    e.add_argument("--allow-scene-overlap", action="store_true",
+                   help="score a checkpoint trained on episodes that start from evaluated scenes (the report counts them)")
 
     lt = sub.add_parser("latents", help="mean text latents of the base tasks the compositions use")
     lt.add_argument("--ood-suite", action="append", default=None, help="composed suite by name, e.g. libero_goal_ood (repeatable); default: all")
@@ -167,7 +174,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             OriginalsConfig(
                 workspace=args.workspace, suite=args.suite, tasks=args.task, episodes=args.episodes,
                 seed=args.seed, tries_per_init=args.tries_per_init, recording=recording,
-                placements="sampled" if args.sampled_placements else "shipped",
+                placements=args.placements,
                 noise=None if args.noise_std is None else ActionNoise(translation_std=args.noise_std, hold_steps=args.noise_hold),
             )
         )
@@ -217,14 +224,23 @@ def _dispatch(args: argparse.Namespace) -> int:
         return 0
     if args.command == "evaluate":
         from actvla.evaluation import evaluate
+        from actvla.latents import latents_dir
         from actvla.manifest.checkpoints import newest_checkpoint
-        from schemas.evaluation import EvalPreset, get_eval_preset
+        from actvla.policy.checkpoint import read_record
+        from schemas.evaluation import EvalPreset, get_eval_preset, steering_from_settings
 
         checkpoint = args.checkpoint or newest_checkpoint(args.workspace)
         preset = get_eval_preset(args.preset)
         if args.n_execute is not None:
             preset = EvalPreset.model_validate({**preset.model_dump(), "n_execute": args.n_execute})
-        report = evaluate(args.workspace, checkpoint, args.suite, args.task, preset, workers=args.workers)
+        steering = None
+        if args.steering:
+            latents = latents_dir(args.workspace, read_record(checkpoint).checkpoint_id)
+            steering = steering_from_settings(args.steering, args.steer, latents)
+        elif args.steer:
+            raise ValueError("--steer sets a steering's parameters: name the steering with --steering")
+        report = evaluate(args.workspace, checkpoint, args.suite, args.task, preset, steering, workers=args.workers,
+                          allow_scene_overlap=args.allow_scene_overlap)
         print((report.run_dir / "results.md").read_text())
         return 0
     if args.command == "latents":

@@ -6,15 +6,17 @@ import tempfile
 from pathlib import Path
 
 
-def write_atomic(path: Path, text: str) -> None:
-    """Write via a temp file + rename in the same directory; an unchanged file is left alone."""
+def write_atomic(path: Path, data: str | bytes) -> None:
+    """Write text or bytes via a temp file + rename in the same directory; an unchanged file is left alone."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if path.is_file() and path.read_text() == text:
+    raw = data.encode() if isinstance(data, str) else data
+    if path.is_file() and path.read_bytes() == raw:
         return
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(raw)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -7,6 +7,7 @@ Two steps, so that rollouts can run in parallel while one process owns the datas
    cameras on, verifies the replay bitwise, writes accepted episodes to the dataset and
    every attempt to the manifest. State-only recordings stage each rollout's frames with it
    (`FrameCapture`) and are written from those, without a replay.
+Demonstrations start from placements that no evaluation scores on (actvla.sim.placements).
 Attempt k of a task always uses seed `cfg.seed + k` and init state `k mod N`, and the order of
 attempts depends only on the outcomes before it (`attempt_order`), so a rerun re-derives the
 same uids and repeats nothing that reached the manifest.
@@ -25,7 +26,9 @@ from actvla.demonstrator.collect import task_grasp
 from actvla.manifest import open_manifest
 from actvla.recording.staged import FrameCapture, record_staged
 from actvla.sim.env import LiberoEnv
+from actvla.sim.placements import perturbed_state, resolve_placements
 from actvla.sim.rollout import rollout
+from actvla.sim.scene_id import check_training_seed, layout_of
 from actvla.sim.suites import load_init_states, load_suite
 from actvla.trajectories import episode_uid, load_trajectory, save_trajectory, staged
 from actvla.workspace import dataset_root, runs_dir
@@ -106,11 +109,14 @@ def unsupported_reason(task: TaskSpec) -> str:
     return ""
 
 
-def attempt(cfg: OriginalsConfig, task: TaskSpec, k: int, n_init: int | None) -> tuple[str, int, int]:
-    """(uid, seed, init_state_id) of attempt k: seed `cfg.seed + k`, init state k mod n_init."""
+def attempt(cfg: OriginalsConfig, task: TaskSpec, k: int, n_init: int | None, placements: str) -> tuple[str, int, int]:
+    """(uid, seed, init_state_id) of attempt k: seed `cfg.seed + k`, init state k mod n_init (the state a
+    perturbed start was shifted from)."""
     init_id = k % n_init if n_init is not None else -1
-    seed = cfg.seed + k
+    seed = check_training_seed(cfg.seed + k, f"originals of {task.instruction!r}, attempt {k}")
     salt = cfg.noise.key if cfg.noise else ""  # noisy and clean attempts are different episodes
+    if placements == "perturbed":  # a perturbed start is another scene than the shipped state it came from
+        salt += "|perturbed"
     return episode_uid(ORIGIN.value, task.suite, task.instruction, seed, init_id, salt), seed, init_id
 
 
@@ -148,7 +154,9 @@ def stage_demonstrations(
     outcome = {k.episode_uid: k.accepted for k in known}
     accepted, attempts = sum(outcome.values()), len(outcome)
     directory = staging_dir(cfg.workspace, task.suite)
-    init = load_init_states(task) if cfg.placements == "shipped" else None
+    init = load_init_states(task)
+    placements = resolve_placements(cfg.placements, task.suite, init is not None)
+    init = None if placements == "sampled" else init
     n_init = None if init is None else len(init)
     order = attempt_order(n_init, cfg.tries_per_init)
     paths: list[Path] = []
@@ -158,7 +166,7 @@ def stage_demonstrations(
     ok = None
     try:
         while accepted < cfg.episodes:
-            uid, seed, init_id = attempt(cfg, task, order.send(ok), n_init)
+            uid, seed, init_id = attempt(cfg, task, order.send(ok), n_init, placements)
             if uid in outcome:
                 ok = outcome[uid]
                 continue
@@ -174,9 +182,11 @@ def stage_demonstrations(
                 controller = ScriptedDemonstrator(grasp=grasp)
                 if not cfg.recording.cameras:  # state-only: keep the frames, so recording need not replay
                     controller = FrameCapture(controller, env)
+                start = None if init is None else init[init_id]
+                if placements == "perturbed":
+                    start = perturbed_state(layout_of(task), start, seed)
                 traj = rollout(
-                    env, controller, seed=seed,
-                    init_state=None if init is None else init[init_id], init_state_id=init_id,
+                    env, controller, seed=seed, init_state=start, init_state_id=init_id,
                     step_budget=task.step_budget, noise=cfg.noise,
                 )
                 frames = controller.frames() if isinstance(controller, FrameCapture) else None

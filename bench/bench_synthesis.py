@@ -30,9 +30,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from actvla.benchmarks import LIBERO_OOD  # noqa: E402
 from bench.results import record_metrics  # noqa: E402
 
-REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference" / "libero_ood" / "libero_goal_ood"
+REFERENCE = LIBERO_OOD / "libero_goal_ood"
 TASK_A, TASK_B = "put the cream cheese in the bowl", "put the bowl on the plate"
 OOD_TASK = "put the cream cheese on the plate"
 

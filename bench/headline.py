@@ -41,6 +41,7 @@ from datetime import date
 from pathlib import Path
 
 import headline_plot
+from actvla.benchmarks import LIBERO_OOD
 from actvla.evaluation import evaluate
 from actvla.evaluation.results import failure_counts
 from actvla.files import write_atomic
@@ -55,7 +56,7 @@ from schemas.policy import PRESETS, with_overrides
 from schemas.recording import STATE_ONLY, RecordingConfig
 from schemas.synthesis import SynthesisConfig
 
-REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference" / "libero_ood"
+REFERENCE = LIBERO_OOD
 BASE_SUITES = ("libero_goal", "libero_spatial")
 OOD_SUITES = ("libero_goal_ood", "libero_spatial_ood")
 

@@ -32,6 +32,6 @@ KITCHEN="$WS/suites/libero_90_kitchen"
 others=$!
 "${A[@]}" originals --suite libero_spatial --episodes 40 "${DART[@]}"
 "${A[@]}" originals --suite libero_spatial --task "$NEXT_TO_PLATE" --episodes 50 "${DART[@]}"
-"${A[@]}" originals --suite libero_spatial --task "$NEXT_TO_PLATE" --episodes 90 --sampled-placements "${DART[@]}"
+"${A[@]}" originals --suite libero_spatial --task "$NEXT_TO_PLATE" --episodes 90 --placements sampled "${DART[@]}"
 wait "$others"
 "${A[@]}" audit

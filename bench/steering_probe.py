@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from actvla.benchmarks import LIBERO_OOD
 from actvla.policy.checkpoint import load_policy
 from actvla.policy.controller import PolicyController
 from actvla.policy.data import load_frames
@@ -28,7 +29,7 @@ from actvla.sim.env import LiberoEnv
 from actvla.sim.suites import load_init_states, load_suite
 
 A, B = "put the cream cheese in the bowl", "put the bowl on the plate"
-REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference" / "libero_ood" / "libero_goal_ood"
+REFERENCE = LIBERO_OOD / "libero_goal_ood"
 TRACKED = {"cheese": "cream_cheese_1", "bowl": "akita_black_bowl_1"}
 
 

@@ -31,6 +31,9 @@ class ActionNoise(BaseModel):
         return f"dart(t={self.translation_std:g},r={self.rotation_std:g},hold={self.hold_steps})"
 
 
+Placements = Literal["auto", "shipped", "sampled", "perturbed"]  # where demonstrations start (actvla.sim.placements)
+
+
 class OriginalsConfig(BaseModel):
     """Scripted demonstrations of base tasks, recorded at `<workspace>/datasets/<suite>/scripted`."""
 
@@ -49,10 +52,10 @@ class OriginalsConfig(BaseModel):
     tries_per_init: int = Field(
         default=3, ge=1, description="attempts in a row at one shipped init state (fresh seeds) before the next state"
     )
-    placements: Literal["shipped", "sampled"] = Field(
-        default="shipped", description="shipped: attempt k starts from the task's shipped init state k mod N, the states "
-        "evaluation runs; sampled: from placements sampled from the BDDL's regions with the attempt's seed, so that "
-        "evaluation on the shipped states meets scenes no demonstration showed",
+    placements: Placements = Field(
+        default="auto", description="where attempts start (actvla.sim.placements): sampled from the BDDL's regions "
+        "at the attempt's seed; perturbed: shipped state k mod N with every object shifted 1-3 cm; shipped: the "
+        "evaluation's own init states (not held out); auto: perturbed for libero_spatial, sampled elsewhere",
     )
     recording: RecordingConfig = RecordingConfig()
     noise: ActionNoise | None = Field(

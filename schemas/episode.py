@@ -74,3 +74,6 @@ class EpisodeAttempt(BaseModel):
     created_at: datetime = Field(default_factory=lambda: datetime.now(timezone.utc))
     # last, as migration 3 appended it: the table's columns keep this model's order
     execution_noise: str = Field(default="", description="how executed actions were perturbed (ActionNoise.key); empty = none")
+    scene: str | None = Field(
+        default=None, description="fingerprint of the scene it started from (actvla.sim.scene_id); None = unknown (ingested)"
+    )

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Literal
+from typing import Literal, Sequence
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -96,6 +96,19 @@ class SteeringSpec(BaseModel):
         return f"latents({self.mode}, scale={self.scale:g}, layers={layers}, lam={lam}, file={Path(self.latents_file).name})"
 
 
+def steering_from_settings(method: str, settings: Sequence[str] = (), latents_file: Path | None = None) -> SteeringSpec:
+    """A SteeringSpec from command-line words: the method and KEY=VALUE settings (`scale=2`, `layers=1,2`);
+    `latents_file` is the latents method's default file (a setting `latents_file=...` overrides it)."""
+    data: dict = {"method": method, "latents_file": latents_file if method == "latents" else None}
+    keys = [k for k in SteeringSpec.model_fields if k != "method"]
+    for item in settings:
+        key, sep, value = (part.strip() for part in item.partition("="))
+        if not sep or key not in keys:
+            raise ValueError(f"steering setting {item!r} is not KEY=VALUE with a known key; keys: {', '.join(keys)}")
+        data[key] = tuple(int(v) for v in value.split(",")) if key == "layers" else value
+    return SteeringSpec.model_validate(data)
+
+
 class TaskSteering(BaseModel):
     """A SteeringSpec resolved for one task: its base tasks and λ."""
 
@@ -118,6 +131,7 @@ class EpisodeResult(BaseModel):
     steps: int
     verdict: str
     reason: str = ""
+    scene: str | None = Field(default=None, description="fingerprint of its start scene (actvla.sim.scene_id)")
 
 
 class TaskEvaluation(BaseModel):
@@ -165,6 +179,7 @@ class EvaluationReport(BaseModel):
     average_success_rate: float = Field(description="unweighted mean over suites (LIBERO's Table 1 'Average')")
     videos: tuple[Path, ...] = ()
     replay_mismatches: tuple[str, ...] = Field((), description="videos whose replay did not reproduce the rollout")
+    scene_overlap: int = Field(0, description="training episodes that start from an evaluated scene (0: held out)")
 
     def suite_result(self, suite: str) -> SuiteResult:
         for s in self.suites:

@@ -32,7 +32,7 @@ class ComposeConfig(BaseModel):
     from_table: Literal["reference"] | Path | None = Field(
         default="reference",
         description="declared compositions in the format of pairs.csv; 'reference' = the paper's 20 OOD tasks "
-        "(shared/reference/libero_ood/pairs.csv); null = enumerated compositions only",
+        "(the packaged actvla/benchmarks/libero_ood/pairs.csv); null = enumerated compositions only",
     )
 
     @model_validator(mode="after")

@@ -20,7 +20,7 @@ from actvla.compose.grammar import (
 from actvla.compose.pairing import enumerate_candidates
 from actvla.compose.reference import DEFAULT_PAIRS
 from actvla.sim.suites import load_suite
-from reference_data import REFERENCE_OOD, needs_reference
+from reference_data import REFERENCE_OOD
 
 LIBERO_BDDL = Path(load_suite("libero_goal").tasks[0].bddl_path).parent.parent
 SPATIAL_CENTER = "pick up the black bowl from table center and place it on the plate"
@@ -52,7 +52,6 @@ BDDL_FILES = sorted(
 )
 
 
-@needs_reference
 def test_every_libero_and_reference_bddl_round_trips():
     assert len(BDDL_FILES) == 60
     for f in BDDL_FILES:
@@ -201,7 +200,6 @@ def test_base_tasks_know_object_and_target(base_tasks):
     }
 
 
-@needs_reference
 def test_enumeration_finds_the_twelve_reference_repairings(candidates):
     with DEFAULT_PAIRS.open() as fh:
         rows = list(csv.DictReader(fh))
@@ -276,7 +274,6 @@ def test_base_task_with_unparsable_bddl_is_an_error(tmp_path):
 
 
 # -- declared table -------------------------------------------------------------------
-@needs_reference
 def test_declared_reference_table_reads_all_rows():
     rows = read_declared_table(DEFAULT_PAIRS)
     assert len(rows) == 20 and all(r.rejection is None and r.text for r in rows)

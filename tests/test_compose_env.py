@@ -14,7 +14,7 @@ from actvla.manifest import open_manifest
 from actvla.manifest.compositions import read_compositions
 from actvla.sim.suites import load_suite
 from schemas.compose import Predicate
-from reference_data import needs_reference
+
 
 HEADER = "suite,instruction,bddl_file,task_a_suite,task_a_instruction,task_b_suite,task_b_instruction,lambda_policy_queries"
 CHEESE, BOWL_STOVE = "put the cream cheese in the bowl", "put the bowl on the stove"
@@ -58,7 +58,6 @@ def test_scene_libero_cannot_build_is_invalid(goal_candidates, tmp_path):
     assert not valid and reason.startswith("env does not build")
 
 
-@needs_reference
 def test_compose_writes_validates_records_and_reruns_idempotently(goal_candidates, tmp_path):
     ref = DEFAULT_PAIRS.parent / "libero_goal_ood"
     stove = "put_the_cream_cheese_on_the_stove.bddl"  # declared with the very scene the enumeration builds

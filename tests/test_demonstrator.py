@@ -13,7 +13,7 @@ from actvla.sim.rollout import rollout
 from actvla.sim.suites import load_init_states, load_suite
 from schemas.config import ActionNoise
 from schemas.episode import Verdict
-from reference_data import REFERENCE_OOD, needs_reference
+from reference_data import REFERENCE_OOD
 
 
 
@@ -48,7 +48,6 @@ def test_collect_cycles_shipped_init_states_with_consecutive_seeds():
     assert all(t.verdict == Verdict.ACCEPTED for t in trajs), [t.reason for t in trajs]
 
 
-@needs_reference
 def test_composed_task_with_sampled_placements():
     task = load_suite(str(REFERENCE_OOD / "libero_goal_ood")).task("put the cream cheese on the plate")
     traj = next(collect(task, 1))

@@ -28,11 +28,12 @@ from actvla.policy.checkpoint import load_policy
 from actvla.policy.controller import PolicyController
 from actvla.policy.train import train
 from actvla.sim.env import LiberoEnv
+from actvla.sim.scene_id import EVALUATION_SEED_START, published_scenes
 from actvla.sim.suites import load_init_states, load_suite
 from actvla.trajectories import load_trajectory
 from schemas.compose import Composition, CompositionSource, CompositionVerdict, TaskRef
 from schemas.evaluation import EpisodeResult, EvalPreset, SteeringSpec, TaskEvaluation, get_eval_preset
-from reference_data import REFERENCE_OOD, needs_reference
+from reference_data import REFERENCE_OOD
 
 TASK_A = "put the cream cheese in the bowl"
 TASK_B = "put the bowl on the plate"
@@ -69,10 +70,12 @@ def test_protocol_rows_outputs_videos_and_rerun(workspace, checkpoint):
         stored = [get_evaluation(m, r.evaluation_id) for r in rows]
     assert len(rows) == 2 and {r.preset for r in rows} == {"tiny"} and rows[0].steering is None
     episodes = [e for s in stored for e in s.episode_results]
-    # seed s episode e -> env seed s*SPAN+e, init state s*episodes+e (mod 50): each seed its own scenes;
-    # the smoke policy runs out of budget
-    assert [e.env_seed for e in episodes] == [0, 1, EPISODE_SPAN, EPISODE_SPAN + 1]
+    # seed s episode e -> env seed START + s*SPAN+e, init state s*episodes+e (mod 50): each seed its own
+    # scenes, each episode its published scene; the smoke policy runs out of budget
+    assert [e.env_seed for e in episodes] == [EVALUATION_SEED_START + k for k in (0, 1, EPISODE_SPAN, EPISODE_SPAN + 1)]
     assert [e.init_state_id for e in episodes] == [0, 1, 2, 3]
+    published = published_scenes(load_suite("libero_goal").task(TASK_A))
+    assert [e.scene for e in episodes] == [published[i] for i in range(4)]
     assert all(e.steps == 6 and e.verdict == "over_budget" and not e.success for e in episodes)
     assert report.suite_result("libero_goal").episodes == 4 and report.average_success_rate == 0.0
 
@@ -87,7 +90,7 @@ def test_protocol_rows_outputs_videos_and_rerun(workspace, checkpoint):
     trajs = sorted((run / "trajectories").glob("*.npz"))
     assert len(trajs) == 4
     starts = {load_trajectory(p)[1].seed: load_trajectory(p)[1].init_state for p in trajs}
-    assert not np.array_equal(starts[0], starts[1])  # different init states
+    assert not np.array_equal(starts[EVALUATION_SEED_START], starts[EVALUATION_SEED_START + 1])  # different init states
     # one video, rendered by replay: steps + 1 upright agentview frames
     assert len(report.videos) == 1 and report.replay_mismatches == ()
     with av.open(str(report.videos[0])) as container:
@@ -126,7 +129,6 @@ def test_n_execute_override_replans_and_is_an_evaluation_of_its_own(workspace, c
         EvalPreset.model_validate({**TINY.model_dump(), "n_execute": 0})
 
 
-@needs_reference
 def test_two_worker_processes_reproduce_one_worker(workspace, checkpoint):
     """Spawned workers roll out the same episodes as the parent process, bit for bit."""
     kwargs = dict(checkpoint_dir=checkpoint, suites=["libero_goal", str(OOD_DIR)], tasks=[TASK_A, OOD_TASK],
@@ -145,10 +147,10 @@ def test_two_worker_processes_reproduce_one_worker(workspace, checkpoint):
         np.testing.assert_array_equal(a[name], b[name])
     ood = next(r for r in parallel.evaluations if r.suite == "libero_goal_ood")
     with open_manifest(workspace / "parallel") as m:
-        assert [e.init_state_id for e in get_evaluation(m, ood.evaluation_id).episode_results] == [-1, -1]
+        # the packaged suite's held-out scenes
+        assert [e.init_state_id for e in get_evaluation(m, ood.evaluation_id).episode_results] == [0, 1]
 
 
-@needs_reference
 def test_steering_is_part_of_the_key(workspace, checkpoint, tmp_path):
     policy = load_policy(checkpoint)
     task = load_suite("libero_goal").task(TASK_A)
@@ -189,7 +191,6 @@ def test_steering_is_part_of_the_key(workspace, checkpoint, tmp_path):
     np.testing.assert_allclose(relabeled_actions[0], first, atol=1e-5)
 
 
-@needs_reference
 def test_composed_suite_of_the_workspace_steers_with_its_compositions_table(workspace, checkpoint):
     composed = workspace / "compositions" / "my_goal_ood"
     composed.mkdir(parents=True)
@@ -206,7 +207,6 @@ def test_composed_suite_of_the_workspace_steers_with_its_compositions_table(work
     assert (row.suite, row.task, row.steering, row.steering_lam) == ("my_goal_ood", OOD_TASK, "prompt_switch(q=λ)", 7)
 
 
-@needs_reference
 def test_bad_input_is_refused_before_any_work(workspace, checkpoint, tmp_path):
     with pytest.raises(ValueError, match="unknown task 'put the banana in the sink'"):
         evaluate(workspace, checkpoint, ["libero_goal"], ["put the banana in the sink"], ONE, workers=1)
@@ -252,7 +252,7 @@ def test_the_paper_preset_runs_every_init_state_once_per_seed_and_smaller_preset
 
 def test_env_seeds_are_distinct_per_seed_and_episode():
     seeds = {env_seed(s, e) for s in range(3) for e in range(50)}
-    assert len(seeds) == 150
+    assert len(seeds) == 150 and min(seeds) >= EVALUATION_SEED_START  # none a training stage may draw
     with pytest.raises(ValueError, match="episode"):
         env_seed(0, EPISODE_SPAN)
 

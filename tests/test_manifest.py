@@ -84,7 +84,7 @@ def test_rejected_attempt_with_dataset_position_is_refused(manifest):
         insert_attempts(manifest, [bad])
     with pytest.raises(duckdb.ConstraintException), manifest.connect() as con:  # the table itself enforces it too
         con.execute(
-            "INSERT INTO episodes VALUES ('x','s','t','scripted',0,0,true,1,1,'accepted','',NULL,NULL,'c','r',now(),'')"
+            "INSERT INTO episodes VALUES ('x','s','t','scripted',0,0,true,1,1,'accepted','',NULL,NULL,'c','r',now(),'',NULL)"
         )
 
 

@@ -11,7 +11,7 @@ from actvla.sim.env import LiberoEnv
 from actvla.sim.naming import canonical_names
 from actvla.sim.scene import Scene, unplaced_objects
 from actvla.sim.suites import load_suite
-from reference_data import REFERENCE_OOD, needs_reference
+from reference_data import REFERENCE_OOD
 
 
 
@@ -33,7 +33,6 @@ def test_libero_suites_keep_their_instance_names(suite):
         assert list(scene_instances(task)) == instances, task.instruction
 
 
-@needs_reference
 def test_a_reference_scene_with_misnamed_objects_is_named_by_category():
     task = load_suite(str(REFERENCE_OOD / "libero_goal_ood")).task("put the orange juice on the stove")
     names = scene_instances(task)  # its wine bottle is called cream_cheese_1 in the BDDL
@@ -52,7 +51,6 @@ def test_libero_suites_place_every_object_they_declare(suite):
         assert unplaced_objects(robosuite_parse_problem(str(task.bddl_path))) == set(), task.instruction
 
 
-@needs_reference
 def test_an_object_the_scene_never_places_is_recorded_as_absent():
     task = load_suite(str(REFERENCE_OOD / "libero_spatial_ood")).task("put the bowl next to the plate on the stove")
     names = scene_instances(task)

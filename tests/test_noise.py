@@ -50,7 +50,7 @@ def test_noisy_originals_replay_the_executed_actions_and_record_the_labels(tmp_p
     cfg = OriginalsConfig(workspace=tmp_path / "a", suite="libero_goal", tasks=(task.instruction,), episodes=1,
                           recording=STATE_ONLY, noise=NOISE)
     clean = cfg.model_copy(update={"noise": None})
-    assert not {attempt(cfg, task, k, 50)[0] for k in range(4)} & {attempt(clean, task, k, 50)[0] for k in range(4)}
+    assert not {attempt(cfg, task, k, 50, "shipped")[0] for k in range(4)} & {attempt(clean, task, k, 50, "shipped")[0] for k in range(4)}
 
     paths = stage_demonstrations(cfg, task, [], progress=False)
     uid, traj, _ = load_trajectory(paths[-1])  # the staged file keeps both action streams

@@ -28,13 +28,13 @@ def test_a_rejected_attempt_is_retried_at_its_init_state_up_to_tries():
 def test_known_outcomes_steer_the_order_and_the_retry_runs_at_the_same_state(tmp_path):
     task = load_suite("libero_goal").task("put the cream cheese in the bowl")
     cfg = OriginalsConfig(workspace=tmp_path, suite="libero_goal", tasks=(task.instruction,), episodes=1,
-                          tries_per_init=2, recording=STATE_ONLY)
+                          tries_per_init=2, placements="shipped", recording=STATE_ONLY)
     n_init = 50
-    first = attempt(cfg, task, 0, n_init)
+    first = attempt(cfg, task, 0, n_init, "shipped")
     paths = stage_demonstrations(cfg, task, [AttemptOutcome(episode_uid=first[0], accepted=False)], progress=False)
     assert len(paths) == 1
     uid, traj, _ = load_trajectory(paths[0])
-    assert (uid, traj.seed, traj.init_state_id) == attempt(cfg, task, n_init, n_init) and traj.init_state_id == 0
+    assert (uid, traj.seed, traj.init_state_id) == attempt(cfg, task, n_init, n_init, "shipped") and traj.init_state_id == 0
     assert stage_demonstrations(cfg, task, [AttemptOutcome(episode_uid=uid, accepted=True)], progress=False) == []
 
 
@@ -44,7 +44,7 @@ def test_sampled_placements_leave_the_shipped_states_to_evaluation(tmp_path):
                           placements="sampled", recording=STATE_ONLY)
     paths = stage_demonstrations(cfg, task, [], progress=False)
     uid, traj, _ = load_trajectory(paths[-1])
-    assert traj.init_state_id == -1 and (uid, traj.seed) == attempt(cfg, task, len(paths) - 1, None)[:2]
-    shipped = attempt(cfg.model_copy(update={"placements": "shipped"}), task, 0, 50)[0]
+    assert traj.init_state_id == -1 and (uid, traj.seed) == attempt(cfg, task, len(paths) - 1, None, "sampled")[:2]
+    shipped = attempt(cfg.model_copy(update={"placements": "shipped"}), task, 0, 50, "shipped")[0]
     assert uid != shipped  # a sampled scene is another episode than shipped state 0
     assert traj.verdict == Verdict.ACCEPTED, traj.reason

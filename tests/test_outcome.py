@@ -12,7 +12,7 @@ from actvla.sim.rollout import rollout
 from actvla.sim.scene import Scene
 from actvla.sim.suites import load_init_states, load_suite
 from schemas.episode import Verdict
-from reference_data import REFERENCE_OOD, needs_reference
+from reference_data import REFERENCE_OOD
 
 
 TASK = "put the cream cheese in the bowl"
@@ -54,7 +54,6 @@ def test_an_idle_policy_never_lifts_the_object():
     assert traj.reason == f"no success within 15 steps; not_lifted: {CHEESE} never lifted"
 
 
-@needs_reference
 def test_the_reason_names_objects_by_what_they_are():
     task = load_suite(str(REFERENCE_OOD / "libero_spatial_ood")).task("put the butter on the plate")
     with LiberoEnv(task) as env:  # its butter is called chocolate_pudding_1 in the BDDL

@@ -32,7 +32,7 @@ from actvla.sim.env import LiberoEnv
 from actvla.sim.suites import load_init_states, load_suite
 from schemas.episode import EpisodeAttempt, Origin, Verdict
 from schemas.recording import STATE_ONLY, RecordingConfig
-from reference_data import REFERENCE_OOD, needs_reference
+from reference_data import REFERENCE_OOD
 
 REPO = Path(__file__).resolve().parent.parent
 OOD_GOAL = REFERENCE_OOD / "libero_goal_ood"
@@ -88,7 +88,6 @@ def dataset_matches_manifest(workspace: Path, root: Path) -> int:
 
 
 # -- features -------------------------------------------------------------------------
-@needs_reference
 def test_suite_object_list_is_the_union_of_its_scenes_without_the_table():
     suite = load_suite(str(OOD_GOAL))
     names = suite_instances(suite)

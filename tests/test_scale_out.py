@@ -29,7 +29,7 @@ from flows.synthesize import synthesize_flow
 from schemas.runner import RunnerConfig
 from schemas.synthesis import SynthesisConfig, SynthesizeStage
 from test_synthesis import OOD_TASK, STATE_ONLY, checkpoint_of, episodes_written, synthesis_workspace
-from reference_data import needs_reference
+
 
 REPO = Path(__file__).resolve().parent.parent
 SCRIPTED = dict(driver="scripted", envs_per_worker=1, recording=STATE_ONLY)
@@ -84,7 +84,6 @@ def attempts(ws: Path) -> list[tuple]:
                              synthetic_episodes s JOIN episodes e USING (episode_uid) ORDER BY s.attempt""")
 
 
-@needs_reference
 def test_steered_shards_fan_out_over_a_local_two_worker_dask_cluster(prefect_harness, ws):
     from distributed import Client, LocalCluster
 
@@ -125,7 +124,6 @@ KILLED_FLOW = textwrap.dedent("""
 """)
 
 
-@needs_reference
 def test_killed_synthesize_flow_resumes_without_duplicates_or_lost_episodes(prefect_harness, ws, tmp_path):
     """SIGKILL to the flow's process group (the flow and its shard process) once an episode is recorded."""
     checkpoint = checkpoint_of(ws)

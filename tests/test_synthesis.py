@@ -52,7 +52,7 @@ from schemas.recording import STATE_ONLY
 from schemas.synthesis import (
     BaseGrasps, CompositionPlan, LambdaProbe, LatentConfig, RelabelNames, ShardJob, SynthesisConfig,
 )
-from reference_data import REFERENCE_OOD, needs_reference
+from reference_data import REFERENCE_OOD
 
 REPO = Path(__file__).resolve().parent.parent
 OOD_BDDL = REFERENCE_OOD / "libero_goal_ood" / "put_the_cream_cheese_on_the_plate.bddl"
@@ -108,7 +108,6 @@ def sql(ws: Path, query: str, params=()) -> list[tuple]:
         return m.fetchall(query, list(params))
 
 
-@needs_reference
 def test_lockstep_batch_acts_like_one_env_rollouts_and_replays(base):
     checkpoint = checkpoint_of(base)
     policy = load_policy(checkpoint)
@@ -135,7 +134,6 @@ def test_lockstep_batch_acts_like_one_env_rollouts_and_replays(base):
     assert not np.allclose(plain.actions, single.actions)  # steering changes the actions
 
 
-@needs_reference
 def test_scripted_driver_accepts_and_records_at_parity(ws):
     checkpoint = checkpoint_of(ws)
     assert composition_base_tasks(ws, ["libero_goal_ood"]) == [TaskRef(suite="libero_goal", instruction=t) for t in (TASK_A, TASK_B)]
@@ -175,7 +173,6 @@ def test_scripted_driver_accepts_and_records_at_parity(ws):
     assert again.compositions[0].attempts == 2 and len(sql(ws, "SELECT * FROM episodes WHERE origin = 'synthetic'")) == 2
 
 
-@needs_reference
 def test_iterations_retrain_the_recipe_on_the_accepted_rollouts_and_steer_the_new_checkpoint_to_parity(ws):
     # the fixture's checkpoint names the datasets of the workspace ws was copied from: train one on ws's own
     start = train(ws, [ws / "datasets" / "libero_goal" / "scripted"], "smoke", seed=2, progress=False)
@@ -249,7 +246,6 @@ def test_iterations_retrain_the_recipe_on_the_accepted_rollouts_and_steer_the_ne
         synthesize_iterations(ws, Path(start.path), ["libero_goal_ood"], cfg, iterations=0, progress=False)
 
 
-@needs_reference
 def test_smoke_policy_fills_the_budget_and_searches_lambda(ws):
     add_composition(ws, "search_ood", lam=None)
     cfg = SynthesisConfig(lam_candidates=(2, 4), probe_attempts=2, max_attempts=6, step_budget=6,
@@ -289,7 +285,6 @@ def without_latents(ws: Path, mode: str) -> tuple[Path, str, SynthesisConfig]:
     return checkpoint, read_record(checkpoint).sha256, cfg
 
 
-@needs_reference
 def test_unsteered_rollouts_read_no_latents_and_are_the_plain_policys(ws):
     """mode 'none': the checkpoint on the composed instruction alone, through the same workers and filter."""
     checkpoint, sha, cfg = without_latents(ws, "none")
@@ -355,7 +350,6 @@ def lift_cheese_after_one_query(batch: RelabeledPolicyBatch, task, n_execute: in
         batch.act([0], lambda i: lifted)
 
 
-@needs_reference
 def test_relabeled_batch_prompts_a_until_the_object_is_lifted_then_b_with_the_object_renamed_or_in_b_scene(base):
     policy = PromptSpy(load_policy(checkpoint_of(base)))
     task = load_suite(str(base / "compositions" / "libero_goal_ood")).task(OOD_TASK)
@@ -389,7 +383,6 @@ def test_relabeled_batch_prompts_a_until_the_object_is_lifted_then_b_with_the_ob
             other.reset(0, env, env.reset(0)[0])
 
 
-@needs_reference
 def test_relabel_names_are_the_objects_the_bddl_goals_move():
     names = relabel_names(REFERENCE_OOD / "libero_spatial_ood" / "put_the_milk_on_the_plate.bddl",
                           TaskRef(suite="libero_goal", instruction="put the wine bottle on top of the cabinet"),
@@ -404,7 +397,6 @@ def test_relabel_names_are_the_objects_the_bddl_goals_move():
                       TaskRef(suite="libero_goal", instruction=TASK_A), TaskRef(suite="libero_goal", instruction=TASK_B))
 
 
-@needs_reference
 def test_a_backdrop_shows_b_scene_but_the_held_object_and_the_target():
     b = TaskRef(suite="libero_goal", instruction=TASK_B)
     names = relabel_names(REFERENCE_OOD / "libero_goal_ood" / "put_the_cream_cheese_in_the_basket.bddl",
@@ -431,7 +423,6 @@ def test_a_backdrop_shows_b_scene_but_the_held_object_and_the_target():
         SynthesisConfig(mode="add", relabel_backdrop=True)
 
 
-@needs_reference
 def test_relabeled_rollouts_read_no_latents_and_keep_apart_from_other_chains(ws):
     """mode 'relabel': no latents, no λ; the attempts record the composed instruction and their steering key,
     and a chain scoped to another steering does not count them."""
@@ -469,7 +460,6 @@ def test_relabeled_rollouts_read_no_latents_and_keep_apart_from_other_chains(ws)
     assert chains == [counts[0], 0]
 
 
-@needs_reference
 def test_the_unsteered_candidate_wins_the_search_where_the_plain_policy_yields_more(ws, monkeypatch):
     """probe_unsteered: the plain policy is probed beside the declared λ on the same starts and the
     better yield rolls out; the budget and tallies count both. The plain policy is played by the
@@ -519,7 +509,6 @@ def test_the_unsteered_candidate_wins_the_search_where_the_plain_policy_yields_m
     assert sql(ws, "SELECT count(*) FROM synthetic_episodes") == [(5,)]
 
 
-@needs_reference
 def test_the_backdrop_is_probed_against_plain_relabeling_and_the_better_rolls_out(ws, monkeypatch):
     """probe_backdrop: relabeling without and with B's backdrop are probed on the same starts and the
     better yield rolls out. The backdrop variant is played by the scripted demonstrator (the smoke
@@ -558,7 +547,6 @@ MILK_A = TaskRef(suite="libero_goal", instruction="put the wine bottle on top of
 MILK_B = TaskRef(suite="libero_spatial", instruction="pick up the black bowl on the ramekin and place it on the plate")
 
 
-@needs_reference
 def test_grasp_map_shows_a_grasp_on_the_composed_object_and_the_originals_held_fingers_once_they_stop(base):
     """The milk (taken near its top) is shown as A's wine bottle (taken by the neck, 16 cm above its origin) at
     the bottle's orientation, shifted so that the bottle's grasp point is the milk's; the fingers are shown as
@@ -610,7 +598,6 @@ def test_grasp_map_shows_a_grasp_on_the_composed_object_and_the_originals_held_f
     assert hidden(two, "c") is two
 
 
-@needs_reference
 def test_held_fingers_are_the_median_closed_hand_of_the_originals(base):
     cheese, bowl = (held_fingers(base, TaskRef(suite="libero_goal", instruction=t)) for t in (TASK_A, TASK_B))
     for left, right in (cheese, bowl):
@@ -620,7 +607,6 @@ def test_held_fingers_are_the_median_closed_hand_of_the_originals(base):
         held_fingers(base, TaskRef(suite="libero_goal", instruction="put the wine bottle on top of the cabinet"))
 
 
-@needs_reference
 def test_the_grasp_map_is_probed_beside_relabeling_and_the_better_rolls_out(ws, monkeypatch):
     """probe_grasp: relabeling with the grasp map 'ab' and the scene's own A object hidden is one more candidate
     (played by the scripted demonstrator, so it wins); its plan carries the base tasks' grasps."""
@@ -653,7 +639,6 @@ def test_the_grasp_map_is_probed_beside_relabeling_and_the_better_rolls_out(ws, 
         (f"{o.composition_id[-8:]}-relabel-grasp-ab-hide-k0",)]
 
 
-@needs_reference
 def test_bad_input_is_refused_before_any_rollout(ws, tmp_path):
     checkpoint = checkpoint_of(ws)
     with pytest.raises(pydantic.ValidationError, match="greater than 0"):
@@ -706,7 +691,6 @@ def episodes_written(info: Path) -> int:
         return 0
 
 
-@needs_reference
 def test_killed_run_loses_no_accepted_episode_and_rerun_does_not_duplicate(ws):
     checkpoint = checkpoint_of(ws)
     info = ws / "datasets" / "libero_goal_ood" / "synthetic" / "meta" / "info.json"
@@ -738,7 +722,6 @@ def test_killed_run_loses_no_accepted_episode_and_rerun_does_not_duplicate(ws):
     assert len(attempts) == len(set(attempts)) == outcome.attempts
 
 
-@needs_reference
 def test_two_worker_processes_share_a_round_and_agree_with_one(ws, tmp_path):
     other = Path(shutil.copytree(ws, tmp_path / "other"))
     cfg = dict(lam=3, max_attempts=4, step_budget=5, target_per_composition=1, envs_per_worker=2, recording=STATE_ONLY)

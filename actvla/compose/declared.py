@@ -1,5 +1,5 @@
 """Declared compositions: an external table of ready-made OOD tasks (the format of
-shared/reference/libero_ood/pairs.csv: OOD BDDL + base A + base B + λ).
+actvla/benchmarks/libero_ood/pairs.csv: OOD BDDL + base A + base B + λ).
 
 A row that names an unknown base task, a missing or unparsable BDDL file or an
 instruction outside the grammar becomes a recorded rejection; a table without the

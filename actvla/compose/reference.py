@@ -1,4 +1,4 @@
-"""Check automatic composition against the reference OOD tasks (shared/reference/libero_ood).
+"""Check automatic composition against the reference OOD tasks (the packaged actvla/benchmarks/libero_ood).
 
 A reference row is a true re-pairing when its OOD goal moves base A's object to base B's
 target; the others substitute a new object (or target) and can only enter through the
@@ -15,12 +15,13 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from actvla.benchmarks import PAIRS_CSV
 from actvla.compose.bddl import parse_bddl_file
 from actvla.compose.grammar import equivalent, normalize
 from actvla.sim.suites import load_suite
 from schemas.compose import Composition, CompositionSource, CompositionVerdict
 
-DEFAULT_PAIRS = Path(__file__).resolve().parents[2].parent / "shared" / "reference" / "libero_ood" / "pairs.csv"
+DEFAULT_PAIRS = PAIRS_CSV
 
 
 @dataclass(frozen=True)

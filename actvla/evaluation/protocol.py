@@ -1,7 +1,7 @@
 """The LIBERO evaluation protocol: which episodes a (task, seed) runs and how each starts.
 
-Seed s, episode e runs with env seed `s · EPISODE_SPAN + e` (distinct for every pair, and
-also the torch seed of any policy noise) from the task's shipped init state
+Seed s, episode e runs with env seed `EVALUATION_SEED_START + s · EPISODE_SPAN + e` (distinct for
+every pair, in the range no training stage may use, and also the torch seed of any policy noise) from the task's shipped init state
 `(s · episodes + e) mod N`, or, for tasks without init states (OOD / BDDL directories), from
 placements sampled at reset from that env seed. The 10 settle steps are done by
 `LiberoEnv.reset`; the budget is the suite's (goal 300, spatial 220) unless a preset
@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from actvla.sim.scene_id import EVALUATION_SEED_START
 from actvla.sim.suites import load_init_states
 from schemas.evaluation import EvalPreset
 from schemas.suite import TaskSpec
@@ -24,9 +25,10 @@ EPISODE_SPAN = 10_000
 
 
 def env_seed(seed: int, episode: int) -> int:
+    """In the range kept for evaluation (actvla.sim.scene_id), which no training stage samples from."""
     if not 0 <= episode < EPISODE_SPAN:
         raise ValueError(f"episode {episode} outside 0..{EPISODE_SPAN - 1}")
-    return seed * EPISODE_SPAN + episode
+    return EVALUATION_SEED_START + seed * EPISODE_SPAN + episode
 
 
 @dataclass(frozen=True)

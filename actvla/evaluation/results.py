@@ -96,6 +96,8 @@ def markdown(report: EvaluationReport) -> str:
         f"Checkpoint `{report.checkpoint_id}` (sha256 {report.checkpoint_sha256[:12]}…), preset `{report.preset}`, "
         f"steering: {report.steering or 'none'}. Success rate in %; Average = unweighted mean over suites.",
         "",
+        _held_out_line(report.scene_overlap),
+        "",
         table1(list(report.evaluations)),
         "",
         "## Per task",
@@ -143,3 +145,10 @@ def write_text(path: Path, text: str) -> Path:
     tmp.write_text(text)
     os.replace(tmp, path)
     return path
+
+
+def _held_out_line(overlap: int) -> str:
+    if not overlap:
+        return "Held out: no training episode of the checkpoint starts from an evaluated scene."
+    return (f"**Not held out: {overlap} training episodes of the checkpoint start from evaluated scenes** "
+            "(scored with --allow-scene-overlap).")

@@ -17,8 +17,10 @@ from typing import Callable, Sequence
 
 from tqdm import tqdm
 
+from actvla.benchmarks import PACKAGED_SUITES
 from actvla.evaluation.protocol import EpisodeJob, episode_jobs, step_budget
 from actvla.evaluation.results import average, bar_plot, markdown, suite_results, write_text
+from actvla.evaluation.scenes import check_held_out
 from actvla.evaluation.steering import load_latents, resolve_steering
 from actvla.evaluation.videos import pick_for_videos, render_video
 from actvla.evaluation.workers import WorkerSetup, run_episodes
@@ -27,6 +29,7 @@ from actvla.manifest.episodes import code_version
 from actvla.manifest.evaluations import evaluation_id, get_evaluation, record_evaluation
 from actvla.policy.checkpoint import load_policy, read_record
 from actvla.policy.controller import checked_n_execute
+from actvla.sim.scene_id import scene_fingerprint
 from actvla.sim.suites import load_suite
 from actvla.trajectories import save_trajectory
 from actvla.workspace import compositions_dir
@@ -45,9 +48,13 @@ def evaluations_dir(workspace: Path) -> Path:
 
 
 def resolve_suite(workspace: Path, name: str) -> SuiteSpec:
-    """A BDDL directory, a composed suite of the workspace (`compositions/<name>/`), or a LIBERO suite."""
+    """A BDDL directory, a packaged suite (the benchmark with its held-out scenes, even where the workspace
+    composed a suite of that name: evaluate that one by its directory), a composed suite of the workspace
+    (`compositions/<name>/`), or a LIBERO suite."""
     if Path(name).is_dir():
         return load_suite(str(Path(name).resolve()))
+    if name in PACKAGED_SUITES:
+        return load_suite(name)
     composed = compositions_dir(workspace, name)
     if composed.is_dir():
         return load_suite(str(composed.resolve()))
@@ -90,8 +97,12 @@ def evaluate(
     workers: int = 2,
     progress: bool = True,
     on_episode: Callable[[int, int], None] | None = None,
+    allow_scene_overlap: bool = False,
 ) -> EvaluationReport:
-    """Evaluate a checkpoint on suites (LIBERO names, composed suite names or BDDL dirs).
+    """Evaluate a checkpoint on suites (LIBERO names, packaged suites, composed suite names or BDDL dirs).
+
+    Refuses (SceneOverlapError) a checkpoint trained on an episode that starts from a scene of the
+    evaluated tasks (actvla.evaluation.scenes), unless `allow_scene_overlap`: the report then counts them.
 
     `on_episode(done, total)` is called after every episode run (not for reused evaluations),
     e.g. to report progress to an orchestrator.
@@ -118,6 +129,8 @@ def evaluate(
     _check_instructions(policy, needed)
     checked_n_execute(policy, preset.n_execute, None)
     del policy
+    with open_manifest(workspace) as manifest:
+        overlap = check_held_out(manifest, workspace, record, selection, preset, allow_overlap=allow_scene_overlap)
 
     run_id = uuid.uuid4().hex[:12]
     reused, units = _plan(workspace, record, selection, preset, steering, task_steering)
@@ -128,7 +141,7 @@ def evaluate(
     rows = [*reused, *(row for row, _ in done.values())]
     videos, mismatches = _videos(selection, done, preset, run_dir)
     description = steering.describe() if steering else None
-    report = _report(run_id, run_dir, record, preset, description, rows, videos, mismatches)
+    report = _report(run_id, run_dir, record, preset, description, rows, videos, mismatches, overlap)
     write_text(run_dir / "results.json", report.model_dump_json(indent=2) + "\n")
     write_text(run_dir / "results.md", markdown(report))
     bar_plot(report, run_dir / "success.png")
@@ -216,6 +229,7 @@ def _row(unit: _Unit, run_id, record: CheckpointRecord, preset: EvalPreset) -> T
             episode=j.episode, env_seed=j.env_seed, init_state_id=j.init_state_id,
             success=unit.trajectories[j.episode].success, steps=unit.trajectories[j.episode].steps,
             verdict=unit.trajectories[j.episode].verdict.value, reason=unit.trajectories[j.episode].reason,
+            scene=scene_fingerprint(j.task, unit.trajectories[j.episode].init_state),
         )
         for j in unit.jobs
     )
@@ -245,11 +259,12 @@ def _videos(selection, done, preset: EvalPreset, run_dir: Path) -> tuple[list[Pa
     return videos, mismatches
 
 
-def _report(run_id, run_dir, record, preset, description, rows, videos, mismatches) -> EvaluationReport:
+def _report(run_id, run_dir, record, preset, description, rows, videos, mismatches, overlap) -> EvaluationReport:
     rows = sorted(rows, key=lambda r: (r.suite, r.task, r.seed))
     suites = suite_results(rows)
     return EvaluationReport(
         run_id=run_id, run_dir=run_dir, checkpoint_id=record.checkpoint_id, checkpoint_sha256=record.sha256,
         preset=preset.key(), steering=description, evaluations=tuple(rows), suites=tuple(suites),
         average_success_rate=average(suites), videos=tuple(videos), replay_mismatches=tuple(mismatches),
+        scene_overlap=overlap,
     )

@@ -48,6 +48,12 @@ register_migration(
     ],
 )
 
+register_migration(
+    36,
+    "evaluation_episodes.scene: the fingerprint of each evaluated episode's start scene",
+    ["ALTER TABLE evaluation_episodes ADD COLUMN scene VARCHAR"],
+)
+
 _COLUMNS = (
     "evaluation_id", "checkpoint_id", "checkpoint_sha256", "suite", "task", "seed", "episodes", "successes",
     "success_rate", "step_budget", "steering", "steering_lam", "preset", "run_id", "code_version", "created_at",
@@ -55,8 +61,9 @@ _COLUMNS = (
 _EPISODE_COLUMNS = tuple(EpisodeResult.model_fields)
 
 
-# 2: seed s starts at init state s·episodes (actvla.evaluation.protocol); 1: every seed at state 0
-PROTOCOL = 2
+# 3: env seeds in the range kept for evaluation (actvla.sim.scene_id); 2: seed s starts at init state
+# s·episodes (actvla.evaluation.protocol); 1: every seed at state 0
+PROTOCOL = 3
 
 
 def evaluation_id(

@@ -7,7 +7,9 @@
   relative to the workspace (``datasets/<suite>/<origin>``) so a workspace can move;
   it and ``dataset_episode_index`` are set for accepted episodes only. ``execution_noise`` names the
   perturbation of executed actions (``ActionNoise.key``; '' = none) of DART-style originals,
-  whose dataset ``action`` is the demonstrator's clean label.
+  whose dataset ``action`` is the demonstrator's clean label. ``scene`` is the fingerprint of the
+  scene the episode started from (actvla.sim.scene_id; NULL where unknown: ingested episodes and
+  rows written before v4).
 - ``parity`` (view): per original suite, accepted original episodes (scripted + ingested)
   vs accepted synthetic episodes of the suite itself and of every suite whose
   ``base_suite`` it is, and their ratio synthetic / original.
@@ -87,6 +89,16 @@ register_migration(
     [  # DuckDB alters no table that an index depends on: drop it around the ALTER
         "DROP INDEX episodes_dataset_position",
         "ALTER TABLE episodes ADD COLUMN execution_noise VARCHAR NOT NULL DEFAULT ''",
+        "CREATE UNIQUE INDEX episodes_dataset_position ON episodes (dataset_root, dataset_episode_index)",
+    ],
+)
+
+register_migration(
+    4,
+    "episodes.scene: the fingerprint of the scene an episode started from",
+    [
+        "DROP INDEX episodes_dataset_position",
+        "ALTER TABLE episodes ADD COLUMN scene VARCHAR",
         "CREATE UNIQUE INDEX episodes_dataset_position ON episodes (dataset_root, dataset_episode_index)",
     ],
 )

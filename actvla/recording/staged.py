@@ -23,14 +23,16 @@ from tqdm import tqdm
 
 from actvla.manifest import open_manifest
 from actvla.manifest.episodes import code_version, insert_attempts, register_suite
+from actvla.manifest.scenes import record_evaluation_scenes
 from actvla.recording.features import frame_from_obs, suite_instances
 from actvla.recording.writer import EpisodeWriter
 from actvla.sim.env import LiberoEnv
 from actvla.sim.rollout import Replay
+from actvla.sim.scene_id import published_scenes, scene_fingerprint
 from actvla.trajectories import load_frames, load_trajectory
 from schemas.episode import EpisodeAttempt, Origin, Trajectory, Verdict
 from schemas.recording import STATE_ONLY, RecordingConfig
-from schemas.suite import SuiteSpec
+from schemas.suite import SuiteSpec, TaskSpec
 
 
 def record_staged(
@@ -47,11 +49,12 @@ def record_staged(
     objects = suite_instances(suite)
     with open_manifest(workspace) as manifest:
         register_suite(manifest, suite)
+        _publish_scenes(manifest, suite, paths)
         writer = EpisodeWriter(workspace, suite.name, origin, objects, manifest, recording)
         try:
             for path in tqdm(paths, desc=f"record {suite.name}", disable=not progress):
                 uid, traj, _ = load_trajectory(path)
-                attempt = _attempt(uid, traj, origin, run_id)
+                attempt = _attempt(uid, traj, origin, run_id, suite.task(traj.task))
                 if traj.verdict != Verdict.ACCEPTED:
                     insert_attempts(manifest, [attempt])
                     rows.append(attempt)
@@ -152,10 +155,18 @@ def _record_one(writer, manifest, env, traj: Trajectory, attempt: EpisodeAttempt
         return rejected
 
 
-def _attempt(uid: str, traj: Trajectory, origin: Origin, run_id: str) -> EpisodeAttempt:
+def _publish_scenes(manifest, suite: SuiteSpec, paths: list[Path]) -> None:
+    """The shipped init states of the recorded tasks are the scenes LIBERO evaluates them on: enter them, so
+    that the audit checks these episodes against them before any evaluation ran."""
+    for instruction in sorted({load_trajectory(p)[1].task for p in paths}):
+        task = suite.task(instruction)
+        record_evaluation_scenes(manifest, suite.name, task.instruction, published_scenes(task))
+
+
+def _attempt(uid: str, traj: Trajectory, origin: Origin, run_id: str, task: TaskSpec) -> EpisodeAttempt:
     return EpisodeAttempt(
         episode_uid=uid, suite=traj.suite, task=traj.task, origin=origin, seed=traj.seed,
         init_state_id=traj.init_state_id, success=traj.success, steps=traj.steps, step_budget=traj.step_budget,
         verdict=traj.verdict, reason=traj.reason, execution_noise=traj.execution_noise,
-        code_version=code_version(), run_id=run_id,
+        code_version=code_version(), run_id=run_id, scene=scene_fingerprint(task, traj.init_state),
     )

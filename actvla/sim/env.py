@@ -83,6 +83,12 @@ class LiberoEnv:
         self._watch = ObjectWatch(self.inner)
         return obs, start_state
 
+    def sampled_start(self, seed: int) -> np.ndarray:
+        """The pre-settle state `reset(seed)` starts from without an init state: LIBERO's placements at `seed`."""
+        self._env.seed(seed)
+        self._sample_placements()
+        return self.sim_state()
+
     def _sample_placements(self) -> dict:
         """The inner env's reset, retried on a failed placement sample as LIBERO's wrapper does.
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from actvla.benchmarks import PACKAGED_SUITES, init_file
 from actvla.files import write_atomic
 from actvla.sim import headless  # noqa: F401  (sets MUJOCO_GL before libero imports robosuite)
 from schemas.suite import SuiteSpec, TaskSpec
@@ -28,15 +29,17 @@ def step_budget_for(suite_name: str) -> int:
 
 @lru_cache(maxsize=None)
 def load_suite(name_or_dir: str) -> SuiteSpec:
-    """A LIBERO benchmark name ('libero_goal') or a directory of BDDL files as a suite."""
+    """A LIBERO benchmark name ('libero_goal'), a packaged suite ('libero_goal_ood') or a directory of BDDL files."""
     path = Path(name_or_dir)
     if path.is_dir():
         return _suite_from_dir(path)
+    if name_or_dir in PACKAGED_SUITES:
+        return _suite_from_dir(PACKAGED_SUITES[name_or_dir]).model_copy(update={"kind": "packaged"})
     from libero.libero import benchmark, get_libero_path
 
     registry = benchmark.get_benchmark_dict()
     if name_or_dir not in registry:
-        known = ", ".join(BASE_SUITES)
+        known = ", ".join((*BASE_SUITES, *PACKAGED_SUITES))
         raise ValueError(
             f"unknown suite {name_or_dir!r}: give a LIBERO suite name ({known}, …) "
             "or a directory that holds .bddl files"
@@ -79,13 +82,14 @@ def _suite_from_dir(path: Path) -> SuiteSpec:
     budget = step_budget_for(name)
     tasks = []
     for i, f in enumerate(files):
+        init = init_file(f)
         tasks.append(
             TaskSpec(
                 suite=name,
                 name=f.stem,
                 instruction=read_instruction(f),
                 bddl_path=f.resolve(),
-                init_states_path=None,
+                init_states_path=init.resolve() if init.is_file() else None,
                 step_budget=budget,
                 index=i,
             )
@@ -131,9 +135,9 @@ def load_init_states(task: TaskSpec) -> np.ndarray | None:
     if task.init_states_path is None:
         return None
     p = Path(task.init_states_path)
-    if p.suffix == ".npz":
+    if p.suffix == ".npz":  # ours hold `init_states` (and the seeds they were drawn at); libero-pro's one array
         with np.load(p) as z:
-            return np.asarray(z[z.files[0]])
+            return np.asarray(z["init_states" if "init_states" in z.files else z.files[0]])
     import torch  # the shipped .pruned_init files are torch zip archives of one numpy array
 
     return np.asarray(torch.load(p, weights_only=False))

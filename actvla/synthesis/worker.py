@@ -21,6 +21,7 @@ from actvla.latents import read_latent_file
 from actvla.policy.checkpoint import load_policy
 from actvla.policy.steering import TextSteering
 from actvla.sim.env import LiberoEnv
+from actvla.sim.scene_id import check_training_seed
 from actvla.sim.suites import load_init_states, load_suite
 from actvla.synthesis.lockstep import BatchController, ScriptedBatch, Start, SteeredPolicyBatch, lockstep_rollouts
 from actvla.synthesis.relabel import RelabeledPolicyBatch
@@ -50,8 +51,8 @@ def staging_root(workspace: Path, ood_suite: str) -> Path:
 def attempt_start(cfg: SynthesisConfig, k: int, n_init: int | None) -> tuple[int, int]:
     """(env seed, init_state_id) of attempt k: start index j = cfg.seed + k gives env seed j and init
     state j mod N (-1 = placements sampled from the seed), so a config that starts at another seed
-    also starts from other init states."""
-    j = cfg.seed + k
+    also starts from other init states. Seeds stay below those kept for evaluation (actvla.sim.scene_id)."""
+    j = check_training_seed(cfg.seed + k, f"synthesis attempt {k}")
     return j, (j % n_init if n_init else -1)
 
 
