@@ -71,11 +71,14 @@ class LiberoEnv:
     # -- episode protocol -------------------------------------------------------------
     def reset(self, seed: int, init_state: np.ndarray | None = None, *, stock: bool = False) -> tuple[dict, np.ndarray]:
         """Reset reproducibly; returns (obs after settling, the pre-settle state to store).
-        `stock`: settle with robosuite's own steps (see step)."""
+
+        A sampled start is set as an init state too, so that a rollout observes what its replay from
+        the stored state observes (robosuite's observables otherwise sample one substep apart; the
+        physics is the same). `stock`: settle with robosuite's own steps (see step)."""
         self._env.seed(seed)
-        obs = self._sample_placements()
-        if init_state is not None:
-            obs = self._env.set_init_state(np.asarray(init_state, dtype=np.float64))
+        self._sample_placements()
+        start = self.sim_state() if init_state is None else np.asarray(init_state, dtype=np.float64)
+        obs = self._env.set_init_state(start)
         self._zero_carryover()
         start_state = self.sim_state()
         for _ in range(SETTLE_STEPS):
