@@ -74,6 +74,8 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--preset", default="default", help="smoke | default | paper1 | paper (schemas.evaluation)")
     e.add_argument("--checkpoint", type=Path, help="checkpoint directory; default: the newest in the manifest")
     e.add_argument("--workers", type=int, default=2)
+    e.add_argument("--envs-per-worker", type=int, default=8,
+                   help="episodes of a task each worker steps in lockstep, one batched policy forward per query")
     e.add_argument("--n-execute", type=int, default=None,
                    help="actions executed before re-planning (1..chunk_len); default: the checkpoint's")
     e.add_argument("--steering", choices=["latents", "prompt_switch", "relabel"], default=None,
@@ -240,7 +242,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         elif args.steer:
             raise ValueError("--steer sets a steering's parameters: name the steering with --steering")
         report = evaluate(args.workspace, checkpoint, args.suite, args.task, preset, steering, workers=args.workers,
-                          allow_scene_overlap=args.allow_scene_overlap)
+                          allow_scene_overlap=args.allow_scene_overlap, envs_per_worker=args.envs_per_worker)
         print((report.run_dir / "results.md").read_text())
         return 0
     if args.command == "latents":

@@ -1,17 +1,23 @@
-"""Evaluation throughput: full-budget blind episodes with 1 vs N worker processes, and video replay.
+"""Evaluation throughput against bare stepping, in one run: env steps/s of full-budget blind episodes.
 
-A smoke checkpoint (trained on one scripted demo) fails every episode, so each one runs the
-whole libero_goal budget (300 steps): the worst case of the protocol. Throughput includes
-worker start-up (spawn, checkpoint load, env build), as a user's run pays it.
+Three configurations on the same workers: bare stepping (each worker steps one env with random
+actions, no policy), evaluation one env at a time (`--envs-per-worker 1`) and in lockstep
+batches (`--envs-per-worker 8`, one batched policy forward per query). The checkpoint has the
+default preset's architecture trained for a few steps, so its forward costs what the headline's
+does; it fails every episode, so each runs the whole libero_goal budget (300 steps), the worst
+case. Throughput includes worker start-up (spawn, checkpoint load, env builds), as a user's run
+pays it; a replay-rendered video is timed separately.
 
-    .venv/bin/python bench/bench_evaluation.py [--episodes 4] [--workers 2] [--checkpoint DIR]
+    .venv/bin/python bench/bench_evaluation.py [--episodes 16] [--workers 2] [--checkpoint DIR]
 """
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import sys
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -21,48 +27,76 @@ from bench.results import record_metrics  # noqa: E402
 from schemas.evaluation import EvalPreset  # noqa: E402
 
 TASK = "put the cream cheese in the bowl"
+BUDGET = 300
+LOCKSTEP = 8
 
 
-def smoke_checkpoint(workspace: Path) -> Path:
+def checkpoint_of_default_size(workspace: Path) -> Path:
+    """The default recipe's model, trained 20 steps on one scripted demonstration."""
     from actvla.originals import run_originals
     from actvla.policy.train import train
     from actvla.workspace import dataset_root
     from schemas.config import OriginalsConfig
-    from schemas.recording import RecordingConfig
+    from schemas.policy import get_preset, with_overrides
+    from schemas.recording import STATE_ONLY
 
     run_originals(OriginalsConfig(workspace=workspace, suite="libero_goal", tasks=(TASK,), episodes=1,
-                                  recording=RecordingConfig(cameras=())), progress=False)
-    return Path(train(workspace, [dataset_root(workspace, "libero_goal", "scripted")], "smoke", progress=False).path)
+                                  recording=STATE_ONLY), progress=False)
+    recipe = with_overrides(get_preset("default"), ["steps=20", "warmup_steps=1"])
+    return Path(train(workspace, [dataset_root(workspace, "libero_goal", "scripted")], recipe, progress=False).path)
+
+
+def bare_steps(steps: int) -> float:
+    """Wall time of one env's `steps` blind steps with random actions (resets every BUDGET steps)."""
+    import numpy as np
+
+    from actvla.sim.env import LiberoEnv
+    from actvla.sim.suites import load_suite
+
+    rng = np.random.default_rng(0)
+    start = time.perf_counter()
+    with LiberoEnv(load_suite("libero_goal").task(TASK)) as env:
+        for k in range(steps):
+            if k % BUDGET == 0:
+                env.reset(k, None)
+            env.step(np.append(rng.uniform(-0.3, 0.3, 6), -1.0))
+    return time.perf_counter() - start
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--episodes", type=int, default=4)
+    ap.add_argument("--episodes", type=int, default=16)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--checkpoint", type=Path)
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         ws = Path(tmp)
-        checkpoint = args.checkpoint or smoke_checkpoint(ws)
-        metrics, steps = {}, None
-        for workers in (1, args.workers):
-            preset = EvalPreset(name=f"bench-w{workers}", seeds=1, episodes=args.episodes, videos_per_suite=0)
+        checkpoint = args.checkpoint or checkpoint_of_default_size(ws)
+        total = args.episodes * BUDGET
+        start = time.perf_counter()
+        with ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            list(pool.map(bare_steps, [total // args.workers] * args.workers))
+        bare = total / (time.perf_counter() - start)
+        metrics = {f"bare_env_steps_per_s_{args.workers}w": (round(bare, 1), "steps/s")}
+        for envs in (1, LOCKSTEP):
+            preset = EvalPreset(name=f"bench-e{envs}", seeds=1, episodes=args.episodes, videos_per_suite=0,
+                                step_budget=BUDGET)
             start = time.perf_counter()
-            report = evaluate(ws, checkpoint, ["libero_goal"], [TASK], preset, workers=workers, progress=False)
+            report = evaluate(ws, checkpoint, ["libero_goal"], [TASK], preset, workers=args.workers,
+                              progress=False, envs_per_worker=envs)
             wall = time.perf_counter() - start
             steps = sum(e.steps for r in report.evaluations for e in r.episode_results)
-            metrics[f"eval_episodes_per_min_{workers}w"] = (round(60 * args.episodes / wall, 2), "episodes/min")
-            metrics[f"eval_env_steps_per_s_{workers}w"] = (round(steps / wall, 1), "steps/s")
+            metrics[f"eval_env_steps_per_s_{args.workers}w_{envs}env"] = (round(steps / wall, 1), "steps/s")
+            metrics[f"eval_vs_bare_{args.workers}w_{envs}env"] = (round(steps / wall / bare, 2), "ratio")
         start = time.perf_counter()
         video = evaluate(ws, checkpoint, ["libero_goal"], [TASK],
                          EvalPreset(name="bench-video", seeds=1, episodes=1, videos_per_suite=1), workers=1,
                          progress=False)
-        wall = time.perf_counter() - start
+        metrics["eval_one_episode_plus_video_s"] = (round(time.perf_counter() - start, 1), "s")
         frames = video.evaluations[0].episode_results[0].steps + 1
-        metrics["eval_one_episode_plus_video_s"] = (round(wall, 1), "s")
-        print(metrics, f"({steps} steps per config; video {frames} frames)")
-        record_metrics(metrics, notes=f"libero_goal '{TASK}', smoke checkpoint, {args.episodes} full-budget episodes "
-                                      f"per config, 2 shared cores under other load")
+        print(metrics, f"({total} steps per config; video {frames} frames)")
+        record_metrics(metrics, notes=f"libero_goal '{TASK}', default-size checkpoint (20 steps), {args.episodes} "
+                                      f"full-budget episodes per config, bare stepping and both evaluations in one run")
 
 
 if __name__ == "__main__":

@@ -288,3 +288,24 @@ def test_failure_table_counts_modes_per_suite_and_falls_back_to_the_verdict():
                          episode_results=episodes)
     assert failure_table([row]).splitlines() == [
         "| suite | failed | exception | held | over_budget |", "|---|---:|---:|---:|---:|", "| goal | 4 | 1 | 2 | 1 |"]
+
+
+def test_lockstep_batches_run_the_same_episodes_as_one_env_at_a_time(workspace, checkpoint):
+    """Envs of a task stepped together, one batched forward per query: the same starts, steps and outcomes;
+    actions equal up to the batched matmul's rounding (a batch of 4 vs 1 differs below 1e-6)."""
+    preset = EvalPreset(name="lock", seeds=1, episodes=4, videos_per_suite=0, step_budget=12)
+    runs = {e: evaluate(workspace / f"e{e}", checkpoint, ["libero_goal"], [TASK_A], preset, workers=1,
+                        progress=False, envs_per_worker=e) for e in (1, 4)}
+
+    def episodes(report):
+        with open_manifest(report.run_dir.parent.parent) as m:
+            return get_evaluation(m, report.evaluations[0].evaluation_id).episode_results
+
+    one, four = episodes(runs[1]), episodes(runs[4])
+    assert [(e.env_seed, e.init_state_id, e.scene, e.steps, e.verdict) for e in one] == \
+           [(e.env_seed, e.init_state_id, e.scene, e.steps, e.verdict) for e in four]
+    for name in sorted(p.name for p in (runs[1].run_dir / "trajectories").glob("*.npz")):
+        a, b = (load_trajectory(runs[e].run_dir / "trajectories" / name)[1].actions for e in (1, 4))
+        np.testing.assert_allclose(a, b, atol=1e-6)
+    with pytest.raises(ValueError, match="envs_per_worker must be >= 1"):
+        evaluate(workspace, checkpoint, ["libero_goal"], [TASK_A], preset, workers=1, progress=False, envs_per_worker=0)

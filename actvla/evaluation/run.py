@@ -41,6 +41,7 @@ from schemas.policy import CheckpointRecord
 from schemas.suite import SuiteSpec, TaskSpec
 
 VIDEO_SIZE = 256
+ENVS_PER_WORKER = 8  # lockstep envs per worker: one policy forward serves them all
 
 
 def evaluations_dir(workspace: Path) -> Path:
@@ -98,11 +99,15 @@ def evaluate(
     progress: bool = True,
     on_episode: Callable[[int, int], None] | None = None,
     allow_scene_overlap: bool = False,
+    envs_per_worker: int = ENVS_PER_WORKER,
 ) -> EvaluationReport:
     """Evaluate a checkpoint on suites (LIBERO names, packaged suites, composed suite names or BDDL dirs).
 
     Refuses (SceneOverlapError) a checkpoint trained on an episode that starts from a scene of the
     evaluated tasks (actvla.evaluation.scenes), unless `allow_scene_overlap`: the report then counts them.
+
+    `envs_per_worker`: episodes of a task each worker steps in lockstep, one batched forward per query
+    (actvla.evaluation.workers); the same value gives the same episodes whatever `workers` is.
 
     `on_episode(done, total)` is called after every episode run (not for reused evaluations),
     e.g. to report progress to an orchestrator.
@@ -112,15 +117,15 @@ def evaluate(
     """
     workspace = Path(workspace)
     preset = get_eval_preset(preset)
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+    if workers < 1 or envs_per_worker < 1:
+        raise ValueError(f"workers and envs_per_worker must be >= 1, got {workers} and {envs_per_worker}")
     if not suites:
         raise ValueError("no suites to evaluate: name at least one (e.g. libero_goal)")
     record = read_record(checkpoint_dir)
     policy = load_policy(checkpoint_dir)  # refuses a config that does not match the code, or altered weights
     selection = select_tasks([resolve_suite(workspace, s) for s in suites], tasks)
     setup, task_steering = _steering_setup(workspace, Path(checkpoint_dir), steering, selection, policy)
-    setup = replace(setup, n_execute=preset.n_execute)
+    setup = replace(setup, n_execute=preset.n_execute, envs_per_worker=envs_per_worker)
     absent = [str(t.bddl_path) for _, ts in selection for t in ts if not t.bddl_path.exists()]
     if absent:
         raise FileNotFoundError(f"BDDL files of the evaluated tasks are missing: {absent}")

@@ -15,7 +15,8 @@ from actvla.manifest.compositions import read_compositions
 from actvla.manifest.db import Manifest
 from actvla.policy.controller import PolicyController
 from actvla.policy.steering import TextSteering
-from actvla.synthesis.relabel import RelabeledController, relabel_names
+from actvla.synthesis.lockstep import SteeredPolicyBatch
+from actvla.synthesis.relabel import RelabeledController, RelabeledPolicyBatch, relabel_names
 from schemas.compose import TaskRef
 from schemas.evaluation import SteeringSpec, TaskSteering
 from schemas.synthesis import RelabelNames
@@ -70,7 +71,7 @@ def _pairs_from_compositions(manifest: Manifest, suite_name: str) -> dict[str, t
 
 
 def _pairs_from_csv(suite: SuiteSpec) -> dict[str, tuple[TaskRef, TaskRef, int | None]]:
-    if suite.kind != "bddl_dir":
+    if suite.kind not in ("bddl_dir", "packaged"):
         return {}
     path = Path(suite.source).parent / PAIRS_FILE
     if not path.exists():
@@ -128,3 +129,20 @@ def make_controller(policy, instruction: str, spec: SteeringSpec | None, steer: 
     t_a, t_b = latents[steer.base_a], latents[steer.base_b]
     text = TextSteering(t_a, t_b, lam=steer.lam, layers=spec.layers, mode=spec.mode, scale=spec.scale)
     return PolicyController(policy, instruction, n_execute=n_execute, steering=text)
+
+
+def make_batch_controller(policy, instruction: str, spec: SteeringSpec | None, steer: TaskSteering | None,
+                          latents: dict[str, torch.Tensor] | None, n_execute: int | None = None):
+    """The lockstep counterpart of `make_controller`: one batched forward per query for several envs of a task."""
+    if spec is None:
+        return SteeredPolicyBatch(policy, instruction, None, n_execute)
+    if steer is None:
+        raise ValueError(f"no resolved steering for {instruction!r}")
+    if spec.method == "prompt_switch":
+        q = spec.switch_query if spec.switch_query is not None else steer.lam
+        return SteeredPolicyBatch(policy, steer.base_a, None, n_execute, switch=(q, steer.base_b))
+    if spec.method == "relabel":
+        return RelabeledPolicyBatch(policy, steer.relabel, steer.base_a, steer.base_b, spec.relabel_lift_m, n_execute)
+    t_a, t_b = latents[steer.base_a], latents[steer.base_b]
+    text = TextSteering(t_a, t_b, lam=steer.lam, layers=spec.layers, mode=spec.mode, scale=spec.scale)
+    return SteeredPolicyBatch(policy, instruction, text, n_execute)

@@ -49,10 +49,13 @@ class BatchController(Protocol):
 class SteeredPolicyBatch:
     """A policy on n envs of one task: per query one (optionally steered) forward over the running envs."""
 
-    def __init__(self, policy, instruction: str, steering: TextSteering | None, n_execute: int | None = None):
+    def __init__(self, policy, instruction: str, steering: TextSteering | None, n_execute: int | None = None,
+                 switch: tuple[int, str] | None = None):
+        """`switch=(q, instruction)`: the prompt-switch baseline, `instruction` from query q on (PolicyController)."""
         self.policy = policy
         self.instruction = instruction
         self.steering = steering
+        self.switch = switch
         self.n_execute = checked_n_execute(policy, n_execute, steering)
         self.queries = 0
 
@@ -62,13 +65,15 @@ class SteeredPolicyBatch:
         self.queries = 0
 
     def reset(self, i: int, env: LiberoEnv, obs: dict) -> None:
-        frames = PolicyController(self.policy, self.instruction, n_execute=self.n_execute)
+        frames = PolicyController(self.policy, self.instruction, n_execute=self.n_execute, switch=self.switch)
         frames.reset(env, obs)
         self._frames[i] = frames
 
     def act(self, active: list[int], observe: Observe) -> np.ndarray:
         replan = [i for i in active if not self._plans[i]]
         if replan:
+            for i in replan:  # the frames' prompt follows the shared query count
+                self._frames[i].queries = self.queries
             chunks = self._query([self._frames[i].frame_batch(observe(i)) for i in replan])
             for i, chunk in zip(replan, chunks):
                 self._plans[i] = list(chunk[: self.n_execute])
