@@ -356,7 +356,7 @@ class SynthesisReport(BaseModel):
     run_id: str
     checkpoint_sha256: str
     compositions: tuple[CompositionOutcome, ...]
-    parity: dict[str, float | None] = Field(description="OOD suite -> synthetic / original accepted of its base suite")
+    parity: dict[str, float | None] = Field(description="OOD suite -> the most synthetic episodes of one composed task over its base suite's originals per task")
 
     @property
     def at_target(self) -> bool:

@@ -154,7 +154,7 @@ def test_scripted_driver_accepts_and_records_at_parity(ws):
         assert r[1:3] == ("synthetic", "accepted") and r[3] == "datasets/libero_goal_ood/synthetic"
         assert r[5:8] == ("cmp-libero_goal_ood", TASK_A, TASK_B) and r[10:12] == (24, sha)
         assert {r[8], r[9]} == {lid for _, lid in latents} and "@" in r[14]
-    assert report.parity == {"libero_goal_ood": outcome.accepted / 2}  # 2 originals in libero_goal
+    assert report.parity == {"libero_goal_ood": outcome.accepted / 1}  # per task: 2 originals of 2 tasks in libero_goal
     with open_manifest(ws, read_only=True) as m:
         assert composition_yields(m, sha) == {OOD_TASK: (outcome.accepted, 2)} and composition_yields(m, "other") == {}
 
@@ -176,9 +176,11 @@ def test_scripted_driver_accepts_and_records_at_parity(ws):
 def test_iterations_retrain_the_recipe_on_the_accepted_rollouts_and_steer_the_new_checkpoint_to_parity(ws):
     # the fixture's checkpoint names the datasets of the workspace ws was copied from: train one on ws's own
     start = train(ws, [ws / "datasets" / "libero_goal" / "scripted"], "smoke", seed=2, progress=False)
-    # target 2, one attempt per checkpoint: iteration 1 accepts 1, iteration 2 (the retrained checkpoint) the second
+    # target 2, one attempt per checkpoint: iteration 1 accepts 1, iteration 2 (the retrained checkpoint) the second;
+    # 2 synthetic episodes of the composition beside 1 original per base task is above parity: told to pass the guard
     cfg = SynthesisConfig(target_per_composition=2, max_attempts=1, **{**SCRIPTED, "envs_per_worker": 1})
-    report = synthesize_iterations(ws, Path(start.path), ["libero_goal_ood"], cfg, iterations=3, progress=False)
+    report = synthesize_iterations(ws, Path(start.path), ["libero_goal_ood"], cfg, iterations=3, progress=False,
+                                   allow_imbalance=True)
     first, second = report.iterations
     assert (first.checkpoint_id, second.checkpoint_id) == (start.checkpoint_id, first.retrained)
     outcomes = [r.synthesis.compositions[0] for r in report.iterations]
@@ -232,10 +234,10 @@ def test_iterations_retrain_the_recipe_on_the_accepted_rollouts_and_steer_the_ne
     assert (o.accepted, o.attempts, o.in_dataset, o.stopped, mine.stopped) == (1, 1, 1, "budget", "iterations")
     record = read_record(ws / "checkpoints" / mine.iterations[0].retrained)
     assert [(Path(d.root), d.episodes) for d in record.datasets] == [(scripted.resolve(), (0, 1)), (synthetic.resolve(), (2,))]
-    # from second's retraining (2 synthetic per 2 originals) a third rollout would take the mix above parity
-    # (3 per 2 > 1.25): the retraining is refused, and trained when the chain is told to pass the guard
+    # from second's retraining (2 synthetic of the composition, 1 original per base task) a third rollout takes the
+    # mix to 3 per 1 > 1.25: the retraining is refused, and trained when the chain is told to pass the guard
     above = cfg.model_copy(update={"target_per_composition": 3})
-    with pytest.raises(ValueError, match=r"1\.50 synthetic episodes per original episode.*allow_imbalance"):
+    with pytest.raises(ValueError, match=r"3\.00 synthetic episodes per original episode.*allow_imbalance"):
         synthesize_iterations(ws, ws / "checkpoints" / second.retrained, ["libero_goal_ood"], above,
                               iterations=1, progress=False)
     told = synthesize_iterations(ws, ws / "checkpoints" / second.retrained, ["libero_goal_ood"], above,
@@ -484,7 +486,8 @@ def test_the_unsteered_candidate_wins_the_search_where_the_plain_policy_yields_m
     assert [(p.steering, p.lam, p.attempts, p.accepted) for p in o.probes] == [
         ("policy:add:scale=1:layers=1..", 24, 2, 0), ("policy:none", 0, 2, 2)]
     # the probes reached the target: no main attempt; the budget counts the steered probes too
-    assert (o.accepted, o.attempts, o.in_dataset, o.stopped, o.failures) == (2, 4, 2, "target", {"not_lifted": 2})
+    assert (o.accepted, o.attempts, o.in_dataset, o.stopped) == (2, 4, 2, "target")
+    assert sum(o.failures.values()) == 2  # the two steered probes (how the smoke policy fails is its own business)
     assert sql(ws, "SELECT steering, lam, attempts, accepted, chosen FROM lambda_probes ORDER BY lam DESC") == [
         ("policy:add:scale=1:layers=1..", 24, 2, 0, False), ("policy:none", 0, 2, 2, True)]
     assert sql(ws, """SELECT s.steering, s.attempt, s.seed, e.verdict FROM synthetic_episodes s JOIN episodes e

@@ -184,16 +184,26 @@ def recorded_attempts(manifest: Manifest, composition_id: str, checkpoint_sha256
     return {int(r[0]) for r in rows}
 
 
-def synthetic_share(manifest: Manifest, ood_suite: str, base_suite: str, taken: int | None = None) -> float | None:
-    """Accepted synthetic episodes of an OOD suite (or `taken`: those a training mix takes) over accepted
-    originals of its base suite."""
-    synthetic, original = manifest.fetchone(
-        """SELECT count(*) FILTER (WHERE suite = ? AND origin = 'synthetic'),
-                  count(*) FILTER (WHERE suite = ? AND origin IN ('scripted', 'ingested'))
-           FROM episodes WHERE verdict = 'accepted'""",
-        [ood_suite, base_suite],
+def synthetic_share(
+    manifest: Manifest, ood_suite: str, base_suite: str, taken: Sequence[int] | None = None
+) -> tuple[float, str] | None:
+    """Parity per task, as the method means it: (the most synthetic episodes one composed task of an OOD suite
+    holds over its base suite's accepted originals per task, that task); None without originals or synthetic
+    episodes. `taken`: the only dataset episodes of the OOD suite's synthetic data a training mix takes."""
+    original, tasks = manifest.fetchone(
+        "SELECT count(*), count(DISTINCT task) FROM episodes WHERE verdict = 'accepted' AND suite = ? "
+        "AND origin IN ('scripted', 'ingested')",
+        [base_suite],
     )
-    return (synthetic if taken is None else taken) / original if original else None
+    top = manifest.fetchone(
+        """SELECT task, count(*) FROM episodes WHERE verdict = 'accepted' AND suite = ? AND origin = 'synthetic'
+             AND (? IS NULL OR list_contains(?, dataset_episode_index))
+           GROUP BY task ORDER BY 2 DESC, 1 LIMIT 1""",
+        [ood_suite, None if taken is None else list(taken), None if taken is None else list(taken)],
+    )
+    if not original or top is None:
+        return None
+    return top[1] / (original / tasks), top[0]
 
 
 def accepted_rollouts_of(

@@ -212,15 +212,17 @@ def _lr_at(step: int, preset: TrainPreset) -> float:
     return preset.lr * 0.5 * (1 + math.cos(math.pi * progress))
 
 
-PARITY_LIMIT = 1.25  # synthetic episodes per original episode of the base suite a mix may hold
+PARITY_LIMIT = 1.25  # synthetic episodes of one composed task per original episode of a base task a mix may hold
 
 
 def check_parity(
     workspace: Path, roots: Sequence[Path], allow_imbalance: bool,
     episodes: Mapping[Path, Sequence[int]] | None = None, limit: float = PARITY_LIMIT,
 ) -> None:
-    """Refuse original + synthetic mixes the method did not validate: synthetic volume above parity
-    with its base suite's originals, or synthetic data without those originals in the mix.
+    """Refuse original + synthetic mixes the method did not validate: a composed task with more synthetic
+    episodes than `limit` × its base suite's originals per task (the method's parity, per task: ≈30–40
+    synthetic demos per composition beside ≈30–40 originals per base task), or synthetic data without
+    those originals in the mix.
 
     `episodes`: the only episodes the mix takes of some roots (an iteration chain's slice of a synthetic
     dataset that other chains record into too): those count, not the whole dataset."""
@@ -239,12 +241,13 @@ def check_parity(
                     f"({base or 'unknown base suite'}): add {originals[0] if originals else 'them'} or pass "
                     "allow_imbalance=True (--allow-imbalance)"
                 )
-            taken = episodes.get(root)
-            share = synthetic_share(manifest, ood, base, None if taken is None else len(taken))
-            if share is not None and share > limit:
+            found = synthetic_share(manifest, ood, base, episodes.get(root))
+            if found is not None and found[0] > limit:
+                share, task = found
                 raise ValueError(
-                    f"{ood} holds {share:.2f} synthetic episodes per original episode of {base}, above parity "
-                    f"(≤ {limit}): lower the synthesis target or pass allow_imbalance=True (--allow-imbalance)"
+                    f"{ood} holds {share:.2f} synthetic episodes per original episode of {base} for {task!r} (its "
+                    f"synthetic episodes over the originals per task of {base}), above parity (≤ {limit}): lower the "
+                    "synthesis target or pass allow_imbalance=True (--allow-imbalance)"
                 )
 
 

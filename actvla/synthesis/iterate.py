@@ -119,14 +119,29 @@ def retrain_chain(
     steering), or that retraining found when a rerun trained it.
 
     `synthesis`: the pass just run, with the chain's scope (`iteration_config`), so its `at_target`
-    says whether the chain is at parity."""
+    says whether the chain is at parity; the retraining takes at most each composition's target of the
+    chain's rollouts (`within_targets`)."""
     with open_manifest(workspace) as m:
-        chain = accepted_rollouts_of(m, ood_suites, steered, steerings)
+        chain = within_targets(accepted_rollouts_of(m, ood_suites, steered, steerings),
+                               {o.composition_id: o.target for o in synthesis.compositions})
     data, episodes = iteration_data(workspace, start, chain)
     found = recorded_retraining(workspace, start, ood_suites, episodes)
     checkpoint = found or train(workspace, data, recipe_of(start), start.seed, progress=progress,
                                 num_threads=num_threads, allow_imbalance=allow_imbalance, episodes=episodes)
     return ChainRetraining(checkpoint=checkpoint, recorded=found is not None, at_target=synthesis.at_target)
+
+
+def within_targets(chain: Sequence[tuple[str, str, int]], targets: dict[str, int]) -> list[tuple[str, str, int]]:
+    """The chain's rollouts (composition, root, index), at most a composition's target of them, the first
+    recorded: a round of lockstep envs or a probe overshoots a target, and a retraining takes the method's
+    parity (≈ a base task's originals per composition), not what a round happened to accept."""
+    kept: list[tuple[str, str, int]] = []
+    taken: dict[str, int] = {}
+    for row in chain:
+        taken[row[0]] = taken.get(row[0], 0) + 1
+        if taken[row[0]] <= targets.get(row[0], taken[row[0]]):
+            kept.append(row)
+    return kept
 
 
 def recipe_of(record: CheckpointRecord) -> TrainPreset:

@@ -91,7 +91,8 @@ def synthesize(
     finally:
         run.close()
     with open_manifest(workspace) as m:
-        parity = {s: synthetic_share(m, s, base_suite_of(m, s) or s) for s in dict.fromkeys(p.ood_suite for p in plans)}
+        shares = {s: synthetic_share(m, s, base_suite_of(m, s) or s) for s in dict.fromkeys(p.ood_suite for p in plans)}
+    parity = {s: None if share is None else share[0] for s, share in shares.items()}
     return SynthesisReport(run_id=run.run_id, checkpoint_sha256=record.sha256, compositions=tuple(outcomes), parity=parity)
 
 
