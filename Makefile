@@ -16,7 +16,7 @@ export HF_DATASETS_CACHE := $(WORKSPACE_DIR)/.cache/hf-datasets
 export PREFECT_HOME ?= $(WORKSPACE_DIR)/.prefect
 export PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS ?= 180
 
-.PHONY: setup apt demo test bench audit originals clean-workspace server worker deploy run pipeline
+.PHONY: setup apt demo test bench audit originals clean-workspace server worker deploy run pipeline headline
 
 ## Debian packages for headless rendering (Mesa EGL / OSMesa); a no-op when present.
 apt: $(VENV)/.apt-stamp
@@ -84,6 +84,13 @@ run: setup
 pipeline: setup
 	$(BIN)/python -m flows.pipeline --preset $(PRESET) --workspace $(WORKSPACE) \
 	  $(if $(RUNNER),--runner $(RUNNER)) $(if $(DASK_ADDRESS),--dask-address $(DASK_ADDRESS))
+
+## The headline comparison, every arm and training seed, without a server (HEADLINE=smoke: minutes);
+## results in $(WORKSPACE)/headline/ (results.json, headline.md, headline.png).
+HEADLINE ?= paper
+headline: setup
+	$(BIN)/python -m flows.headline --preset $(HEADLINE) --workspace $(WORKSPACE)
+	$(BIN)/actvla --workspace $(WORKSPACE) audit
 
 clean-workspace:
 	rm -rf $(WORKSPACE)

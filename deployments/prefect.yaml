@@ -39,6 +39,22 @@ deployments:
       config: {preset: paper}
     work_pool: *process_pool
 
+  # the headline comparison: every arm, two training seeds, held-out scenes (schemas/headline.py: PRESETS)
+  - name: paper
+    description: "act-headline, preset paper: the clean headline (hours on 2 cores); results in <workspace>/headline/"
+    entrypoint: flows/headline.py:act_headline
+    tags: [actvla, headline, paper]
+    parameters:
+      config: {preset: paper}
+    work_pool: *process_pool
+  - name: smoke
+    description: "act-headline, preset smoke: every arm on one composition with the scripted driver (minutes)"
+    entrypoint: flows/headline.py:act_headline
+    tags: [actvla, headline, smoke]
+    parameters:
+      config: {preset: smoke}
+    work_pool: *process_pool
+
   # one deployment per stage, in pipeline order
   - name: default
     description: "originals stage: scripted demonstrations of libero_goal's supported tasks (override cfg.suite for another)"

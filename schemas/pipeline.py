@@ -167,10 +167,10 @@ class PipelineConfig(BaseModel):
         name = data.get("preset", "default")
         if name not in PRESETS:
             raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
-        data = _merge(PRESETS[name], data)
+        data = merge_preset(PRESETS[name], data)
         workspace = data.get("workspace", cls.model_fields["workspace"].default)
         if isinstance(data["originals"], (list, tuple)):
-            data["originals"] = [_in_workspace(entry, workspace) for entry in data["originals"]]
+            data["originals"] = [in_workspace(entry, workspace) for entry in data["originals"]]
         return data
 
     @model_validator(mode="after")
@@ -231,7 +231,7 @@ class PipelineReport(BaseModel):
         return "\n".join(lines)
 
 
-def _in_workspace(entry: Any, workspace: Any) -> Any:
+def in_workspace(entry: Any, workspace: Any) -> Any:
     """A stage entry that names no workspace of its own gets the pipeline's."""
     if isinstance(entry, BaseModel):
         explicit = "workspace" in entry.model_fields_set
@@ -240,10 +240,10 @@ def _in_workspace(entry: Any, workspace: Any) -> Any:
     return {"workspace": workspace, **entry} if isinstance(entry, dict) else entry
 
 
-def _merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+def merge_preset(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for key, value in override.items():
         if isinstance(value, BaseModel):
             value = value.model_dump()
-        out[key] = _merge(out[key], value) if isinstance(out.get(key), dict) and isinstance(value, dict) else value
+        out[key] = merge_preset(out[key], value) if isinstance(out.get(key), dict) and isinstance(value, dict) else value
     return out

@@ -48,8 +48,11 @@ def test_collect_cycles_shipped_init_states_with_consecutive_seeds():
     assert all(t.verdict == Verdict.ACCEPTED for t in trajs), [t.reason for t in trajs]
 
 
-def test_composed_task_with_sampled_placements():
-    task = load_suite(str(REFERENCE_OOD / "libero_goal_ood")).task("put the cream cheese on the plate")
+def test_composed_task_with_sampled_placements(tmp_path):
+    # the BDDL file alone (the packaged suite's held-out init states stay behind): placements sampled at reset
+    bddl = REFERENCE_OOD / "libero_goal_ood" / "put_the_cream_cheese_on_the_plate.bddl"
+    (tmp_path / bddl.name).write_text(bddl.read_text())
+    task = load_suite(str(tmp_path)).task("put the cream cheese on the plate")
     traj = next(collect(task, 1))
     assert traj.init_state_id == -1 and traj.init_state.size > 0
     assert traj.verdict == Verdict.ACCEPTED, traj.reason

@@ -21,6 +21,8 @@ from prefect.flows import load_flow_from_entrypoint
 
 from actvla.manifest import open_manifest
 from actvla.manifest.compositions import read_compositions
+from schemas.headline import PRESETS as HEADLINE_PRESETS
+from schemas.headline import HeadlineConfig
 from schemas.pipeline import PRESETS, PipelineConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -41,9 +43,11 @@ def test_prefect_yaml_has_a_deployment_per_preset_and_per_stage_on_the_process_p
         assert d["work_pool"]["name"] == "actvla-process"
         if flow.name == "act-pipeline":
             assert PipelineConfig.model_validate(d["parameters"]["config"]).preset == d["name"]
+        if flow.name == "act-headline":
+            assert HeadlineConfig.model_validate(d["parameters"]["config"]).preset == d["name"]
     stages = {"originals/default", "compose/default", "train/default", "evaluate/default", "latents/default",
               "synthesize/default"}
-    assert names == {*(f"act-pipeline/{p}" for p in PRESETS), *stages}
+    assert names == {*(f"act-pipeline/{p}" for p in PRESETS), *(f"act-headline/{p}" for p in HEADLINE_PRESETS), *stages}
 
 
 # -- a real server and worker ----------------------------------------------------------------

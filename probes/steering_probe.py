@@ -4,7 +4,7 @@ The first scientific check of the project (does text-latent steering of our CPU 
 accepted composed demonstrations at all?), kept so its numbers in docs/results.md can be
 reproduced:
 
-    .venv/bin/python bench/steering_probe.py WORKSPACE CHECKPOINT_DIR EPISODES COND[,COND...]
+    .venv/bin/python probes/steering_probe.py WORKSPACE CHECKPOINT_DIR EPISODES COND[,COND...]
 
 WORKSPACE holds `datasets/libero_goal/scripted` (the checkpoint's training data, for the
 latents). Conditions: `A`, `B` (base tasks in distribution), `plain` (composed instruction),

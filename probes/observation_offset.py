@@ -4,7 +4,7 @@ robosuite samples its observables in one substep per control step (actvla.sim.fa
 plans which); `LiberoEnv.observe()` builds the observation at the step's end. This replays wandering
 actions on one task and prints the sampling substep and the per-step gap in hand position and joints.
 
-    .venv/bin/python bench/observation_offset.py [--suite libero_goal] [--task-index 0] [--steps 150]
+    .venv/bin/python probes/observation_offset.py [--suite libero_goal] [--task-index 0] [--steps 150]
 """
 from __future__ import annotations
 

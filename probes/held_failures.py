@@ -1,6 +1,6 @@
 """Where a policy takes an object it carried and never let go: the `held` failures of a checkpoint, replayed.
 
-    .venv/bin/python bench/held_failures.py WORKSPACE --checkpoint ID [--match TEXT]
+    .venv/bin/python probes/held_failures.py WORKSPACE --checkpoint ID [--match TEXT]
 
 `held` (actvla.sim.outcome) says the goal object was still in the gripper at the end, some
 distance from its target; it does not say where the hand was going. For every such failure of
@@ -25,7 +25,7 @@ from actvla.sim.goal import parse_goal
 from actvla.sim.outcome import FailureMode, failure_mode_of
 from actvla.sim.scene import Scene
 from actvla.trajectories import load_trajectory
-from headline import REFERENCE
+from actvla.benchmarks import LIBERO_OOD as REFERENCE
 
 TAIL = 50  # last commands whose summed direction is reported
 
@@ -76,7 +76,7 @@ def where_it_ends(env: LiberoEnv, path: Path) -> dict:
 
 
 def main(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="bench/held_failures.py", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="probes/held_failures.py", description=__doc__.split("\n")[0])
     p.add_argument("workspace", type=Path)
     p.add_argument("--checkpoint", required=True, metavar="ID", help="a checkpoint id or its tail")
     p.add_argument("--match", default="", help="only tasks whose instruction contains this")

@@ -1,7 +1,7 @@
 """Is a task's grasp one grasp? Two views of the scripted demonstrator's choice (docs/results.md §8).
 
-    .venv/bin/python bench/grasp_spread.py dataset DATASET_ROOT ...        # recorded demos, per task
-    .venv/bin/python bench/grasp_spread.py choices SUITE "TEXT" [EVERY]    # approach per shipped init state
+    .venv/bin/python probes/grasp_spread.py dataset DATASET_ROOT ...        # recorded demos, per task
+    .venv/bin/python probes/grasp_spread.py choices SUITE "TEXT" [EVERY]    # approach per shipped init state
 
 `dataset`: the std over a task's demos of the hand's xy offset from the object it closes on
 (cm) and of the hand's axis-angle (rad), at the first frame that commands the gripper shut.

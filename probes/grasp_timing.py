@@ -1,6 +1,6 @@
 """How long a hand waits between closing the gripper and lifting: in datasets and in evaluated rollouts.
 
-    .venv/bin/python bench/grasp_timing.py WORKSPACE [--dataset SUITE/ORIGIN ...] [--checkpoint ID ...]
+    .venv/bin/python probes/grasp_timing.py WORKSPACE [--dataset SUITE/ORIGIN ...] [--checkpoint ID ...]
         [--match TEXT]
 
 The wait of an episode is the number of steps from its first closing action until the upward
@@ -70,7 +70,7 @@ def evaluation_waits(workspace: Path, checkpoint: str) -> list[tuple[str, str, i
 
 
 def main(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="bench/grasp_timing.py", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="probes/grasp_timing.py", description=__doc__.split("\n")[0])
     p.add_argument("workspace", type=Path)
     p.add_argument("--dataset", action="append", default=[], metavar="SUITE/ORIGIN")
     p.add_argument("--checkpoint", action="append", default=[], metavar="ID", help="a checkpoint id or its tail")

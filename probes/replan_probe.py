@@ -1,8 +1,8 @@
 """In-distribution success of one checkpoint when it re-plans every N actions (docs/results.md §4).
 
-    .venv/bin/python bench/replan_probe.py WORKSPACE CHECKPOINT_DIR WORKERS N [N ...]
+    .venv/bin/python probes/replan_probe.py WORKSPACE CHECKPOINT_DIR WORKERS N [N ...]
 
-Arm (a)'s protocol of bench/headline.py (the covered libero_goal and libero_spatial tasks,
+Arm (a)'s protocol of the former bench/headline.py (the covered libero_goal and libero_spatial tasks,
 1 seed × 5 episodes), with `EvalPreset.n_execute = N`; rows land in the manifest as
 `headline-5@execute<N>`.
 """
@@ -11,10 +11,11 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from headline import BASE_SUITES, covered_tasks
-
 from actvla.evaluation import evaluate
+from actvla.headline.run import covered_tasks
 from schemas.evaluation import EvalPreset
+
+BASE_SUITES = ("libero_goal", "libero_spatial")
 
 
 def main(argv: list[str]) -> None:

@@ -1,6 +1,6 @@
 """Open-loop probe: a checkpoint's action error along its own training demos, per tenth of the episode.
 
-    .venv/bin/python bench/openloop_probe.py CHECKPOINT_DIR DATASET_ROOT "INSTRUCTION" [EPISODES]
+    .venv/bin/python probes/openloop_probe.py CHECKPOINT_DIR DATASET_ROOT "INSTRUCTION" [EPISODES]
 
 For each frame of the task's first EPISODES demos (default 10) it compares the first action
 of the predicted chunk with the recorded one. A phase the policy cannot fit even on its

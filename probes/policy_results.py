@@ -2,10 +2,10 @@
 
 Per checkpoint and preset (the plain policy, no steering): success per suite and per task, and
 whether the in-distribution target holds (every evaluated libero_goal / libero_spatial task at
->= 90%). The headline's docs/results.json is bench/headline.py's own output; this file sits
+>= 90%). The headline's docs/results.json is the act-headline flow's own output; this file sits
 beside it so that neither overwrites the other.
 
-    .venv/bin/python bench/policy_results.py WORKSPACE:CHECKPOINT_ID:PRESET [...] \
+    .venv/bin/python probes/policy_results.py WORKSPACE:CHECKPOINT_ID:PRESET [...] \
         --evaluated-with "the evaluate commands, verbatim"
 """
 from __future__ import annotations

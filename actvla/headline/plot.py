@@ -1,11 +1,12 @@
-"""Plot a headline run (bench/headline.py's results.json): success per suite and arm, demos per pass.
+"""Plot a headline run (its results.json): success per suite and arm, demos per pass.
 
-Left: one bar group per suite (in distribution, then OOD), one bar per arm that ran. Right: the
-accepted steered rollouts of every reference composition, stacked by synthesis pass, so a reader
-sees which compositions the chain learned from and when. bench/headline.py writes OUT/headline.png
-beside results.json; this command redraws it from any saved results file:
+Left: one bar group per suite (in distribution, then OOD), one bar per arm that ran (the mean over
+training seeds). Right: the accepted steered rollouts of every reference composition, stacked by
+synthesis pass, so a reader sees which compositions the chain learned from and when. The
+`act-headline` flow writes headline.png beside results.json; this command redraws it from any
+saved results file:
 
-    .venv/bin/python bench/headline_plot.py docs/results-3pass.json docs/img/headline-3pass.png
+    .venv/bin/python -m actvla.headline.plot docs/results.json docs/img/headline.png
 """
 
 from __future__ import annotations
@@ -20,8 +21,10 @@ from actvla.files import save_figure
 ARM_LABELS = {
     "original": "(a) original",
     "inference_tli": "(b) + text-latent steering at inference",
+    "inference_strategy": "(b') + the synthesis's steering at inference",
     "inference_relabel": "(b') + relabel steering at inference",
     "synthetic": "(c) original + synthetic",
+    "synthetic_tli": "(c-tli) original + text-latent-steered synthetic",
 }
 
 
@@ -65,12 +68,12 @@ def plot(results: dict, path: Path) -> Path:
 
 
 def main(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="bench/headline_plot.py", description=__doc__.split("\n")[0])
-    p.add_argument("results", type=Path, help="a results.json written by bench/headline.py")
+    p = argparse.ArgumentParser(prog="python -m actvla.headline.plot", description=__doc__.split("\n")[0])
+    p.add_argument("results", type=Path, help="a results.json of a headline run")
     p.add_argument("png", type=Path)
     args = p.parse_args(argv)
     if not args.results.exists():
-        raise SystemExit(f"no results file at {args.results}: pass the results.json bench/headline.py wrote")
+        raise SystemExit(f"no results file at {args.results}: pass the results.json a headline run wrote")
     print(plot(json.loads(args.results.read_text()), args.png))
     return 0
 

@@ -1,0 +1,109 @@
+"""The headline comparison's stages, as plain functions the `act-headline` flow runs as tasks.
+
+Every stage is the library's own (train, evaluate, latents, iterate), so a rerun reuses every
+checkpoint, latent, synthetic episode and evaluation the manifest already holds.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from actvla.evaluation import evaluate
+from actvla.latents import composition_base_tasks, extract_latents, latents_dir
+from actvla.policy.checkpoint import read_record
+from actvla.policy.train import train
+from actvla.sim.suites import load_suite, write_subset
+from actvla.synthesis.iterate import synthesize_iterations
+from actvla.workspace import dataset_root
+from schemas.config import OriginalsConfig
+from schemas.evaluation import EvalPreset, EvaluationReport, SteeringSpec
+from schemas.headline import HeadlineConfig
+from schemas.policy import CheckpointRecord
+from schemas.synthesis import IterationsReport, SynthesisConfig
+
+
+def subset_dir(workspace: Path, name: str) -> Path:
+    return Path(workspace) / "suites" / name
+
+
+def prepare_subsets(cfg: HeadlineConfig) -> list[Path]:
+    """Write the config's subsets (`actvla subset`) into the workspace; a rerun finds them in place."""
+    return [Path(write_subset(s.source, list(s.tasks), subset_dir(cfg.workspace, s.name)).source) for s in cfg.subsets]
+
+
+def originals_stages(cfg: HeadlineConfig) -> list[OriginalsConfig]:
+    """The originals to record; an entry naming a subset records that subset's directory."""
+    subsets = {s.name for s in cfg.subsets}
+    return [o.model_copy(update={"suite": str(subset_dir(cfg.workspace, o.suite))}) if o.suite in subsets else o
+            for o in cfg.originals]
+
+
+def training_roots(cfg: HeadlineConfig) -> list[Path]:
+    """The scripted originals every arm trains on: the base suites', then the mix's."""
+    roots = [dataset_root(cfg.workspace, s, "scripted") for s in (*cfg.base_suites, *cfg.mix)]
+    missing = [str(r) for r in roots if not (r / "meta" / "info.json").exists()]
+    if missing:
+        raise ValueError(f"no scripted originals at {missing}: add them to the headline's originals")
+    return roots
+
+
+def covered_tasks(workspace: Path, suite: str) -> list[str]:
+    """The suite's tasks that have originals (the demonstrator covers them), as the dataset names them."""
+    import pyarrow.parquet as pq
+
+    tasks = pq.read_table(dataset_root(workspace, suite, "scripted") / "meta" / "tasks.parquet").to_pandas()
+    return sorted(str(t) for t in tasks.index)
+
+
+def evaluated_tasks(cfg: HeadlineConfig) -> tuple[dict[str, list[str]], dict[str, list[str]]]:
+    """({base suite: covered tasks}, {OOD suite: its evaluated composed tasks})."""
+    in_dist = {s: covered_tasks(cfg.workspace, s) for s in cfg.base_suites}
+    ood = {s: [t.instruction for t in load_suite(s).tasks if cfg.ood_tasks is None or t.instruction in cfg.ood_tasks]
+           for s in cfg.ood_suites}
+    return in_dist, {s: ts for s, ts in ood.items() if ts}
+
+
+def original_arm(cfg: HeadlineConfig, seed: int) -> CheckpointRecord:
+    """Arm (a): the recipe on the originals, one training seed."""
+    return train(cfg.workspace, training_roots(cfg), cfg.train_preset, seed, progress=False, num_threads=cfg.threads)
+
+
+def arm_evaluation(
+    cfg: HeadlineConfig, checkpoint: CheckpointRecord, tasks: dict[str, list[str]], preset: EvalPreset,
+    steering: SteeringSpec | None = None,
+) -> EvaluationReport:
+    """One arm on some suites' tasks; refused if the checkpoint was trained on an evaluated scene."""
+    names = [t for ts in tasks.values() for t in ts]
+    return evaluate(cfg.workspace, Path(checkpoint.path), list(tasks), names, preset, steering, workers=cfg.workers,
+                    progress=False)
+
+
+def inference_steerings(cfg: HeadlineConfig, checkpoint: CheckpointRecord, ood: dict[str, list[str]]) -> dict[str, SteeringSpec]:
+    """Arms (b) and (b'): the paper's text-latent steering with (a)'s own latents, and the synthesis's steering
+    (relabel as it relabels; the text-latent steering when it steers latents; none when it steers nothing)."""
+    extract_latents(cfg.workspace, Path(checkpoint.path),
+                    composition_base_tasks(cfg.workspace, list(ood), [t for ts in ood.values() for t in ts]))
+    tli = SteeringSpec(method="latents", latents_file=latents_dir(cfg.workspace, checkpoint.checkpoint_id))
+    out = {"inference_tli": tli}
+    s = cfg.synthesis
+    if s.mode == "relabel":
+        out["inference_strategy"] = SteeringSpec(method="relabel", relabel_lift_m=s.relabel_lift_m,
+                                                 relabel_backdrop=s.relabel_backdrop)
+    elif s.uses_latents:
+        out["inference_strategy"] = tli.model_copy(update={"mode": s.mode, "scale": s.scale})
+    return out
+
+
+def synthetic_chain(
+    cfg: HeadlineConfig, start: CheckpointRecord, synthesis: SynthesisConfig, ood: dict[str, list[str]]
+) -> IterationsReport:
+    """Arm (c)'s data and checkpoint: `iterations` passes of steer -> filter -> record -> retrain from (a)."""
+    return synthesize_iterations(cfg.workspace, Path(start.path), list(ood), synthesis, cfg.iterations,
+                                 tasks=[t for ts in ood.values() for t in ts], progress=False,
+                                 train_threads=cfg.threads)
+
+
+def final_checkpoint(chain: IterationsReport) -> CheckpointRecord | None:
+    """The chain's last retraining; None when no pass accepted anything (arm (c) would be arm (a))."""
+    if chain.iterations[0].retrained is None:
+        return None
+    return read_record(Path(chain.final_checkpoint))
