@@ -5,7 +5,7 @@ sequence (`full_sequence=True`, the forward before 2026-12-18: text slots per ro
 per distinct instruction, and every object slot, absent and padding ones included), in the same run.
 
 Data: the given LeRobot dataset roots, or (without --datasets) two synthetic state-only
-datasets shaped like the pretraining mix of docs/results.md §3, written with lerobot:
+datasets shaped like the pretraining mix of notebook/results.md §3, written with lerobot:
 `--instructions` (40) tasks over libero_goal's 7 instances, and a libero_90-kitchen-like one
 of 20 instances of which its scenes place 5 (the others absent), 10 tasks. Also compares reading the data with pyarrow (what training does) against
 LeRobotDataset's per-item __getitem__, and one vs two torch threads.

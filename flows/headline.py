@@ -40,13 +40,16 @@ def act_headline(config: HeadlineConfig = HeadlineConfig(), command: str = "") -
         originals(stage)
     compose_flow(cfg.workspace, ComposeConfig(suites=cfg.base_suites, from_table="reference"))
     in_dist, ood = evaluated_tasks(cfg)
+    command = command or f"act-headline preset {cfg.preset}"
     arms: dict[int, dict[str, list]] = {}
     chains: dict[int, dict] = {}
     for seed in cfg.training_seeds:
         a = original_checkpoint(cfg, seed)
         arms[seed] = {"original": [arm_evaluation(cfg, a, in_dist, cfg.evaluation), arm_evaluation(cfg, a, ood, cfg.evaluation)]}
+        results_files(cfg, arms, chains, command)  # after each arm: what ran so far, for a reader of a long run
         for arm, steering in inference_steerings(cfg, a, ood).items():
             arms[seed][arm] = [arm_evaluation(cfg, a, ood, cfg.inference_evaluation, steering)]
+            results_files(cfg, arms, chains, command)
         chains[seed] = {}
         for arm, synthesis in (("synthetic", cfg.synthesis), ("synthetic_tli", cfg.tli_synthesis)):
             if synthesis is None:
@@ -55,7 +58,8 @@ def act_headline(config: HeadlineConfig = HeadlineConfig(), command: str = "") -
             c = final_checkpoint(chains[seed][arm])
             if c is not None:
                 arms[seed][arm] = [arm_evaluation(cfg, c, in_dist, cfg.evaluation), arm_evaluation(cfg, c, ood, cfg.evaluation)]
-    results = results_files(cfg, arms, chains, command or f"act-headline preset {cfg.preset}")
+            results_files(cfg, arms, chains, command)
+    results = results_files(cfg, arms, chains, command)
     create_markdown_artifact(key="act-headline", markdown=headline_markdown(results), description=f"preset {cfg.preset}")
     return results
 

@@ -6,7 +6,7 @@
 train/evaluate give the original-only arm; latents of that checkpoint steer the synthesis of
 the composed tasks; retrain is the same recipe on originals + synthetic, evaluated with the
 same protocol. With iterations > 1, each further pass steers the previous pass's retrained
-checkpoint (docs/results.md §14: a policy retrained on a few accepted rollouts composes far
+checkpoint (notebook/results.md §14: a policy retrained on a few accepted rollouts composes far
 more often), until the compositions are at parity or a retraining adds no episode. Each
 retraining takes train's datasets plus the rollouts this run's passes accepted (as `actvla
 iterate` does), so a rerun replays the passes exactly. Every stage is idempotent through the

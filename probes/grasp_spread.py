@@ -1,4 +1,4 @@
-"""Is a task's grasp one grasp? Two views of the scripted demonstrator's choice (docs/results.md §8).
+"""Is a task's grasp one grasp? Two views of the scripted demonstrator's choice (notebook/results.md §8).
 
     .venv/bin/python probes/grasp_spread.py dataset DATASET_ROOT ...        # recorded demos, per task
     .venv/bin/python probes/grasp_spread.py choices SUITE "TEXT" [EVERY]    # approach per shipped init state

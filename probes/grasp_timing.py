@@ -9,7 +9,7 @@ it never closes or never lifts. Per task of each dataset (`--dataset libero_goal
 episodes' median, 10th percentile and minimum wait; per evaluation of each checkpoint (the
 evaluation runs under WORKSPACE/evaluations): the waits of its successes and of its failures.
 `--match` keeps the tasks whose instruction contains TEXT. A tall object grasped at its neck
-(the wine bottle) slips when lifted before the fingers have closed on it (docs/results.md §33).
+(the wine bottle) slips when lifted before the fingers have closed on it (notebook/results.md §33).
 """
 from __future__ import annotations
 

@@ -8,7 +8,7 @@ the checkpoint's evaluations (their saved trajectories, under WORKSPACE/evaluati
 replays the episode blind and reports, at its last step: the bodies the gripper touches besides
 the held object, the body nearest to the held object, and the hand's travel over its last 50
 commands (summed action x / y / z). A hand that carries the cream cheese past the bowl and
-pushes on against the cabinet is heading for another task's target (docs/results.md §34).
+pushes on against the cabinet is heading for another task's target (notebook/results.md §34).
 """
 from __future__ import annotations
 

@@ -4,7 +4,7 @@
 
 For each frame of the task's first EPISODES demos (default 10) it compares the first action
 of the predicted chunk with the recorded one. A phase the policy cannot fit even on its
-training frames (the release, in docs/results.md §1d) shows up as one tenth with a large
+training frames (the release, in notebook/results.md §1d) shows up as one tenth with a large
 error in one channel, which closed-loop success alone cannot tell apart from compounding drift.
 """
 from __future__ import annotations

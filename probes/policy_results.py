@@ -1,4 +1,4 @@
-"""docs/results-policy.json: the policy issue's numbers, read from a workspace's evaluations.
+"""notebook/results-policy.json: the policy issue's numbers, read from a workspace's evaluations.
 
 Per checkpoint and preset (the plain policy, no steering): success per suite and per task, and
 whether the in-distribution target holds (every evaluated libero_goal / libero_spatial task at

@@ -1,4 +1,4 @@
-"""In-distribution success of one checkpoint when it re-plans every N actions (docs/results.md §4).
+"""In-distribution success of one checkpoint when it re-plans every N actions (notebook/results.md §4).
 
     .venv/bin/python probes/replan_probe.py WORKSPACE CHECKPOINT_DIR WORKERS N [N ...]
 

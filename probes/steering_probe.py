@@ -1,7 +1,7 @@
 """Steering probe: in-distribution competence and steered yield on one composition.
 
 The first scientific check of the project (does text-latent steering of our CPU policy yield
-accepted composed demonstrations at all?), kept so its numbers in docs/results.md can be
+accepted composed demonstrations at all?), kept so its numbers in notebook/results.md can be
 reproduced:
 
     .venv/bin/python probes/steering_probe.py WORKSPACE CHECKPOINT_DIR EPISODES COND[,COND...]

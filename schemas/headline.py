@@ -15,7 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from schemas.config import OriginalsConfig
 from schemas.evaluation import EvalPreset
-from schemas.pipeline import DEMO_COMPOSITION, DEMO_TASKS, NO_CAMERAS, in_workspace, merge_preset
+from schemas.pipeline import DEMO_COMPOSITION, DEMO_TASKS, NO_CAMERAS, layered
 from schemas.policy import PRESETS as TRAIN_PRESETS
 from schemas.policy import TrainPreset, with_overrides
 from schemas.synthesis import SynthesisConfig
@@ -115,15 +115,7 @@ class HeadlineConfig(BaseModel):
     @model_validator(mode="before")
     @classmethod
     def _layer_preset(cls, data: Any) -> Any:
-        if not isinstance(data, dict):
-            return data
-        name = data.get("preset", "paper")
-        if name not in PRESETS:
-            raise ValueError(f"unknown headline preset {name!r}; choose one of {', '.join(PRESETS)}")
-        data = merge_preset(PRESETS[name], data)
-        workspace = data.get("workspace", cls.model_fields["workspace"].default)
-        data["originals"] = [in_workspace(entry, workspace) for entry in data.get("originals", ())]
-        return data
+        return layered(data, PRESETS, "paper", cls.model_fields["workspace"].default, "headline ")
 
     @model_validator(mode="after")
     def _checked(self) -> "HeadlineConfig":

@@ -91,7 +91,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     # the paper's scale and protocol: 50 demonstrations of every supported task of both suites
     # (as LIBERO ships), plus libero_object, the standard LIBERO mix's grocery suite (the OOD
-    # suites' objects: a policy that never grasped them cannot compose them; docs/results.md §3)
+    # suites' objects: a policy that never grasped them cannot compose them; notebook/results.md §3)
     # — trained on, not composed; latents over 20 episodes x 120 frames, synthesis of every composition of
     # both OOD suites up to parity (400 attempts each at most), retraining with the unchanged recipe.
     "paper": {
@@ -162,16 +162,7 @@ class PipelineConfig(BaseModel):
     @classmethod
     def _layer_preset(cls, data: Any) -> Any:
         """Fill what the caller left out from the named preset (nested sections merge key by key)."""
-        if not isinstance(data, dict):
-            return data
-        name = data.get("preset", "default")
-        if name not in PRESETS:
-            raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
-        data = merge_preset(PRESETS[name], data)
-        workspace = data.get("workspace", cls.model_fields["workspace"].default)
-        if isinstance(data["originals"], (list, tuple)):
-            data["originals"] = [in_workspace(entry, workspace) for entry in data["originals"]]
-        return data
+        return layered(data, PRESETS, "default", cls.model_fields["workspace"].default)
 
     @model_validator(mode="after")
     def _one_workspace_one_run_per_suite(self) -> PipelineConfig:
@@ -229,6 +220,20 @@ class PipelineReport(BaseModel):
         lines.append("|---|---|")
         lines += [f"| {stage} | {summary} |" for stage, summary in self.stages.items()]
         return "\n".join(lines)
+
+
+def layered(data: Any, presets: dict[str, dict[str, Any]], default: str, workspace: Path, what: str = "") -> Any:
+    """`data` over its named preset (nested sections merge key by key), its originals in its workspace."""
+    if not isinstance(data, dict):
+        return data
+    name = data.get("preset", default)
+    if name not in presets:
+        raise ValueError(f"unknown {what}preset {name!r}; choose one of {', '.join(presets)}")
+    data = merge_preset(presets[name], data)
+    workspace = data.get("workspace", workspace)
+    if isinstance(data.get("originals"), (list, tuple)):
+        data["originals"] = [in_workspace(entry, workspace) for entry in data["originals"]]
+    return data
 
 
 def in_workspace(entry: Any, workspace: Any) -> Any:

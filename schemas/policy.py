@@ -46,7 +46,7 @@ class ModelConfig(BaseModel):
         description="'absolute': object tokens carry their table position and their position relative to the "
         "hand, the proprio token the hand's position; 'hand': only positions relative to the hand (the hand's "
         "own position and the joint positions left out), so the policy cannot key an action on where a scene "
-        "lies, only on where things are from the hand (docs/results.md §13)",
+        "lies, only on where things are from the hand (notebook/results.md §13)",
     )
     position_bands: int = Field(
         6, ge=0, le=12,
@@ -65,7 +65,7 @@ class ModelConfig(BaseModel):
         description="the proprio token also carries how far each finger moved since the previous control step "
         "(observation.state's finger values minus the previous frame's; 0 at an episode's first frame): one frame "
         "cannot tell a grip that has settled from one still closing when one object's settled width is a width "
-        "another passes through while closing (the wine bottle's neck and the cream cheese, docs/results.md §33)",
+        "another passes through while closing (the wine bottle's neck and the cream cheese, notebook/results.md §33)",
     )
     image_size: int = Field(128, gt=0)
     image_patch_grid: int = Field(4, ge=1, description="image tokens per camera = grid²")
@@ -107,19 +107,19 @@ class TrainPreset(BaseModel):
         0.0, ge=0,
         description="move each training frame's hand and objects together by a uniform xy offset of up to this many "
         "metres: relative geometry and action labels are unchanged, absolute positions stop predicting the action "
-        "(joint positions are not shifted); a probe, measured in docs/results.md §12; 0 = off",
+        "(joint positions are not shifted); a probe, measured in notebook/results.md §12; 0 = off",
     )
     distractors: int = Field(
         0, ge=0,
         description="up to this many phantom objects per training frame: tokens of objects of other scenes, where "
         "those scenes placed them, so that which objects are present stops naming the scene and its target "
-        "(actvla.policy.distractors, docs/results.md §19); 0 = off",
+        "(actvla.policy.distractors, notebook/results.md §19); 0 = off",
     )
     model: ModelConfig = ModelConfig()
 
 
 # Every preset sees positions only relative to the hand: on the same data and recipe it is the frame whose
-# steered rollouts compose (docs/results.md §13–§14: 35/240 accepted on goal OOD against 4/240 with absolute
+# steered rollouts compose (notebook/results.md §13–§14: 35/240 accepted on goal OOD against 4/240 with absolute
 # positions, both trained with the same 5 steered demos; from originals only both yield ~0) at no
 # in-distribution cost. ModelConfig's own default stays "absolute", so checkpoints written before the field
 # existed load as what they are; `--set model.positions=absolute --set model.use_joint_pos=true` trains the

@@ -64,7 +64,7 @@ class LatentRecord(BaseModel):
 
 Driver = Literal["policy", "scripted"]
 GraspMapping = Literal["off", "a", "ab"]
-RELABEL_LIFT_M = 0.05  # relabel steering hands over to B at this lift (docs/results.md §27), in synthesis and evaluation
+RELABEL_LIFT_M = 0.05  # relabel steering hands over to B at this lift (notebook/results.md §27), in synthesis and evaluation
 
 
 class TargetScope(BaseModel):
@@ -93,27 +93,27 @@ class SynthesisConfig(BaseModel):
         "prompt and object name until the composed object is lifted, then B's (no latents, λ recorded as 0)")
     relabel_lift_m: float = Field(
         RELABEL_LIFT_M, gt=0, description="mode relabel: how far (m) the composed object must rise above its lowest height "
-        "so far before the policy is prompted with B's task (docs/results.md §27: 3 and 8 cm switch too early or "
+        "so far before the policy is prompted with B's task (notebook/results.md §27: 3 and 8 cm switch too early or "
         "too late for the bowl at table center on the cabinet, 0 of 8 each, 5 cm 5 of 8)")
     relabel_backdrop: bool = Field(
         False, description="mode relabel: once in B, the policy sees B's base scene (its first frame) with the held "
-        "object and the composed target at their true poses, instead of the composed scene (docs/results.md §28: "
+        "object and the composed target at their true poses, instead of the composed scene (notebook/results.md §28: "
         "the bowl at table center on the stove 8 of 8 from one checkpoint, without 0 of 8; 0 of 8 from its retraining)")
     probe_backdrop: bool = Field(
         False, description="mode relabel: probe B's skill with and without the backdrop (relabel_backdrop's value "
-        "listed first, so it wins a tie) and roll out whichever yields more; the budget counts both (docs/results.md "
+        "listed first, so it wins a tie) and roll out whichever yields more; the budget counts both (notebook/results.md "
         "§28: the backdrop helps or not by checkpoint)")
     grasp_map: GraspMapping = Field(
         "off", description="mode relabel: 'a': in A's phase the composed object is shown at A's object's orientation, "
         "shifted by the difference of the two grasp points (the demonstrator's grasp model), and once the closing "
         "fingers stop they are shown at A's originals' median held finger state; 'ab': in B's phase too, at B's "
-        "(docs/results.md §30: the milk and the orange juice on the plate 2 and 3 of 8 with 'ab', never lifted without)")
+        "(notebook/results.md §30: the milk and the orange juice on the plate 2 and 3 of 8 with 'ab', never lifted without)")
     hide_a_object: bool = Field(
         False, description="mode relabel: in A's phase, hide the composed scene's own instance of A's object (the swap "
         "shows it under the composed object's name) where it is another object than the composed one")
     probe_grasp: bool = Field(
         False, description="mode relabel: probe one more variant, grasp_map='ab' with hide_a_object and no backdrop, "
-        "beside the others, and roll out whichever yields more; the budget counts it (docs/results.md §30: it wins "
+        "beside the others, and roll out whichever yields more; the budget counts it (notebook/results.md §30: it wins "
         "some compositions and loses others)")
     scale: float = Field(1.0, gt=0)
     layers: tuple[int, ...] | None = Field(None, description="steered layers; None = every layer but the first")

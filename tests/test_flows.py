@@ -184,10 +184,12 @@ def test_smoke_pipeline_runs_every_stage_and_a_rerun_repeats_no_work(prefect_har
 
 def test_iterations_steer_each_retrained_checkpoint_until_parity(prefect_harness, tmp_path):
     workspace = tmp_path / "ws"
-    # target 2, one attempt per checkpoint: iteration 1 accepts 1, iteration 2 (the retrained policy) the second
+    # target 2, one attempt per checkpoint: iteration 1 accepts 1, iteration 2 (the retrained policy) the second;
+    # 2 synthetic demos of the composition beside 1 original per base task is above parity: told to pass the guard
     synthesize = {"config": {"target_per_composition": 2, "max_attempts": 1, "envs_per_worker": 1}}
+    retrain = {"allow_imbalance": True}
     report = act_pipeline(config={"preset": "smoke", "workspace": str(workspace), "evaluate": None, "iterations": 3,
-                                  "synthesize": synthesize})
+                                  "synthesize": synthesize, "retrain": retrain})
     assert list(report.stages) == ["originals libero_goal", "compose", "train", "latents 1", "synthesize 1", "retrain 1",
                                    "latents 2", "synthesize 2", "retrain 2"]  # at parity after the second: no third
     with open_manifest(workspace, read_only=True) as m:
@@ -205,13 +207,13 @@ def test_iterations_steer_each_retrained_checkpoint_until_parity(prefect_harness
     # a rerun replays the passes: retrain 1 takes pass 1's rollout only, although the dataset now holds both
     counts = _counts(workspace)
     again = act_pipeline(config={"preset": "smoke", "workspace": str(workspace), "evaluate": None, "iterations": 3,
-                                 "synthesize": synthesize})
+                                 "synthesize": synthesize, "retrain": retrain})
     assert list(again.stages) == list(report.stages) and _counts(workspace) == counts  # stopped at parity again
     # the same checkpoints (the parity column of synthesize 1 now counts the dataset's second rollout)
     same = [s for s in report.stages if s.startswith(("train", "latents", "retrain"))]
     assert [again.stages[s] for s in same] == [report.stages[s] for s in same]
     once = act_pipeline(config={"preset": "smoke", "workspace": str(workspace), "evaluate": None, "iterations": 1,
-                                "synthesize": synthesize})
+                                "synthesize": synthesize, "retrain": retrain})
     assert once.stages["retrain"] == report.stages["retrain 1"]  # checkpoint `first`, not one on both rollouts
     assert _counts(workspace) == counts
 

@@ -28,7 +28,7 @@ HAND_BOXES = (
 # how far inside the outer edge a rim grasp pinches the wall (m), tried in this order per task
 # (collect.scene_grasp): 8 mm lifts the bowl off the stove's grate, where 32 mm missed every grasp;
 # in the top drawer the outer finger lands on the drawer's near wall at 8 mm, and 32 mm lifts it
-# (the bowl slides onto the far finger; docs/results.md §10-11)
+# (the bowl slides onto the far finger; notebook/results.md §10-11)
 RIM_INSETS = (0.008, 0.032)
 # approach costs this close to the lowest count as a tie (2 cm of overreach, 20 cm³ of overlap of
 # the hand boxes above): taking the first candidate then keeps one grasp per scene, where an exact

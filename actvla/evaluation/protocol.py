@@ -10,7 +10,7 @@ overrides it; rollouts stop at success.
 With LIBERO's 50 episodes per seed every seed runs all 50 states, as LIBERO does; a smaller
 preset gives each seed its own states (default: 0–9 and 10–19), so 2 × 10 episodes sample 20
 scenes rather than 10 twice (from a shipped state the env seed alone barely changes an
-episode: a policy fails the same states whatever the seed, docs/results.md §9).
+episode: a policy fails the same states whatever the seed, notebook/results.md §9).
 """
 from __future__ import annotations
 

@@ -2,7 +2,7 @@
 
 Why: every spatial scene's target is the plate, so a policy trained on the suites can tell the
 target from which objects are present (a cookie box and a ramekin mean "the plate") instead of
-from the words, and no steering of the words moves it to the stove (docs/results.md §13). With
+from the words, and no steering of the words moves it to the stove (notebook/results.md §13). With
 phantoms, objects of one scene also appear in the others' frames, and the object set stops
 naming the scene. Only the observation changes: the demonstration never touches a phantom, so
 the frame's action labels still hold. A phantom's category is never one the frame's dataset

@@ -8,7 +8,7 @@
   frozen; the model learns only a linear map into its width. Why: word embeddings learned from
   ~40 instructions place "cream cheese" and "bowl" wherever behaviour cloning left them, so a
   difference of text latents need not mean "the other object"; a pretrained encoder gives the
-  text positions a space where it might (docs/results.md measures whether it does).
+  text positions a space where it might (notebook/results.md measures whether it does).
 
 Token positions for 'minilm': [CLS], the instruction's wordpieces, [SEP], left-aligned in
 `max_text_len` slots, zeros and mask after; slot k of two instructions holds their k-th

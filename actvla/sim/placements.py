@@ -3,7 +3,7 @@
 LIBERO evaluates its suites on their shipped init states, so demonstrations must start elsewhere:
 - `sampled`: LIBERO's own placement sampler at the attempt's seed (below the seeds kept for
   evaluation). It reproduces libero_goal's distribution (93.3 % on unseen shipped scenes against
-  94–96 % on demonstrated ones, docs/results.md);
+  94–96 % on demonstrated ones, notebook/results.md);
 - `perturbed`: a shipped scene with every object shifted together by 1–3 cm in the table plane
   (direction and distance from the seed): the suites whose sampler draws other layouts than the
   shipped ones (libero_spatial: it puts the stove scene's bowl off the stove) keep their layouts,

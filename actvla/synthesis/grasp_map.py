@@ -4,7 +4,7 @@ Under relabel, A's skill brings the hand to the composed object, then either nev
 policy closes where A's demonstrations closed relative to A's object's body origin, and a bbq sauce's
 grasp point sits 2.3 cm above a cream cheese's) or closes it and never lifts (it waits for the fingers
 to close as far as on A's object: 1.5 cm on the wine bottle's neck, where the milk carton stops them at
-5.4 cm; docs/results.md §30). So, in A's phase, the composed object is shown at A's object's
+5.4 cm; notebook/results.md §30). So, in A's phase, the composed object is shown at A's object's
 orientation and shifted by the difference of the two grasp points (the demonstrator's grasp model),
 so that A's grasp of what it sees lands on the composed object's; and once the closing fingers stop,
 they are shown as the phase's base task's originals held theirs (the median finger state over the

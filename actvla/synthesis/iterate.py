@@ -2,7 +2,7 @@
 
 The paper synthesizes once. On our CPU policy one pass from originals yields a handful of
 accepted rollouts, and a policy retrained on them composes what they show far more often
-(docs/results.md §14: 2 demos of a composition -> 15 of 24 accepted at the next pass). An
+(notebook/results.md §14: 2 demos of a composition -> 15 of 24 accepted at the next pass). An
 iteration is: latents of its checkpoint, `synthesize` up to parity (the target counts the
 chain's accepted episodes: its start's and iterations 1..i's, not another chain's in the same
 dataset; the budget counts this checkpoint's attempts, from starts no earlier iteration used),

@@ -2,7 +2,7 @@
 
 Text-latent steering moves the hidden states of the instruction; on our compact policy that
 moves the grasp but not the place: holding the composed object, the policy carries it to
-where A's demonstrations took that object, whatever the text says (docs/results.md §12, §26,
+where A's demonstrations took that object, whatever the text says (notebook/results.md §12, §26,
 §27). It has both halves, A's grasp of the object and B's carry of B's object to B's target,
 but never saw this object with that target. So this mode shows it what its demonstrations showed: until the
 composed object is lifted, A's instruction with the object named as A's object (A's skill: grasp
@@ -11,7 +11,7 @@ to B's target). A name swaps with the scene's own instance of that name, so the 
 one object per name. With a backdrop (SynthesisConfig.relabel_backdrop), B's skill also sees
 B's own scene: every other instance where B's first frame has it, the held object and the
 composed target where they really are, since B's carry follows the scene it was shown as
-much as the target (docs/results.md §28). With a grasp mapping (SynthesisConfig.grasp_map,
+much as the target (notebook/results.md §28). With a grasp mapping (SynthesisConfig.grasp_map,
 actvla.synthesis.grasp_map), A's skill sees the composed object where its grasp of A's object lands on
 it, and each skill sees the closed hand as its originals held theirs. Recorded episodes keep the true names, poses and
 the composed instruction: the relabeling is how the rollout is driven, never what is recorded.
