@@ -74,8 +74,9 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--preset", default="default", help="smoke | default | paper1 | paper (schemas.evaluation)")
     e.add_argument("--checkpoint", type=Path, help="checkpoint directory; default: the newest in the manifest")
     e.add_argument("--workers", type=int, default=2)
-    e.add_argument("--envs-per-worker", type=int, default=8,
-                   help="episodes of a task each worker steps in lockstep, one batched policy forward per query")
+    e.add_argument("--envs-per-worker", type=int, default=1,
+                   help="episodes of a task each worker steps in lockstep, one batched policy forward per query "
+                   "(pays off for a policy whose forward costs more than the physics)")
     e.add_argument("--n-execute", type=int, default=None,
                    help="actions executed before re-planning (1..chunk_len); default: the checkpoint's")
     e.add_argument("--steering", choices=["latents", "prompt_switch", "relabel"], default=None,

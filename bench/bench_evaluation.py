@@ -1,12 +1,13 @@
 """Evaluation throughput against bare stepping, in one run: env steps/s of full-budget blind episodes.
 
-Three configurations on the same workers: bare stepping (each worker steps one env with random
-actions, no policy), evaluation one env at a time (`--envs-per-worker 1`) and in lockstep
-batches (`--envs-per-worker 8`, one batched policy forward per query). The checkpoint has the
-default preset's architecture trained for a few steps, so its forward costs what the headline's
-does; it fails every episode, so each runs the whole libero_goal budget (300 steps), the worst
-case. Throughput includes worker start-up (spawn, checkpoint load, env builds), as a user's run
-pays it; a replay-rendered video is timed separately.
+Three configurations on the same workers: evaluation one env at a time (`--envs-per-worker 1`), in
+lockstep batches (`--envs-per-worker 8`, one batched policy forward per query), and bare stepping:
+the lockstep evaluation's own episodes re-run blind from their recorded actions (reset, the same
+actions, no policy), so the physics is the same and the ratio is what the evaluation loop costs
+above it. The checkpoint has the default preset's architecture trained for a few steps, so its
+forward costs what the headline's does; it fails every episode, so each runs the whole libero_goal
+budget (300 steps), the worst case. Throughput includes worker start-up (spawn, checkpoint load,
+env builds), as a user's run pays it; a replay-rendered video is timed separately.
 
     .venv/bin/python bench/bench_evaluation.py [--episodes 16] [--workers 2] [--checkpoint DIR]
 """
@@ -46,21 +47,21 @@ def checkpoint_of_default_size(workspace: Path) -> Path:
     return Path(train(workspace, [dataset_root(workspace, "libero_goal", "scripted")], recipe, progress=False).path)
 
 
-def bare_steps(steps: int) -> float:
-    """Wall time of one env's `steps` blind steps with random actions (resets every BUDGET steps)."""
-    import numpy as np
-
+def bare_steps(paths: list[Path]) -> int:
+    """Re-run evaluated episodes blind from their staged trajectories (start state + actions); returns steps."""
     from actvla.sim.env import LiberoEnv
     from actvla.sim.suites import load_suite
+    from actvla.trajectories import load_trajectory
 
-    rng = np.random.default_rng(0)
-    start = time.perf_counter()
+    steps = 0
     with LiberoEnv(load_suite("libero_goal").task(TASK)) as env:
-        for k in range(steps):
-            if k % BUDGET == 0:
-                env.reset(k, None)
-            env.step(np.append(rng.uniform(-0.3, 0.3, 6), -1.0))
-    return time.perf_counter() - start
+        for path in paths:
+            traj = load_trajectory(path)[1]
+            env.reset(traj.seed, traj.init_state)
+            for action in traj.actions:
+                env.step(action)
+            steps += traj.steps
+    return steps
 
 
 def main() -> None:
@@ -72,22 +73,25 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         ws = Path(tmp)
         checkpoint = args.checkpoint or checkpoint_of_default_size(ws)
-        total = args.episodes * BUDGET
-        start = time.perf_counter()
-        with ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-            list(pool.map(bare_steps, [total // args.workers] * args.workers))
-        bare = total / (time.perf_counter() - start)
-        metrics = {f"bare_env_steps_per_s_{args.workers}w": (round(bare, 1), "steps/s")}
+        rates, runs = {}, {}
         for envs in (1, LOCKSTEP):
             preset = EvalPreset(name=f"bench-e{envs}", seeds=1, episodes=args.episodes, videos_per_suite=0,
                                 step_budget=BUDGET)
             start = time.perf_counter()
-            report = evaluate(ws, checkpoint, ["libero_goal"], [TASK], preset, workers=args.workers,
-                              progress=False, envs_per_worker=envs)
+            runs[envs] = evaluate(ws, checkpoint, ["libero_goal"], [TASK], preset, workers=args.workers,
+                                  progress=False, envs_per_worker=envs)
             wall = time.perf_counter() - start
-            steps = sum(e.steps for r in report.evaluations for e in r.episode_results)
-            metrics[f"eval_env_steps_per_s_{args.workers}w_{envs}env"] = (round(steps / wall, 1), "steps/s")
-            metrics[f"eval_vs_bare_{args.workers}w_{envs}env"] = (round(steps / wall / bare, 2), "ratio")
+            rates[envs] = sum(e.steps for r in runs[envs].evaluations for e in r.episode_results) / wall
+        paths = sorted((runs[LOCKSTEP].run_dir / "trajectories").glob("*.npz"))
+        start = time.perf_counter()
+        with ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            steps = sum(pool.map(bare_steps, [paths[i::args.workers] for i in range(args.workers)]))
+        bare = steps / (time.perf_counter() - start)
+        metrics = {f"bare_env_steps_per_s_{args.workers}w": (round(bare, 1), "steps/s")}
+        for envs, rate in rates.items():
+            metrics[f"eval_env_steps_per_s_{args.workers}w_{envs}env"] = (round(rate, 1), "steps/s")
+            metrics[f"eval_vs_bare_{args.workers}w_{envs}env"] = (round(rate / bare, 2), "ratio")
+        total = steps
         start = time.perf_counter()
         video = evaluate(ws, checkpoint, ["libero_goal"], [TASK],
                          EvalPreset(name="bench-video", seeds=1, episodes=1, videos_per_suite=1), workers=1,

@@ -41,7 +41,7 @@ from schemas.policy import CheckpointRecord
 from schemas.suite import SuiteSpec, TaskSpec
 
 VIDEO_SIZE = 256
-ENVS_PER_WORKER = 8  # lockstep envs per worker: one policy forward serves them all
+ENVS_PER_WORKER = 1  # lockstep envs per worker; 1: this policy's forward is cheap beside the physics (docs/benchmarks.md)
 
 
 def evaluations_dir(workspace: Path) -> Path:
