@@ -8,7 +8,10 @@ BIN := $(VENV)/bin
 WORKSPACE ?= workspace
 # WORKSPACE may be relative (to the checkout) or absolute; the caches below need its absolute path.
 WORKSPACE_DIR = $(abspath $(WORKSPACE))
-APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6
+# Mesa EGL / OSMesa for headless rendering; FFmpeg 5 shared libraries for torchcodec, LeRobot's default video
+# decoder (without them it prints a traceback on import and falls back to PyAV)
+APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 \
+	libavutil57 libavcodec59 libavformat59 libavdevice59 libavfilter8 libswscale6 libswresample4
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 export HF_HUB_OFFLINE := 1
@@ -20,7 +23,7 @@ export PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS ?= 180
 
 ## Debian packages for headless rendering (Mesa EGL / OSMesa); a no-op when present.
 apt: $(VENV)/.apt-stamp
-$(VENV)/.apt-stamp:
+$(VENV)/.apt-stamp: Makefile
 	@mkdir -p $(VENV)
 	@missing=""; for p in $(APT_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
 	if [ -n "$$missing" ]; then \
