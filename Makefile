@@ -40,6 +40,9 @@ $(VENV)/.installed: pyproject.toml | $(VENV)/.apt-stamp
 	@test -x $(BIN)/python || $(PYTHON312) -m venv $(VENV)
 	$(BIN)/pip install -q -U pip
 	$(BIN)/pip install -q -e '.[dev]'
+	@# robosuite's defaults as its private macro file: without one it nags on every import
+	@site=$$($(BIN)/python -c "import sysconfig; print(sysconfig.get_paths()['purelib'])"); \
+	  test -f $$site/robosuite/macros_private.py || cp $$site/robosuite/macros.py $$site/robosuite/macros_private.py
 	@touch $@
 
 ## The main job on the embedded default preset: the act-pipeline flow without a server, then the audit.
