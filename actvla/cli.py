@@ -10,6 +10,8 @@ from actvla.manifest.db import MANIFEST_FILE, ManifestBusy, open_manifest
 
 THREADS_HELP = ("torch threads {what}: 1 (default) leaves a core to other work; 2 trains ~1.5x faster on an "
                 "otherwise idle 2-core machine and far slower beside other work (docs/benchmarks.md, train_samples_per_s)")
+STRICT_HELP = ("refuse a BDDL directory that holds a file LIBERO cannot load; by default such files are "
+               "reported and left out, and the valid ones are used")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -33,6 +35,7 @@ def _parser() -> argparse.ArgumentParser:
     o.add_argument("--noise-std", type=float, default=None,
                    help="DART: execute the demonstrator's actions with this xyz noise std (action units), record the clean ones")
     o.add_argument("--noise-hold", type=int, default=5, help="steps each noise offset is held (with --noise-std)")
+    o.add_argument("--strict", action="store_true", help=STRICT_HELP)
 
     co = sub.add_parser("copy-originals", help="seed this workspace with another one's original datasets")
     co.add_argument("--from", dest="source", type=Path, required=True, help="workspace to copy the originals from")
@@ -54,6 +57,7 @@ def _parser() -> argparse.ArgumentParser:
     c = sub.add_parser("compose", help="compose new tasks by re-pairing base objects and targets")
     c.add_argument("--suite", action="append", default=[], help="base suite (repeatable), e.g. libero_goal")
     c.add_argument("--from-table", type=Path, help="declared compositions in the format of pairs.csv")
+    c.add_argument("--strict", action="store_true", help=STRICT_HELP)
 
     t = sub.add_parser("train", help="behaviour cloning on the workspace's datasets")
     t.add_argument("--preset", default="default", help="smoke | default | paper")
@@ -165,9 +169,11 @@ def _undo_empty_workspace(workspace: Path, had_workspace: bool) -> None:
 def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "originals":
         from actvla.originals import run_originals
+        from actvla.sim.suites import report_bddl_files
         from schemas.config import ActionNoise, OriginalsConfig
         from schemas.recording import RecordingConfig
 
+        report_bddl_files([args.suite], strict=args.strict)
         recording = RecordingConfig(
             image_size=args.image_size,
             cameras=() if args.no_cameras else RecordingConfig().cameras,
@@ -203,11 +209,13 @@ def _dispatch(args: argparse.Namespace) -> int:
         return 0
     if args.command == "compose":
         from actvla.compose import compose
+        from actvla.sim.suites import report_bddl_files
 
         if not args.suite and args.from_table is None:
             raise ValueError("give at least one --suite (e.g. --suite libero_goal) or --from-table FILE")
+        report_bddl_files(args.suite, strict=args.strict)
         report = compose(args.workspace, args.suite, args.from_table)
-        print(report.summary())
+        print(report.as_text())
         return 0
     if args.command == "train":
         from actvla.policy.train import train

@@ -159,6 +159,7 @@ class Composition(BaseModel):
 
 class ExcludedTask(BaseModel):
     suite: str
+    name: str = Field(default="", description="BDDL file stem (instructions repeat in libero_90)")
     instruction: str
     reason: str
 
@@ -184,3 +185,9 @@ class ComposeReport(BaseModel):
             f"{len(self.compositions) - n_valid} invalid; {len(self.excluded_tasks)} base tasks excluded; "
             f"{self.validated} BDDL files validated in an env"
         )
+
+    def as_text(self) -> str:
+        """The summary, then each excluded base task with its reason (a count alone hides a broken file)."""
+        lines = [self.summary()]
+        lines += [f"  excluded {t.suite} {t.name} ({t.instruction!r}): {t.reason}" for t in self.excluded_tasks]
+        return "\n".join(lines)

@@ -13,13 +13,24 @@ class TaskSpec(BaseModel):
 
     suite: str
     name: str = Field(description="file stem of the BDDL file, e.g. put_the_bowl_on_the_plate")
-    instruction: str = Field(description="the :language of the BDDL file, lower case")
+    instruction: str = Field(
+        description="lower case; LIBERO's task name for a file named as a LIBERO task, else the file's :language"
+    )
     bddl_path: Path
     init_states_path: Path | None = Field(
         default=None, description="LIBERO .pruned_init file; None means sample placements at reset"
     )
     step_budget: int = Field(gt=0, description="policy steps allowed after the settle steps")
     index: int = Field(ge=0, description="position in its suite")
+
+
+class RejectedFile(BaseModel):
+    """A BDDL file of a suite directory that is not a LIBERO task, and why (the reason names the file)."""
+
+    model_config = ConfigDict(frozen=True)
+
+    path: Path
+    reason: str
 
 
 class SuiteSpec(BaseModel):
@@ -32,6 +43,14 @@ class SuiteSpec(BaseModel):
     source: str = Field(description="benchmark name or the directory the BDDL files came from")
     step_budget: int = Field(gt=0)
     tasks: tuple[TaskSpec, ...]
+    rejected: tuple[RejectedFile, ...] = Field(
+        default=(), description="a directory's BDDL files that are not LIBERO tasks; its other files are the tasks"
+    )
+
+    def file_verdicts(self) -> list[str]:
+        """One line per BDDL file of a directory suite: valid (and its instruction) or the reason it is left out."""
+        lines = [f"valid: {t.bddl_path.name} ({t.instruction!r})" for t in self.tasks]
+        return lines + [f"left out: {r.reason}" for r in self.rejected]
 
     def task(self, instruction_or_name: str) -> TaskSpec:
         """The task whose instruction or BDDL stem matches, else a ValueError listing the choices.

@@ -5,14 +5,19 @@ structured, editable scene and exact text output, so this module owns both direc
 """
 from __future__ import annotations
 
+import difflib
 import hashlib
 import re
+from functools import lru_cache
 from pathlib import Path
 
 from schemas.compose import Predicate, Region, SceneSpec
 
 _TOKEN = re.compile(r"\(|\)|[^\s()]+")
 _SECTIONS = ("domain", "language", "regions", "fixtures", "objects", "obj_of_interest", "init", "goal")
+# The table (or floor) each LIBERO problem class builds itself: its `_load_fixtures_in_arena`
+# skips these fixture types, so they are not in the object registry.
+ARENA_FIXTURES = ("table", "kitchen_table", "living_room_table", "study_table", "coffee_table", "floor")
 
 
 class BddlParseError(ValueError):
@@ -31,11 +36,46 @@ def parse_bddl_file(path: Path) -> SceneSpec:
 
 
 def parse_bddl(text: str, *, source: str = "<text>") -> SceneSpec:
+    """The scene of a LIBERO problem file whose problem class and types LIBERO knows."""
     try:
-        tree = _read_sexpr(text)
-        return _scene_from_tree(tree)
+        scene = _scene_from_tree(_read_sexpr(text))
     except BddlParseError as exc:
         raise BddlParseError(f"{source}: {exc} (expected a LIBERO problem file: (define (problem …) …))") from None
+    unknown = unknown_libero_type(scene)
+    if unknown:
+        raise BddlParseError(f"{source}: {unknown}")
+    return scene
+
+
+def unknown_libero_type(scene: SceneSpec) -> str | None:
+    """What LIBERO's registries lack (problem class, object or fixture type), or None.
+
+    Checked at parse time because LIBERO's env build fails on them much later, with a bare KeyError.
+    """
+    problems, types = _libero_registries()
+    if scene.problem.lower() not in problems:
+        return f"unknown problem class {scene.problem!r}{_did_you_mean(scene.problem.lower(), problems)}"
+    for kind, pairs, arena in (("object", scene.objects, ()), ("fixture", scene.fixtures, ARENA_FIXTURES)):
+        for name, category in pairs:
+            if category.lower() not in types and category.lower() not in arena:
+                return (f"{kind} {name} has type {category!r}, which LIBERO's object registry does not know"
+                        f"{_did_you_mean(category.lower(), types)}")
+    return None
+
+
+def _did_you_mean(word: str, known) -> str:
+    close = difflib.get_close_matches(word, list(known), n=3)
+    return f"; use one LIBERO registers, e.g. {', '.join(close)}" if close else "; use one LIBERO registers"
+
+
+@lru_cache(maxsize=1)
+def _libero_registries() -> tuple[frozenset[str], frozenset[str]]:
+    """(problem classes, object and fixture types) LIBERO registers, lower case as it looks them up."""
+    from actvla.sim import headless  # noqa: F401  (sets MUJOCO_GL before libero imports robosuite)
+    from libero.libero.envs.bddl_base_domain import TASK_MAPPING
+    from libero.libero.envs.objects import get_object_dict
+
+    return frozenset(TASK_MAPPING), frozenset(get_object_dict())
 
 
 def _read_sexpr(text: str) -> list:

@@ -91,7 +91,7 @@ def compose(workspace: Path, suites: Sequence[str], from_table: Path | None = No
         from_table=from_table,
         compositions=tuple(compositions),
         excluded_tasks=tuple(
-            ExcludedTask(suite=t.suite, instruction=t.instruction, reason=t.exclusion) for t in tasks if not t.eligible
+            ExcludedTask(suite=t.suite, name=t.name, instruction=t.instruction, reason=t.exclusion) for t in tasks if not t.eligible
         ),
         validated=validated,
     )

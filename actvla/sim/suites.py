@@ -10,9 +10,11 @@ import numpy as np
 from actvla.benchmarks import PACKAGED_SUITES, init_file
 from actvla.files import write_atomic
 from actvla.sim import headless  # noqa: F401  (sets MUJOCO_GL before libero imports robosuite)
-from schemas.suite import SuiteSpec, TaskSpec
+from schemas.suite import RejectedFile, SuiteSpec, TaskSpec
 
 BASE_SUITES = ("libero_goal", "libero_spatial")
+# LIBERO's own suites: a BDDL file named as one of their tasks is that task, with LIBERO's instruction.
+LIBERO_SUITES = ("libero_goal", "libero_spatial", "libero_object", "libero_10", "libero_90")
 # LIBERO evaluation budgets (OpenVLA/openpi protocol), counted after the settle steps.
 STEP_BUDGETS = {"libero_goal": 300, "libero_spatial": 220, "libero_object": 280, "libero_10": 520}
 DEFAULT_STEP_BUDGET = 300
@@ -56,7 +58,7 @@ def load_suite(name_or_dir: str) -> SuiteSpec:
             TaskSpec(
                 suite=name_or_dir,
                 name=t.name,
-                instruction=t.language.strip().lower(),
+                instruction=_libero_instruction(t.language),
                 bddl_path=(bddl_root / t.problem_folder / t.bddl_file).resolve(),
                 init_states_path=init,
                 step_budget=budget,
@@ -75,26 +77,86 @@ def _existing_init_file(path: Path) -> Path | None:
 
 
 def _suite_from_dir(path: Path) -> SuiteSpec:
+    """Every valid BDDL file of `path` as a task; the others in `rejected` with their reason, so
+    one bad file does not hide the good ones (a directory with no valid file is refused)."""
     files = sorted(path.glob("*.bddl"))
     if not files:
         raise ValueError(f"suite directory {path} holds no .bddl files")
+    problems = {f: bddl_file_problem(f) for f in files}
+    rejected = tuple(RejectedFile(path=f.resolve(), reason=p) for f, p in problems.items() if p)
+    good = [f for f, p in problems.items() if p is None]
+    if not good:
+        reasons = "\n  ".join(r.reason for r in rejected)
+        raise ValueError(f"suite directory {path} holds no valid BDDL file; fix these:\n  {reasons}")
     name = path.resolve().name
     budget = step_budget_for(name)
     tasks = []
-    for i, f in enumerate(files):
+    for i, f in enumerate(good):
         init = init_file(f)
         tasks.append(
             TaskSpec(
                 suite=name,
                 name=f.stem,
-                instruction=read_instruction(f),
+                instruction=libero_task_names().get(f.name) or read_instruction(f),
                 bddl_path=f.resolve(),
                 init_states_path=init.resolve() if init.is_file() else None,
                 step_budget=budget,
                 index=i,
             )
         )
-    return SuiteSpec(name=name, kind="bddl_dir", source=str(path.resolve()), step_budget=budget, tasks=tuple(tasks))
+    return SuiteSpec(name=name, kind="bddl_dir", source=str(path.resolve()), step_budget=budget, tasks=tuple(tasks),
+                     rejected=rejected)
+
+
+def report_bddl_files(suites: list[str], *, strict: bool = False) -> None:
+    """Print the verdict on every file of each BDDL-directory suite; `strict` refuses a directory
+    with a file left out (before any stage records anything)."""
+    for name in suites:
+        suite = load_suite(str(name))
+        if suite.kind != "bddl_dir":
+            continue
+        print(f"suite {suite.name} ({suite.source}): {len(suite.tasks)} of "
+              f"{len(suite.tasks) + len(suite.rejected)} BDDL files valid")
+        print("\n".join("  " + line for line in suite.file_verdicts()), flush=True)
+        if strict and suite.rejected:
+            reasons = "\n  ".join(r.reason for r in suite.rejected)
+            raise ValueError(f"--strict: {len(suite.rejected)} BDDL file(s) of {name} are not LIBERO tasks; fix or "
+                             f"remove them, or drop --strict to go on with the valid ones:\n  {reasons}")
+
+
+def bddl_file_problem(bddl_file: Path) -> str | None:
+    """Why a file is not a LIBERO task (unparsable, or a type LIBERO does not know), naming the file; None if it is."""
+    from actvla.compose.bddl import parse_bddl_file  # imported here: actvla.compose imports this module
+
+    try:
+        parse_bddl_file(bddl_file)
+    except ValueError as exc:
+        return str(exc)
+    return None
+
+
+@lru_cache(maxsize=1)
+def libero_task_names() -> dict[str, str]:
+    """BDDL file name → instruction of LIBERO's tasks: the one rule for a task's instruction.
+
+    LIBERO names a task by its file name, and the file's (:language) often says otherwise
+    ("put the cream cheese in the bowl" has "… on the bowl"), so a copy of a LIBERO file in a
+    directory keeps LIBERO's instruction and `subset` never renames a task.
+    """
+    from libero.libero import benchmark
+
+    registry = benchmark.get_benchmark_dict()
+    names = {}
+    for suite in LIBERO_SUITES:
+        bench = registry[suite]()
+        for i in range(bench.n_tasks):
+            t = bench.get_task(i)
+            names[t.bddl_file] = _libero_instruction(t.language)
+    return names
+
+
+def _libero_instruction(language: str) -> str:
+    return " ".join(language.split()).lower()
 
 
 def write_subset(source: str, names: list[str], out: Path) -> SuiteSpec:

@@ -1,0 +1,118 @@
+"""Directories of BDDL files as suites (issue 45): a verdict per file, LIBERO's types checked at parse
+time, excluded base tasks named, and one instruction rule for LIBERO's tasks wherever they sit."""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+from actvla.cli import main
+from actvla.compose.bddl import BddlParseError, parse_bddl
+from actvla.manifest import open_manifest
+from actvla.manifest.compositions import read_compositions
+from actvla.originals import select_tasks
+from actvla.sim.suites import load_suite, write_subset
+from schemas.config import OriginalsConfig
+
+BOWL_PLATE, CHEESE_BOWL = "put the bowl on the plate", "put the cream cheese in the bowl"
+GOAL = load_suite("libero_goal")
+
+
+def _goal_text(instruction: str) -> str:
+    return GOAL.task(instruction).bddl_path.read_text()
+
+
+@pytest.fixture()
+def mixed_dir(tmp_path) -> Path:
+    """Two LIBERO goal tasks, one truncated file and one with an object type LIBERO does not know."""
+    d = tmp_path / "mixed"
+    d.mkdir()
+    for instruction in (BOWL_PLATE, CHEESE_BOWL):
+        shutil.copy(GOAL.task(instruction).bddl_path, d)
+    (d / "broken.bddl").write_text(_goal_text(BOWL_PLATE)[:400])
+    (d / "teapot.bddl").write_text(_goal_text(BOWL_PLATE).replace("wine_bottle_1 - wine_bottle", "wine_bottle_1 - flying_teapot"))
+    load_suite.cache_clear()
+    return d
+
+
+def test_a_directory_keeps_its_valid_files_and_names_each_bad_one_with_its_reason(mixed_dir):
+    suite = load_suite(str(mixed_dir))
+    assert sorted(t.instruction for t in suite.tasks) == [BOWL_PLATE, CHEESE_BOWL]
+    reasons = {r.path.name: r.reason for r in suite.rejected}
+    assert sorted(reasons) == ["broken.bddl", "teapot.bddl"]
+    assert str(mixed_dir / "broken.bddl") in reasons["broken.bddl"] and "unclosed '('" in reasons["broken.bddl"]
+    assert str(mixed_dir / "teapot.bddl") in reasons["teapot.bddl"] and "'flying_teapot'" in reasons["teapot.bddl"]
+    assert len(suite.file_verdicts()) == 4
+
+
+def test_compose_goes_on_with_the_valid_files_and_strict_refuses_before_recording(mixed_dir, tmp_path, capsys):
+    ws = tmp_path / "ws"
+    assert main(["--workspace", str(ws), "compose", "--suite", str(mixed_dir), "--strict"]) == 2
+    err = capsys.readouterr().err
+    assert "--strict: 2 BDDL file(s)" in err and "broken.bddl" in err and "teapot.bddl" in err
+    assert not ws.exists()  # nothing recorded
+
+    assert main(["--workspace", str(ws), "compose", "--suite", str(mixed_dir)]) == 0
+    out = capsys.readouterr().out
+    assert "2 of 4 BDDL files valid" in out
+    assert f"left out: {mixed_dir / 'teapot.bddl'}: object wine_bottle_1 has type 'flying_teapot'" in out
+    with open_manifest(ws) as m:
+        valid = read_compositions(m, valid_only=True)
+    assert [c.instruction for c in valid] == ["put the cream cheese on the plate"]
+
+
+def test_originals_go_on_with_the_valid_files_and_strict_refuses(mixed_dir, tmp_path, capsys):
+    ws = tmp_path / "ws"
+    assert main(["--workspace", str(ws), "originals", "--suite", str(mixed_dir), "--strict", "--no-cameras"]) == 2
+    assert "broken.bddl" in capsys.readouterr().err and not ws.exists()
+    suite, tasks, _ = select_tasks(OriginalsConfig(workspace=ws, suite=str(mixed_dir), tasks=(BOWL_PLATE,)))
+    assert [t.instruction for t in tasks] == [BOWL_PLATE] and len(suite.rejected) == 2
+
+
+def test_a_directory_without_a_valid_file_is_refused_with_every_reason(mixed_dir, tmp_path, capsys):
+    for good in (BOWL_PLATE, CHEESE_BOWL):
+        (mixed_dir / (good.replace(" ", "_") + ".bddl")).unlink()
+    load_suite.cache_clear()
+    assert main(["--workspace", str(tmp_path / "ws"), "compose", "--suite", str(mixed_dir)]) == 2
+    err = capsys.readouterr().err
+    assert "holds no valid BDDL file" in err and "broken.bddl" in err and "flying_teapot" in err
+
+
+def test_unknown_object_fixture_and_problem_types_fail_at_parse_time_naming_type_and_file():
+    text = _goal_text(BOWL_PLATE)
+    with pytest.raises(BddlParseError, match=r"x\.bddl: object plate_1 has type 'plat'.*e\.g\. plate"):
+        parse_bddl(text.replace("plate_1 - plate", "plate_1 - plat"), source="x.bddl")
+    with pytest.raises(BddlParseError, match=r"fixture flat_stove_1 has type 'gas_stove'"):
+        parse_bddl(text.replace("flat_stove_1 - flat_stove", "flat_stove_1 - gas_stove"), source="x.bddl")
+    with pytest.raises(BddlParseError, match=r"unknown problem class 'LIBERO_Moon_Manipulation'"):
+        parse_bddl(text.replace("LIBERO_Tabletop_Manipulation", "LIBERO_Moon_Manipulation"), source="x.bddl")
+
+
+def test_each_excluded_base_task_is_printed_with_its_reason(tmp_path, capsys):
+    d = tmp_path / "lost"
+    d.mkdir()
+    shutil.copy(GOAL.task(BOWL_PLATE).bddl_path, d)
+    lost = _goal_text(BOWL_PLATE).replace("Put the bowl on the plate", "put the bowl on the shelf")
+    (d / "lost_goal.bddl").write_text(lost.replace("(On akita_black_bowl_1 plate_1)", "(On akita_black_bowl_1 main_table_shelf)"))
+    load_suite.cache_clear()
+    assert main(["--workspace", str(tmp_path / "ws"), "compose", "--suite", str(d)]) == 0
+    out = capsys.readouterr().out
+    assert ("excluded lost lost_goal ('put the bowl on the shelf'): goal target 'main_table_shelf' is neither an "
+            "object nor a region of the scene") in out
+
+
+@pytest.mark.parametrize("source", ["libero_goal", "libero_spatial", "libero_object", "libero_90"])
+def test_a_subset_of_libero_tasks_keeps_libero_s_instructions(source, tmp_path):
+    suite = load_suite(source)
+    names = list(dict.fromkeys({t.instruction: t.name for t in suite.tasks}.values()))  # one scene per instruction
+    subset = write_subset(source, names, tmp_path / "picked")
+    assert {t.name: t.instruction for t in subset.tasks} == {t.name: t.instruction for t in suite.tasks if t.name in names}
+
+
+def test_a_file_not_named_as_a_libero_task_takes_its_language(tmp_path):
+    d = tmp_path / "renamed"
+    d.mkdir()
+    shutil.copy(GOAL.task(CHEESE_BOWL).bddl_path, d / "my_cheese_task.bddl")
+    load_suite.cache_clear()
+    assert load_suite(str(d)).task("my_cheese_task").instruction == "put the cream cheese on the bowl"
