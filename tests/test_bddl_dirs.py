@@ -116,3 +116,30 @@ def test_a_file_not_named_as_a_libero_task_takes_its_language(tmp_path):
     shutil.copy(GOAL.task(CHEESE_BOWL).bddl_path, d / "my_cheese_task.bddl")
     load_suite.cache_clear()
     assert load_suite(str(d)).task("my_cheese_task").instruction == "put the cream cheese on the bowl"
+
+
+@pytest.fixture(scope="module")
+def study_scenes(tmp_path_factory) -> Path:
+    """libero_90's 17 study-room scenes: some instructions repeat across them (8.6 s to compose
+    here, against 48 s for the whole of libero_90, whose 126 shared ids these reproduce)."""
+    d = tmp_path_factory.mktemp("l90") / "study90"
+    d.mkdir()
+    for t in load_suite("libero_90").tasks:
+        if t.name.startswith("STUDY_SCENE"):
+            shutil.copy(t.bddl_path, d)
+    return d
+
+
+def test_libero_90_pairs_in_other_scenes_get_their_own_ids_and_the_manifest_matches_the_files(study_scenes, tmp_path):
+    from actvla.compose import compose
+
+    assert load_suite(str(study_scenes)).shared_instructions()  # the case: one instruction, several scenes
+    report = compose(tmp_path / "ws", [str(study_scenes)])
+    ids = [c.composition_id for c in report.compositions]
+    assert len(set(ids)) == len(ids) == 156
+    with open_manifest(tmp_path / "ws") as m:
+        rows = read_compositions(m)
+    assert len(rows) == len(ids)
+    valid_files = sorted(Path(c.bddl_path).name for c in rows if c.verdict.value == "valid")
+    on_disk = sorted(p.name for p in (tmp_path / "ws" / "compositions" / "study90_ood").glob("*.bddl"))
+    assert valid_files == on_disk and len(on_disk) == len(report.valid())

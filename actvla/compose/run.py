@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import re
+from collections import Counter
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Sequence
@@ -26,6 +27,7 @@ from actvla.manifest import open_manifest
 from actvla.manifest.compositions import cached_validation, record_validation, upsert_compositions
 from actvla.workspace import compositions_dir
 from schemas.compose import (
+    BaseTask,
     ComposeReport,
     Composition,
     CompositionSource,
@@ -51,12 +53,16 @@ class _Draft:
     rejection: str | None
     lambda_policy_queries: int | None = None
     superseded: bool = False
+    scenes: tuple[str, ...] = ()
 
     @property
     def composition_id(self) -> str:
+        """One id per pair of base scenes: the base instructions name them, and where a suite
+        repeats an instruction (libero_90) the BDDL names of both scenes join the key (`scenes`),
+        so pairs in other scenes never share an id and overwrite each other's row."""
         key = "|".join(
             [self.source.value, self.ood_suite, self.base_a.suite, self.base_a.instruction]
-            + [self.base_b.suite, self.base_b.instruction, self.instruction or "", self.file_name]
+            + [self.base_b.suite, self.base_b.instruction, self.instruction or "", self.file_name, *self.scenes]
         )
         return "cmp-" + hashlib.sha256(key.encode()).hexdigest()[:16]
 
@@ -69,7 +75,8 @@ def compose(workspace: Path, suites: Sequence[str], from_table: Path | None = No
     workspace = Path(workspace)
     tasks = [t for suite in dict.fromkeys(suites) for t in load_base_tasks(suite)]
     drafts = [_declared_draft(r) for r in read_declared_table(from_table)] if from_table else []
-    drafts += [_enumerated_draft(c) for c in enumerate_candidates(tasks)]
+    repeated = _repeated_instructions(tasks)
+    drafts += [_enumerated_draft(c, repeated) for c in enumerate_candidates(tasks)]
     drafts = _one_task_per_instruction(drafts)
     with open_manifest(workspace) as manifest:
         verdicts, validated = {}, 0
@@ -103,7 +110,14 @@ def slug(instruction: str) -> str:
     return re.sub(r"[^a-z0-9]+", "_", instruction.lower()).strip("_")
 
 
-def _enumerated_draft(c: Candidate) -> _Draft:
+def _repeated_instructions(tasks: list[BaseTask]) -> set[tuple[str, str]]:
+    """(suite, instruction) that several scenes of the suite carry: their instruction alone does not name a scene."""
+    counts = Counter((t.suite, t.instruction) for t in tasks)
+    return {key for key, n in counts.items() if n > 1}
+
+
+def _enumerated_draft(c: Candidate, repeated: set[tuple[str, str]]) -> _Draft:
+    named_by_file = {(c.a.suite, c.a.instruction), (c.b.suite, c.b.instruction)} & repeated
     return _Draft(
         source=CompositionSource.ENUMERATED,
         ood_suite=c.ood_suite,
@@ -113,6 +127,7 @@ def _enumerated_draft(c: Candidate) -> _Draft:
         file_name=slug(c.instruction) + ".bddl",
         text=render_bddl(c.scene) if c.scene is not None else None,
         rejection=c.rejection,
+        scenes=(c.a.name, c.b.name) if named_by_file else (),
     )
 
 
