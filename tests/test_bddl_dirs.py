@@ -143,3 +143,38 @@ def test_libero_90_pairs_in_other_scenes_get_their_own_ids_and_the_manifest_matc
     valid_files = sorted(Path(c.bddl_path).name for c in rows if c.verdict.value == "valid")
     on_disk = sorted(p.name for p in (tmp_path / "ws" / "compositions" / "study90_ood").glob("*.bddl"))
     assert valid_files == on_disk and len(on_disk) == len(report.valid())
+
+
+def test_pairs_that_build_one_scene_in_other_words_are_one_task(tmp_path):
+    from actvla.compose.base_tasks import load_base_tasks
+    from actvla.compose.pairing import enumerate_candidates
+
+    d = tmp_path / "worded"
+    d.mkdir()
+    for instruction in (BOWL_PLATE, CHEESE_BOWL):
+        shutil.copy(GOAL.task(instruction).bddl_path, d)
+    (d / "bowl_on_the_white_plate.bddl").write_text(
+        _goal_text(BOWL_PLATE).replace("Put the bowl on the plate", "put the bowl on the white plate"))
+    load_suite.cache_clear()
+    cheese = [c for c in enumerate_candidates(load_base_tasks(str(d))) if c.a.goal.object == "cream_cheese_1"
+              and c.b.goal.target == "plate_1"]
+    assert sorted(c.instruction for c in cheese) == ["put the cream cheese on the plate", "put the cream cheese on the white plate"]
+    kept, dropped = sorted(cheese, key=lambda c: c.scene is None)
+    assert kept.scene is not None and dropped.scene is None
+    assert dropped.rejection.startswith("duplicate:") and f"worded {kept.instruction!r}" in dropped.rejection
+
+
+def test_libero_90_compositions_keep_the_qualifier_a_scene_needs_or_are_rejected_as_ambiguous():
+    from actvla.compose.base_tasks import load_base_tasks
+    from actvla.compose.pairing import enumerate_candidates
+
+    candidates = enumerate_candidates(load_base_tasks("libero_90"))
+    by_names = {(c.a.name, c.b.name): c for c in candidates}
+    three_bowls = [c for c in candidates if c.a.name == "KITCHEN_SCENE2_put_the_middle_black_bowl_on_the_plate" and c.scene]
+    assert three_bowls and all(c.instruction.startswith("put the middle black bowl ") for c in three_bowls)
+    two_plates = by_names["LIVING_ROOM_SCENE5_put_the_red_mug_on_the_left_plate", "LIVING_ROOM_SCENE6_put_the_red_mug_on_the_plate"]
+    assert two_plates.scene is None
+    assert two_plates.rejection == ("ambiguous target: A's scene holds 2 objects of type plate and B's 'the plate' "
+                                    "says which only in B's scene, where it is the only one")
+    qualified = by_names["LIVING_ROOM_SCENE5_put_the_white_mug_on_the_left_plate", "LIVING_ROOM_SCENE5_put_the_red_mug_on_the_right_plate"]
+    assert qualified.instruction == "put the white mug on the right plate" and qualified.scene is not None

@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 
 from actvla.compose.grammar import compose_instruction
 from actvla.compose.scene import CompositionRejected, compose_scene, map_target
-from schemas.compose import BaseTask, SceneSpec
+from schemas.compose import BaseTask, SceneSpec, TargetKind
 
 # Targets that physically take only some objects: the rack's slot holds a bottle by its neck.
 TARGET_ACCEPTS = {"wine_rack": ("wine_bottle",)}
@@ -48,7 +48,7 @@ def enumerate_candidates(tasks: list[BaseTask]) -> list[Candidate]:
             if a is b or a.scene.problem != b.scene.problem:
                 continue
             instruction = compose_instruction(
-                nouns[a.goal.object_category], a.parts.location_phrase, b.parts.relation_phrase, b.parts.target_phrase
+                object_noun(a, nouns), a.parts.location_phrase, b.parts.relation_phrase, b.parts.target_phrase
             )
             try:
                 scene, rejection = _compose(a, b, instruction, eligible), None
@@ -65,19 +65,55 @@ def _kinship(c: Candidate) -> tuple[bool, bool, bool]:
 
 
 def _one_pair_per_scene(candidates: list[Candidate]) -> list[Candidate]:
+    """Keep one pair per scene, the scene compared without its wording: "… on the plate" and
+    "… on the left plate" building one scene are one task."""
     kept: dict[tuple[str, SceneSpec], Candidate] = {}
     for c in sorted((c for c in candidates if c.scene is not None), key=_kinship):
-        kept.setdefault((c.ood_suite, c.scene), c)
+        kept.setdefault(_scene_key(c), c)
     out = []
     for c in candidates:
-        owner = kept.get((c.ood_suite, c.scene)) if c.scene is not None else None
+        owner = kept.get(_scene_key(c)) if c.scene is not None else None
         if owner is not None and owner is not c:
+            worded = "" if owner.instruction == c.instruction else f", worded {owner.instruction!r}"
             c = replace(c, scene=None, rejection=(
                 f"duplicate: the pair ({owner.a.suite} {owner.a.instruction!r}, {owner.b.suite} "
-                f"{owner.b.instruction!r}) builds the same scene in {c.ood_suite}"
+                f"{owner.b.instruction!r}) builds the same scene in {c.ood_suite}{worded}"
             ))
         out.append(c)
     return out
+
+
+def _scene_key(c: Candidate) -> tuple[str, SceneSpec]:
+    return c.ood_suite, c.scene.model_copy(update=dict(language=""))
+
+
+def object_noun(a: BaseTask, nouns: dict[str, str]) -> str:
+    """The name of A's object in the composed instruction: its kind's shortest name, unless A's
+    scene holds several of that kind and only A's own words tell which ("the middle black bowl";
+    a location phrase, kept anyway, tells it in libero_spatial)."""
+    if a.parts.location_phrase or _instances(a.scene, a.goal.object_category) == 1:
+        return nouns[a.goal.object_category]
+    return a.parts.object_noun
+
+
+def _instances(scene: SceneSpec, category: str) -> int:
+    return sum(1 for _, c in scene.objects if c == category)
+
+
+def _ambiguous_target(a: BaseTask, b: BaseTask) -> str | None:
+    """Why B's words for its target do not say which object of A's scene is meant, or None.
+
+    B's scene had one of the target's kind, so B said just "the plate"; in A's scene with two
+    plates that names neither (a qualified phrase, "the left plate", came from a scene that needed it).
+    """
+    kind = b.goal.target_category
+    if b.goal.target_kind not in (TargetKind.OBJECT, TargetKind.OBJECT_REGION):
+        return None
+    here, there = _instances(a.scene, kind), _instances(b.scene, kind)
+    if here > 1 and there == 1:
+        return (f"ambiguous target: A's scene holds {here} objects of type {kind} and B's "
+                f"{b.parts.target_phrase!r} says which only in B's scene, where it is the only one")
+    return None
 
 
 def object_nouns(tasks: list[BaseTask]) -> dict[str, str]:
@@ -99,6 +135,9 @@ def _compose(a: BaseTask, b: BaseTask, instruction: str, eligible: list[BaseTask
             f"physically absurd: a {b.goal.target_category} takes only {', '.join(accepts)}, "
             f"not {a.goal.object_category}"
         )
+    ambiguous = _ambiguous_target(a, b)
+    if ambiguous:
+        raise CompositionRejected(ambiguous)
     for t in eligible:
         same_scene = t.suite == a.suite and t.scene.problem == a.scene.problem
         if same_scene and (t.goal.object, t.goal.target) == (obj, target):
