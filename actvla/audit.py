@@ -1,11 +1,13 @@
 """`actvla audit`: parity of synthetic vs original volume, per-task counts and the held-out check, from the manifest."""
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from pydantic import BaseModel, Field, computed_field
 
 from actvla.manifest.db import open_manifest
+from actvla.recording.journal import STATE_FILE
 
 
 class ParityRow(BaseModel):
@@ -44,6 +46,14 @@ class SceneOverlapRow(BaseModel):
     by_origin: dict[str, int]
 
 
+class PendingRollback(BaseModel):
+    """An undo journal a killed writer left beside a dataset: its next writer resolves it."""
+
+    dataset_root: str  # relative to the workspace
+    episode_uids: list[str]
+    resolution: str  # "kept" (every uid reached the manifest) or "rolled back"
+
+
 class AuditReport(BaseModel):
     workspace: str
     schema_version: int
@@ -54,6 +64,8 @@ class AuditReport(BaseModel):
     verdicts: list[VerdictCount]
     scene_overlap: list[SceneOverlapRow]
     unknown_scenes: int = Field(description="accepted episodes without a scene fingerprint (ingested, or older rows)")
+    pending_rollbacks: list[PendingRollback] = Field(
+        default=[], description="episodes a killed writer left unresolved; resolved when the dataset is next written")
 
     def as_text(self) -> str:
         """Plain-text tables for a terminal (`actvla audit`); `model_dump_json()` is the `--json` form."""
@@ -112,8 +124,21 @@ def audit(workspace: Path) -> AuditReport:
         return AuditReport(
             workspace=str(Path(workspace).resolve()), schema_version=m.version(), attempted=attempted,
             accepted=accepted, parity=parity, tasks=tasks, verdicts=verdicts, scene_overlap=overlap,
-            unknown_scenes=unknown,
+            unknown_scenes=unknown, pending_rollbacks=pending_rollbacks(Path(workspace), con),
         )
+
+
+def pending_rollbacks(workspace: Path, con) -> list[PendingRollback]:
+    """Journals of killed writers (`<dataset>.txn`, see actvla.recording.journal), with what their next writer does:
+    a dataset may hold episodes of such a batch that the manifest does not, until then."""
+    out = []
+    for state in sorted((workspace / "datasets").glob(f"*/*.txn/{STATE_FILE}")):
+        root = state.parent.with_name(state.parent.name[: -len(".txn")])
+        uids = json.loads(state.read_text())["episode_uids"]
+        known = con.execute("SELECT count(*) FROM episodes WHERE list_contains(?, episode_uid)", [uids]).fetchone()[0]
+        out.append(PendingRollback(dataset_root=root.relative_to(workspace).as_posix(), episode_uids=uids,
+                                   resolution="kept" if known == len(uids) else "rolled back"))
+    return out
 
 
 def render_text(report: AuditReport) -> str:
@@ -143,6 +168,9 @@ def render_text(report: AuditReport) -> str:
                [[o.suite, o.evaluation_scenes, o.overlapping_episodes,
                  ", ".join(f"{k} {v}" for k, v in o.by_origin.items()) or "-"] for o in report.scene_overlap]),
     ]
+    for p in report.pending_rollbacks:
+        parts.append(f"pending rollback: {p.dataset_root}: episodes {', '.join(p.episode_uids)} of a killed writer are "
+                     f"unresolved; the next run that writes this dataset resolves them ({p.resolution})")
     if report.unknown_scenes:
         parts.append(f"  {report.unknown_scenes} accepted episodes have no scene fingerprint (ingested, or recorded "
                      "before fingerprints): the check cannot see them")

@@ -19,7 +19,7 @@ import pytest
 
 from actvla.manifest.db import open_manifest
 from actvla.manifest.episodes import code_version, dataset_episode_indices, get_attempt
-from actvla.recording import journal
+from actvla.recording import journal, publish
 from actvla.recording.features import (
     dataset_features,
     frame_from_obs,
@@ -332,11 +332,12 @@ def test_sigkill_leaves_no_half_episode_and_the_next_run_continues(tmp_path, kil
     if kill_at != "mid_episode":
         assert journal.journal_dir(root).exists()  # the dead process left its batch unresolved
 
-    if kill_at == "mid_episode":
-        assert any(p.name.startswith("tmp") for p in root.rglob("*"))  # the encoder's half-written video
+    if kill_at == "mid_episode":  # the encoder's half-written video lies in lerobot's work copy, never in the dataset
+        assert any(p.name.startswith("tmp") for p in publish.work_dir(root).rglob("*"))
+        assert not any(p.name.startswith("tmp") for p in root.rglob("*"))
     with open_manifest(tmp_path) as m, EpisodeWriter(tmp_path, "libero_goal", "scripted", NAMES, m, RecordingConfig()):
         pass  # opening recovers
-    assert not journal.journal_dir(root).exists()
+    assert not journal.journal_dir(root).exists() and not publish.work_dir(root).exists()
     if root.exists():
         assert not any(p.name.startswith("tmp") for p in root.rglob("*"))
     assert dataset_matches_manifest(tmp_path, root) == kept

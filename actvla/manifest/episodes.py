@@ -8,6 +8,7 @@ from __future__ import annotations
 import subprocess
 from functools import lru_cache
 from pathlib import Path
+from typing import Callable
 
 from actvla.manifest.db import Manifest
 from schemas.episode import EpisodeAttempt, Origin, Verdict
@@ -73,8 +74,14 @@ def register_named_suite(
             )
 
 
-def insert_attempts(manifest: Manifest, attempts: list[EpisodeAttempt]) -> int:
-    """Insert attempts in one transaction; returns how many were new (uids already present are skipped)."""
+CompanionRows = Callable[[object, list[EpisodeAttempt]], None]  # (connection, attempts): rows about these episodes
+
+
+def insert_attempts(manifest: Manifest, attempts: list[EpisodeAttempt], companions: CompanionRows | None = None) -> int:
+    """Insert attempts in one transaction; returns how many were new (uids already present are skipped).
+
+    `companions` writes other tables' rows about the same episodes (a synthetic attempt's provenance) in
+    that transaction, so no reader, and no kill, ever sees one table ahead of the other."""
     if not attempts:
         return 0
     placeholders = ", ".join("?" for _ in EPISODE_COLUMNS)
@@ -84,6 +91,8 @@ def insert_attempts(manifest: Manifest, attempts: list[EpisodeAttempt]) -> int:
         for a in attempts:
             _check_consistent(a)
             con.execute(sql, [_sql_value(getattr(a, c)) for c in EPISODE_COLUMNS])
+        if companions is not None:
+            companions(con, attempts)
         after = con.execute("SELECT count(*) FROM episodes").fetchone()[0]
     return int(after - before)
 

@@ -3,8 +3,9 @@
 - ``synthetic_episodes``: provenance of every steered attempt (composition, base tasks,
   latent ids, λ, checkpoint sha256, steering, seed, worker), keyed by episode_uid; its
   outcome and dataset position are the ``episodes`` row of the same uid (dual filter:
-  every attempt has one, accepted or not). Written before the attempt is recorded, so a
-  kill between the two loses no provenance.
+  every attempt has one, accepted or not). Written in the transaction of that ``episodes``
+  row (`provenance_of`), so a reader never sees one table ahead of the other; the staged file
+  keeps the provenance until then.
 - ``lambda_probes``: the yield of every λ candidate probed for a composition, and which
   one was chosen.
 
@@ -16,6 +17,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from actvla.manifest.db import Manifest, register_migration
+from actvla.manifest.episodes import CompanionRows
+from schemas.episode import EpisodeAttempt
 from schemas.synthesis import LambdaProbe, SyntheticAttempt, TargetScope
 
 
@@ -87,11 +90,26 @@ def insert_synthetic_attempts(manifest: Manifest, attempts: list[SyntheticAttemp
     """Enter provenance rows; a uid already present is kept (reruns add nothing)."""
     if not attempts:
         return
+    with manifest.transaction() as con:
+        _insert_provenance(con, attempts)
+
+
+def provenance_of(attempts: list[SyntheticAttempt]) -> CompanionRows:
+    """Companion rows for `insert_attempts`: each episode's provenance enters with its `episodes` row."""
+    by_uid = {a.episode_uid: a for a in attempts}
+
+    def insert(con, episodes: list[EpisodeAttempt]) -> None:
+        _insert_provenance(con, [by_uid[e.episode_uid] for e in episodes if e.episode_uid in by_uid])
+
+    return insert
+
+
+def _insert_provenance(con, attempts: list[SyntheticAttempt]) -> None:
     sql = (
         f"INSERT INTO synthetic_episodes ({', '.join(_ATTEMPT_COLUMNS)}) "
         f"VALUES ({', '.join('?' for _ in _ATTEMPT_COLUMNS)}) ON CONFLICT (episode_uid) DO NOTHING"
     )
-    with manifest.transaction() as con:
+    if attempts:
         con.executemany(sql, [[getattr(a, c) for c in _ATTEMPT_COLUMNS] for a in attempts])
 
 

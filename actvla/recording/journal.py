@@ -40,7 +40,7 @@ def begin(root: Path, episode_uids: list[str]) -> None:
     existed = root.exists()
     files = sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file()) if existed else []
     for rel in files:
-        if _is_mutable(rel):
+        if is_mutable(rel):
             dst = tmp / SAVED / rel
             dst.parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(root / rel, dst)
@@ -83,14 +83,14 @@ def rollback(root: Path) -> None:
                 p.rmdir()
         saved = jdir / SAVED
         for rel in state["files"]:
-            if _is_mutable(rel):
+            if is_mutable(rel):
                 tmp = root / (rel + ".restore")
                 shutil.copy2(saved / rel, tmp)
                 os.replace(tmp, root / rel)
     _remove(jdir)
 
 
-def _is_mutable(rel: str) -> bool:
+def is_mutable(rel: str) -> bool:
     """Files lerobot rewrites in place when appending: everything in meta/ except meta/episodes/."""
     parts = Path(rel).parts
     return len(parts) >= 2 and parts[0] == "meta" and parts[1] != "episodes"

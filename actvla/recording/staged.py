@@ -15,6 +15,8 @@ from staged frames. The synthesis workers stage no frames, so their episodes are
 """
 from __future__ import annotations
 
+import json
+import logging
 from pathlib import Path
 from typing import Iterable, Iterator
 
@@ -22,7 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from actvla.manifest import open_manifest
-from actvla.manifest.episodes import code_version, insert_attempts, register_suite
+from actvla.manifest.episodes import CompanionRows, code_version, insert_attempts, register_suite
 from actvla.manifest.scenes import record_evaluation_scenes
 from actvla.recording.features import frame_from_obs, suite_instances
 from actvla.recording.writer import EpisodeWriter
@@ -34,16 +36,19 @@ from schemas.episode import EpisodeAttempt, Origin, Trajectory, Verdict
 from schemas.recording import STATE_ONLY, RecordingConfig
 from schemas.suite import SuiteSpec, TaskSpec
 
+log = logging.getLogger(__name__)
+
 
 def record_staged(
     workspace: Path, suite: SuiteSpec, origin: Origin, paths: Iterable[Path], recording: RecordingConfig,
-    run_id: str, *, progress: bool = True,
+    run_id: str, *, progress: bool = True, companions: CompanionRows | None = None,
 ) -> list[EpisodeAttempt]:
     """Replay staged trajectories with cameras, record accepted ones, enter every attempt.
 
     State-only recordings take the frames staged with a trajectory instead of replaying it.
-    A staged file is deleted once its attempt is in the manifest."""
-    paths = sorted(paths)
+    A staged file is deleted once its attempt is in the manifest. `companions` writes other
+    tables' rows about each attempt (its provenance) in the transaction of its `episodes` row."""
+    paths = claim(sorted(paths), recording, run_id)
     rows: list[EpisodeAttempt] = []
     envs: dict[str, LiberoEnv] = {}
     objects = suite_instances(suite)
@@ -56,10 +61,10 @@ def record_staged(
                 uid, traj, _ = load_trajectory(path)
                 attempt = _attempt(uid, traj, origin, run_id, suite.task(traj.task))
                 if traj.verdict != Verdict.ACCEPTED:
-                    insert_attempts(manifest, [attempt])
+                    insert_attempts(manifest, [attempt], companions)
                     rows.append(attempt)
                 elif not recording.cameras and (frames := _staged_frames(path, traj, objects)) is not None:
-                    rows.append(writer.write_episode(attempt, frames))
+                    rows.append(writer.write_episode(attempt, frames, companions))
                 else:
                     task = suite.task(traj.task)
                     if task.instruction not in envs:
@@ -67,13 +72,55 @@ def record_staged(
                             task, render=bool(recording.cameras), image_size=recording.image_size,
                             render_profile=recording.render_profile,
                         )
-                    rows.append(_record_one(writer, manifest, envs[task.instruction], traj, attempt, objects, recording))
-                path.unlink()
+                    env = envs[task.instruction]
+                    rows.append(_record_one(writer, manifest, env, traj, attempt, objects, recording, companions))
+                _unstage(path)
         finally:
             writer.close()
             for env in envs.values():
                 env.close()
     return rows
+
+
+def claim(paths: list[Path], recording: RecordingConfig, run_id: str) -> list[Path]:
+    """The staged files this recording may record: each is stamped (a sidecar `<uid>.owner.json`) with the
+    run and recording configuration that first tried to record it, before anything can refuse that run.
+    Files stamped with another configuration (e.g. a camera run refused for a state-only dataset) are
+    discarded, never recorded under this one; their rollouts are deterministic, so a run with that
+    configuration rolls them out again."""
+    mine, foreign = [], {}
+    for path in paths:
+        owner = _owner(path)
+        if owner is None:
+            tmp = path.with_name(f".{path.stem}.owner.tmp")  # written whole, then renamed: a kill leaves no torn stamp
+            tmp.write_text(json.dumps({"run_id": run_id, "recording": recording.model_dump(mode="json")}))
+            tmp.replace(_owner_file(path))
+            mine.append(path)
+        elif owner["recording"] == recording.model_dump(mode="json"):
+            mine.append(path)
+        else:
+            foreign.setdefault((owner["run_id"], json.dumps(owner["recording"])), []).append(path)
+    for (run, config), dropped in foreign.items():
+        log.warning("discarding %d staged attempts of run %s (recording %s): this run records with %s; a run with "
+                    "that configuration rolls them out again", len(dropped), run, config,
+                    recording.model_dump_json())
+        for path in dropped:
+            _unstage(path)
+    return mine
+
+
+def _owner(path: Path) -> dict | None:
+    owner = _owner_file(path)
+    return json.loads(owner.read_text()) if owner.exists() else None
+
+
+def _owner_file(path: Path) -> Path:
+    return path.with_name(path.stem + ".owner.json")
+
+
+def _unstage(path: Path) -> None:
+    path.unlink()
+    _owner_file(path).unlink(missing_ok=True)
 
 
 class FrameCapture:
@@ -138,7 +185,8 @@ class ReplayMismatch(RuntimeError):
     pass
 
 
-def _record_one(writer, manifest, env, traj: Trajectory, attempt: EpisodeAttempt, objects, recording) -> EpisodeAttempt:
+def _record_one(writer, manifest, env, traj: Trajectory, attempt: EpisodeAttempt, objects, recording,
+                companions: CompanionRows | None) -> EpisodeAttempt:
     run = Replay(env, traj)
 
     def frames() -> Iterator[dict]:
@@ -148,10 +196,10 @@ def _record_one(writer, manifest, env, traj: Trajectory, attempt: EpisodeAttempt
             raise ReplayMismatch(run.check.reason)
 
     try:
-        return writer.write_episode(attempt, frames())
+        return writer.write_episode(attempt, frames(), companions)
     except ReplayMismatch as exc:
         rejected = attempt.model_copy(update={"verdict": Verdict.REPLAY_MISMATCH, "reason": str(exc), "success": False})
-        insert_attempts(manifest, [rejected])
+        insert_attempts(manifest, [rejected], companions)
         return rejected
 
 

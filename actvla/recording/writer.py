@@ -1,7 +1,9 @@
 """The owner of one LeRobot v3 dataset, ``<workspace>/datasets/<suite>/<origin>``.
 
 Every episode is its own transaction (see journal.py): journal → frames → save_episode →
-finalize → manifest row → journal removed. A process killed anywhere in there leaves the
+finalize → publish → manifest row → journal removed. lerobot writes into a work copy and a
+finished episode's files are published into the dataset atomically (publish.py), so a plain
+``LeRobotDataset`` opens the dataset after a kill at any moment. A process killed anywhere in there leaves the
 dataset either without the episode (rolled back on the next open) or with it and its
 manifest row (kept). An episode found in the dataset without a manifest row is rolled
 back rather than adopted: its provenance (seed, run, code version) lived only in the dead
@@ -32,8 +34,8 @@ from pathlib import Path
 from typing import Iterable
 
 from actvla.manifest.db import Manifest
-from actvla.manifest.episodes import dataset_episode_indices, get_attempt, insert_attempts
-from actvla.recording import journal
+from actvla.manifest.episodes import CompanionRows, dataset_episode_indices, get_attempt, insert_attempts
+from actvla.recording import journal, publish
 from actvla.recording.features import dataset_features
 from actvla.workspace import dataset_root
 from schemas.episode import EpisodeAttempt, Origin, Verdict
@@ -72,6 +74,7 @@ class EpisodeWriter:
         self.root = dataset_root(self.workspace, suite, self.origin.value)
         self.rel_root = self.root.relative_to(self.workspace).as_posix()
         self.repo_id = repo_id_for(suite, self.origin)
+        self.work = publish.work_dir(self.root)  # where lerobot writes; finished episodes are published to root
         self._lock = lock_dataset(self.root)
         self._ds = None  # the open lerobot dataset, created or resumed on the first episode
         try:
@@ -124,8 +127,11 @@ class EpisodeWriter:
             raise DatasetMismatch(f"{self.root} has features {sorted(extra)} that this writer does not record")
 
     # -- writing ----------------------------------------------------------------------
-    def write_episode(self, attempt: EpisodeAttempt, frames: Iterable[dict]) -> EpisodeAttempt:
+    def write_episode(
+        self, attempt: EpisodeAttempt, frames: Iterable[dict], companions: CompanionRows | None = None
+    ) -> EpisodeAttempt:
         """Append an accepted attempt's frames; returns its manifest row (with dataset position).
+        `companions`: other tables' rows about the episode, written in its row's transaction.
 
         Idempotent: an uid already in the manifest is returned as it is and `frames` is not
         consumed (so a rerun does not even render it).
@@ -155,10 +161,11 @@ class EpisodeWriter:
             index = ds.meta.total_episodes
             ds.save_episode()
             _make_durable(ds)
+            publish.publish(self.work, self.root)
             row = attempt.model_copy(
                 update={"dataset_root": self.rel_root, "dataset_episode_index": index}
             )
-            insert_attempts(self.manifest, [row])
+            insert_attempts(self.manifest, [row], companions)
         except BaseException:
             if ds is not None:
                 _abandon(ds)
@@ -181,16 +188,17 @@ class EpisodeWriter:
             import shutil
 
             shutil.rmtree(self.root, ignore_errors=True)  # a dataset created but never given an episode
+            publish.prepare(self.root)  # absent: lerobot creates it
             return LeRobotDataset.create(
                 self.repo_id,
                 fps=FPS,
                 features=self.features,
-                root=self.root,
+                root=self.work,
                 robot_type=ROBOT_TYPE,
                 use_videos=self.config.storage == "video",
                 **common,
             )
-        return LeRobotDataset.resume(self.repo_id, root=self.root, **common)
+        return LeRobotDataset.resume(self.repo_id, root=publish.prepare(self.root), **common)
 
     def num_episodes(self) -> int:
         info = self.root / "meta" / "info.json"
@@ -202,9 +210,10 @@ class EpisodeWriter:
 
     def close(self) -> None:
         if self._ds is not None:
-            self._ds.finalize()  # stops the encoder threads; every episode is already on disk
+            self._ds.finalize()  # stops the encoder threads; every episode is already published
             self._ds = None
         if self._lock is not None:
+            publish.discard(self.root)
             self._lock.close()
             self._lock = None
 

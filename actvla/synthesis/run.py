@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from actvla.manifest.db import open_manifest
 from actvla.manifest.synthesis import (
-    accepted_in_dataset, attempt_tallies, insert_synthetic_attempts, probe_tally, record_probes, recorded_attempts,
+    accepted_in_dataset, attempt_tallies, probe_tally, provenance_of, record_probes, recorded_attempts,
     rejected_reasons, synthetic_share,
 )
 from actvla.policy.checkpoint import load_policy, read_record
@@ -266,18 +266,17 @@ class _Run:
 
 
 def record_synthetic(workspace: Path, ood_suite: str, recording: RecordingConfig, run_id: str, progress: bool) -> None:
-    """Record what the shards staged for `ood_suite`: provenance rows first, then `record_staged`
-    (replayed with cameras, accepted ones into the synthetic dataset, each staged file deleted once
-    it is in the manifest). Idempotent, so it also recovers what a killed run staged."""
+    """Record what the shards staged for `ood_suite` with `record_staged` (replayed with cameras, accepted
+    ones into the synthetic dataset, each staged file deleted once it is in the manifest), each attempt's
+    provenance row in the transaction of its `episodes` row. Idempotent, so it also recovers what a killed
+    run staged."""
     root = staging_root(workspace, ood_suite)
     paths = [p for shard in sorted(root.glob("*")) if shard.is_dir() for p in staged(shard)]
     if not paths:
         return
     rows = [SyntheticAttempt.model_validate(load_trajectory(p)[2]) for p in paths]
-    with open_manifest(workspace) as m:
-        insert_synthetic_attempts(m, rows)
     suite = load_suite(str(compositions_dir(workspace, ood_suite).resolve()))
-    record_staged(workspace, suite, ORIGIN, paths, recording, run_id, progress=progress)
+    record_staged(workspace, suite, ORIGIN, paths, recording, run_id, progress=progress, companions=provenance_of(rows))
 
 
 def next_round_size(need: int, attempts: int, accepted: int, left: int, per_round: int) -> int:
