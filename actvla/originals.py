@@ -24,7 +24,7 @@ from tqdm import tqdm
 from actvla.demonstrator import ScriptedDemonstrator, UnsupportedTaskError, parse_goal
 from actvla.demonstrator.collect import task_grasp
 from actvla.manifest import open_manifest
-from actvla.recording.staged import FrameCapture, record_staged
+from actvla.recording.staged import FrameCapture, record_staged, stamp, staged_for
 from actvla.sim.env import LiberoEnv
 from actvla.sim.placements import perturbed_state, resolve_placements
 from actvla.sim.rollout import rollout
@@ -173,7 +173,7 @@ def stage_demonstrations(
             if attempts >= cfg.max_attempts:
                 break
             path = directory / f"{uid}.npz"
-            if path.exists():  # staged by a run that died before recording it
+            if path.exists() and staged_for(path, cfg.recording):  # staged by a run that died before recording it
                 traj = load_trajectory(path)[1]
             else:
                 if env is None:
@@ -191,6 +191,7 @@ def stage_demonstrations(
                 )
                 frames = controller.frames() if isinstance(controller, FrameCapture) else None
                 save_trajectory(directory, uid, traj, frames=frames)
+                stamp(path, cfg.recording, "staged")  # whatever records it later records it under this configuration
             paths.append(path)
             attempts += 1
             ok = traj.verdict == Verdict.ACCEPTED

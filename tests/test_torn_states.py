@@ -308,3 +308,25 @@ def test_staged_work_of_a_refused_configuration_is_not_recorded_by_a_later_run(t
     with open_manifest(ws, read_only=True) as m:
         assert m.fetchall("SELECT DISTINCT run_id, task FROM episodes ORDER BY 1") == [
             ("later-run", "open the middle drawer of the cabinet"), ("state-run", "put the bowl on the plate")]
+
+
+def test_staged_work_carries_its_configuration_from_staging_and_another_configuration_rolls_it_out_again(tmp_path):
+    """A run killed between staging and recording leaves stamped files: a later run with another recording
+    configuration re-simulates the same attempt for itself instead of recording the other run's rollout."""
+    from actvla.originals import stage_demonstrations
+    from actvla.recording.staged import staged_for
+    from actvla.sim.suites import load_suite
+    from actvla.trajectories import load_trajectory
+    from schemas.config import OriginalsConfig
+    from schemas.recording import RecordingConfig
+
+    task = load_suite("libero_goal").task("put the bowl on the plate")
+    cameras = OriginalsConfig(workspace=tmp_path, suite="libero_goal", tasks=(task.instruction,), episodes=1,
+                              recording=RecordingConfig())
+    (path,) = stage_demonstrations(cameras, task, [], progress=False)  # then killed: never recorded
+    assert staged_for(path, RecordingConfig()) and not staged_for(path, STATE_ONLY)
+
+    state_only = cameras.model_copy(update={"recording": STATE_ONLY})
+    (again,) = stage_demonstrations(state_only, task, [], progress=False)
+    assert again == path and staged_for(path, STATE_ONLY) and not staged_for(path, RecordingConfig())
+    assert load_trajectory(path)[1].verdict.value == "accepted"

@@ -92,9 +92,7 @@ def claim(paths: list[Path], recording: RecordingConfig, run_id: str) -> list[Pa
     for path in paths:
         owner = _owner(path)
         if owner is None:
-            tmp = path.with_name(f".{path.stem}.owner.tmp")  # written whole, then renamed: a kill leaves no torn stamp
-            tmp.write_text(json.dumps({"run_id": run_id, "recording": recording.model_dump(mode="json")}))
-            tmp.replace(_owner_file(path))
+            stamp(path, recording, run_id)
             mine.append(path)
         elif owner["recording"] == recording.model_dump(mode="json"):
             mine.append(path)
@@ -107,6 +105,19 @@ def claim(paths: list[Path], recording: RecordingConfig, run_id: str) -> list[Pa
         for path in dropped:
             _unstage(path)
     return mine
+
+
+def stamp(path: Path, recording: RecordingConfig, run_id: str) -> None:
+    """Mark a staged file as work of `run_id` under `recording` (written whole, then renamed: a kill leaves no torn stamp)."""
+    tmp = path.with_name(f".{path.stem}.owner.tmp")
+    tmp.write_text(json.dumps({"run_id": run_id, "recording": recording.model_dump(mode="json")}))
+    tmp.replace(_owner_file(path))
+
+
+def staged_for(path: Path, recording: RecordingConfig) -> bool:
+    """Whether a staged file may be recorded under `recording`: unstamped, or stamped with the same configuration."""
+    owner = _owner(path)
+    return owner is None or owner["recording"] == recording.model_dump(mode="json")
 
 
 def _owner(path: Path) -> dict | None:
