@@ -35,6 +35,7 @@ def write_reach_dataset(
     steps: int = 10,
     seed: int = 0,
     present: int | None = None,
+    fps: int = 20,
     **feature_flags,
 ) -> Path:
     """`present`: instances placed per episode, the target among them; the others are absent (zeros, as
@@ -45,7 +46,7 @@ def write_reach_dataset(
 
     rng = np.random.default_rng(seed)
     ds = LeRobotDataset.create(
-        f"test/{Path(root).name}", fps=20, features=features(instances, **feature_flags), root=root, use_videos=False
+        f"test/{Path(root).name}", fps=fps, features=features(instances, **feature_flags), root=root, use_videos=False
     )
     for task, target in tasks.items():
         for _ in range(episodes_per_task):

@@ -575,3 +575,11 @@ def test_training_with_phantoms_still_follows_the_instruction_and_names_its_own_
     record = train(workspace, roots, haunted, seed=0, progress=False)
     assert record.checkpoint_id != learned.checkpoint_id and record.recipe.distractors == 2
     assert median_cosine_to_named_object(load_policy(record.path)) > 0.8
+
+
+def test_training_refuses_datasets_recorded_at_different_rates(tmp_path):
+    """A 10 fps dataset beside 20 fps ones (an ingest, say): one action chunk would span different times."""
+    slow = write_reach_dataset(tmp_path / "slow", episodes_per_task=1, steps=4, fps=10)
+    fast = write_reach_dataset(tmp_path / "fast", episodes_per_task=1, steps=4)
+    with pytest.raises(ValueError, match=r"different rates \(.*slow at 10 fps, .*fast at 20 fps\).*resample"):
+        train(tmp_path / "ws", [slow, fast], "smoke", progress=False)

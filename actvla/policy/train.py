@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import json
 import math
 import tempfile
 import time
@@ -76,6 +77,7 @@ def train(
     if unknown := sorted(str(r) for r in set(subsets) - set(roots)):
         raise ValueError(f"episodes are given for {unknown}, which are not among the datasets to train on: "
                          "list those roots as datasets too, or drop their episodes")
+    check_one_rate(roots)
     check_parity(workspace, roots, allow_imbalance, subsets)
     datasets = [load_frames(r, preset.model, subsets.get(r)) for r in roots]  # validates features before any work
     for d in datasets:
@@ -210,6 +212,16 @@ def _lr_at(step: int, preset: TrainPreset) -> float:
         return preset.lr * (step + 1) / preset.warmup_steps
     progress = (step - preset.warmup_steps) / max(1, preset.steps - preset.warmup_steps)
     return preset.lr * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+def check_one_rate(roots: Sequence[Path]) -> None:
+    """Refuse datasets recorded at different fps: one chunk of actions would span different times in each."""
+    rates = {r: json.loads((r / "meta" / "info.json").read_text()).get("fps") for r in roots
+             if (r / "meta" / "info.json").exists()}
+    if len(set(rates.values())) > 1:
+        listed = ", ".join(f"{r} at {fps} fps" for r, fps in rates.items())
+        raise ValueError(f"these datasets were recorded at different rates ({listed}): an action chunk would span "
+                         "different times in each; resample them to one fps or train on one rate")
 
 
 PARITY_LIMIT = 1.25  # synthetic episodes of one composed task per original episode of a base task a mix may hold
