@@ -61,7 +61,8 @@ def plot(results: dict, path: Path) -> Path:
         starts = [s + c for s, c in zip(starts, counts)]
     right.set(xlabel="accepted steered rollouts (synthetic demos)", title="synthetic demos per composition")
     right.tick_params(axis="y", labelsize=7)
-    right.legend(fontsize=8, loc="lower right")
+    if demos:  # a run before its first synthesis pass has no demos to stack
+        right.legend(fontsize=8, loc="lower right")
     fig.suptitle(results.get("command", ""), fontsize=6, wrap=True)
     fig.tight_layout()
     return save_figure(fig, path)
