@@ -25,9 +25,8 @@ class SceneOverlapError(ValueError):
     """The checkpoint's training data holds a scene the evaluation would score it on."""
 
 
-def task_scenes(task: TaskSpec, preset: EvalPreset) -> set[str]:
-    """Every scene an evaluation of `task` under `preset` uses or publishes."""
-    published = published_scenes(task)
+def task_scenes(task: TaskSpec, preset: EvalPreset, published: dict[int, str]) -> set[str]:
+    """Every scene an evaluation of `task` under `preset` uses or publishes (`published`: its shipped ones)."""
     if published:
         return set(published.values())
     layout = layout_of(task)
@@ -47,9 +46,10 @@ def check_held_out(
     scenes: dict[str, str] = {}
     for suite, tasks in selection:
         for task in tasks:
-            record_evaluation_scenes(manifest, suite.name, task.instruction, published_scenes(task))
-            scenes.update({s: f"{suite.name}: {task.instruction}" for s in task_scenes(task, preset)})
-    rows, _unknown = training_rows(manifest, workspace, record)
+            published = published_scenes(task)
+            record_evaluation_scenes(manifest, suite.name, task.instruction, published)
+            scenes.update({s: f"{suite.name}: {task.instruction}" for s in task_scenes(task, preset, published)})
+    rows = training_rows(manifest, workspace, record)
     overlap = [r for r in rows if r[4] in scenes]
     if overlap and not allow_overlap:
         named = "\n  ".join(f"{o} episode {uid[:12]} ({suite}: {task}) starts from the scene of {scenes[scene]}"

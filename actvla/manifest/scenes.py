@@ -49,22 +49,19 @@ def record_evaluation_scenes(manifest: Manifest, suite: str, task: str, scenes: 
         )
 
 
-def training_rows(manifest: Manifest, workspace: Path, record: CheckpointRecord) -> tuple[list[tuple], int]:
-    """(rows (episode_uid, suite, task, origin, scene) of the checkpoint's training episodes that this
-    manifest knows, how many of its episodes it does not know: datasets outside the workspace)."""
+def training_rows(manifest: Manifest, workspace: Path, record: CheckpointRecord) -> list[tuple]:
+    """(episode_uid, suite, task, origin, scene) of the checkpoint's training episodes this manifest knows
+    (a dataset outside the workspace has no rows here)."""
     workspace = Path(workspace).resolve()
-    rows, unknown = [], 0
+    rows = []
     for d in record.datasets:
         try:
             root = Path(d.root).resolve().relative_to(workspace).as_posix()
         except ValueError:
-            unknown += len(d.episodes)
             continue
-        found = manifest.fetchall(
+        rows += manifest.fetchall(
             "SELECT episode_uid, suite, task, origin, scene FROM episodes WHERE dataset_root = ? "
             "AND list_contains(?, dataset_episode_index)",
             [root, list(d.episodes)],
         )
-        rows += found
-        unknown += len(d.episodes) - len(found)
-    return rows, unknown
+    return rows

@@ -54,11 +54,14 @@ def record_staged(
     objects = suite_instances(suite)
     with open_manifest(workspace) as manifest:
         register_suite(manifest, suite)
-        _publish_scenes(manifest, suite, paths)
+        published: set[str] = set()
         writer = EpisodeWriter(workspace, suite.name, origin, objects, manifest, recording)
         try:
             for path in tqdm(paths, desc=f"record {suite.name}", disable=not progress):
                 uid, traj, _ = load_trajectory(path)
+                if traj.task not in published:  # before the task's first row: the audit never sees it unchecked
+                    _publish_scenes(manifest, suite.task(traj.task))
+                    published.add(traj.task)
                 attempt = _attempt(uid, traj, origin, run_id, suite.task(traj.task))
                 if traj.verdict != Verdict.ACCEPTED:
                     insert_attempts(manifest, [attempt], companions)
@@ -214,12 +217,10 @@ def _record_one(writer, manifest, env, traj: Trajectory, attempt: EpisodeAttempt
         return rejected
 
 
-def _publish_scenes(manifest, suite: SuiteSpec, paths: list[Path]) -> None:
-    """The shipped init states of the recorded tasks are the scenes LIBERO evaluates them on: enter them, so
-    that the audit checks these episodes against them before any evaluation ran."""
-    for instruction in sorted({load_trajectory(p)[1].task for p in paths}):
-        task = suite.task(instruction)
-        record_evaluation_scenes(manifest, suite.name, task.instruction, published_scenes(task))
+def _publish_scenes(manifest, task: TaskSpec) -> None:
+    """A recorded task's shipped init states are the scenes LIBERO evaluates it on: enter them, so that the
+    audit checks its episodes against them before any evaluation ran."""
+    record_evaluation_scenes(manifest, task.suite, task.instruction, published_scenes(task))
 
 
 def _attempt(uid: str, traj: Trajectory, origin: Origin, run_id: str, task: TaskSpec) -> EpisodeAttempt:
