@@ -30,10 +30,11 @@ from actvla.manifest.compositions import read_compositions
 from actvla.manifest.db import open_manifest
 from actvla.manifest.latents import get_latent, latents_of_checkpoint, record_latent
 from actvla.policy.checkpoint import load_policy, read_record, sha256_file
-from actvla.policy.data import DatasetFrames, load_frames
+from actvla.policy.data import CameraFrames, DatasetFrames, load_camera_frames, load_frames
 from actvla.policy.steering import mean_text_latents
-from actvla.workspace import dataset_root
+from actvla.workspace import dataset_root, frames_cache_dir
 from schemas.compose import TaskRef
+from schemas.policy import CameraModelConfig
 from schemas.synthesis import LatentConfig, LatentRecord
 
 TENSOR = "latents"
@@ -53,9 +54,10 @@ def extract_latents(
         raise ValueError("no base tasks to extract latents for: name at least one (suite, instruction)")
     record = read_record(checkpoint_dir)
     policy = load_policy(checkpoint_dir)
-    if policy.config.model.observation != "state":
-        raise ValueError("latent extraction reads state features only; an image model needs decoded camera frames")
-    frames_by_root: dict[Path, DatasetFrames] = {}
+    camera = isinstance(policy.config.model, CameraModelConfig)
+    if not camera and policy.config.model.observation != "state":
+        raise ValueError("the state-reading model's latents read state features only (observation='state')")
+    frames_by_root: dict[Path, DatasetFrames | CameraFrames] = {}
     out: list[LatentRecord] = []
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -105,7 +107,7 @@ def select_compositions(comps: list, tasks: Sequence[str]) -> list:
     return [c for c in comps if c.instruction in wanted]
 
 
-def _demonstrations(workspace, ref: TaskRef, cfg: LatentConfig, model, cache) -> tuple[DatasetFrames, tuple[int, ...]]:
+def _demonstrations(workspace, ref: TaskRef, cfg: LatentConfig, model, cache) -> tuple[DatasetFrames | CameraFrames, tuple[int, ...]]:
     """The first dataset (in `cfg.origins` order) holding episodes of the task, and its first N episodes."""
     looked = []
     for origin in cfg.origins:
@@ -114,7 +116,8 @@ def _demonstrations(workspace, ref: TaskRef, cfg: LatentConfig, model, cache) ->
         if not (root / "meta" / "info.json").exists():
             continue
         if root not in cache:
-            cache[root] = load_frames(root, model)
+            cache[root] = (load_camera_frames(root, model, frames_cache_dir(workspace))
+                           if isinstance(model, CameraModelConfig) else load_frames(root, model))
         frames = cache[root]
         mask = np.asarray([t == ref.instruction for t in frames.tasks])
         if mask.any():

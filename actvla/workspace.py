@@ -35,6 +35,11 @@ def checkpoints_dir(workspace: Path) -> Path:
     return Path(workspace) / "checkpoints"
 
 
+def frames_cache_dir(workspace: Path) -> Path:
+    """Decoded camera frames per dataset content (actvla.policy.frames): rebuilt on demand, safe to delete."""
+    return Path(workspace) / "cache" / "frames"
+
+
 def runs_dir(workspace: Path) -> Path:
     """Scratch space of stages (staged trajectories, partial shards) that a rerun resumes from."""
     return Path(workspace) / "runs"

@@ -88,6 +88,53 @@ class ModelConfig(BaseModel):
         return self
 
 
+class CameraModelConfig(BaseModel):
+    """Shape of the camera-only VLA (actvla/policy/camera_vla): it reads the two cameras, the 8-d state and the
+    instruction, never an object's pose or identity. Stored in every checkpoint and checked on load."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    type: Literal["camera_vla"] = "camera_vla"
+    observation: Literal["image"] = "image"
+    d_model: int = Field(128, gt=0)
+    n_layers: int = Field(4, ge=1)
+    n_heads: int = Field(4, ge=1)
+    ff_mult: int = Field(2, ge=1)
+    dropout: float = Field(0.0, ge=0.0, lt=1.0)
+    max_text_len: int = Field(20, ge=1, description="text slots; instructions are left-aligned, padding after")
+    text_attends_to: Literal["text", "all"] = Field(
+        "text",
+        description="'text': text positions attend only to text (text latents are a function of the instruction); "
+        "'all': the whole prefix attends bidirectionally, so the text positions also read the image tokens (as in "
+        "π0's prefix)",
+    )
+    text_encoder: Literal["words", "minilm"] = Field(
+        "words", description="as ModelConfig.text_encoder: learned word embeddings or frozen MiniLM states"
+    )
+    image_size: int = Field(64, gt=0, description="both cameras are fed at image_size² (resolution is the cost lever)")
+    cnn_channels: tuple[int, ...] = Field(
+        (32, 64, 64, 64), min_length=2, description="channels of the per-camera CNN; the first two convs halve the size"
+    )
+    keypoints: int = Field(32, ge=1, description="spatial-softmax keypoints per camera (one token per camera)")
+    image_patch_grid: int = Field(4, ge=1, description="patch tokens per camera = grid²")
+    random_shift_px: int = Field(4, ge=0, description="training augmentation: random image shift of up to this many pixels")
+    gripper: Literal["classify", "regress"] = "classify"
+    chunk_len: int = Field(10, ge=1)
+    n_execute: int = Field(5, ge=1)
+    action_dim: int = Field(7, gt=0)
+    state_dim: int = Field(8, gt=0)
+
+    @model_validator(mode="after")
+    def _check(self) -> "CameraModelConfig":
+        if self.d_model % self.n_heads:
+            raise ValueError(f"d_model={self.d_model} must be divisible by n_heads={self.n_heads}")
+        if self.n_execute > self.chunk_len:
+            raise ValueError(f"n_execute={self.n_execute} cannot exceed chunk_len={self.chunk_len}")
+        if self.image_size % 4:
+            raise ValueError(f"image_size={self.image_size} must be divisible by 4 (the CNN halves it twice)")
+        return self
+
+
 class TrainPreset(BaseModel):
     """One behaviour-cloning recipe, used unchanged whatever datasets it is given."""
 
@@ -115,7 +162,14 @@ class TrainPreset(BaseModel):
         "those scenes placed them, so that which objects are present stops naming the scene and its target "
         "(actvla.policy.distractors, notebook/results.md §19); 0 = off",
     )
-    model: ModelConfig = ModelConfig()
+    model: ModelConfig | CameraModelConfig = ModelConfig()
+
+    @model_validator(mode="after")
+    def _camera_recipe(self) -> "TrainPreset":
+        if isinstance(self.model, CameraModelConfig) and (self.scene_shift_m or self.distractors):
+            raise ValueError("scene_shift_m and distractors move object tokens, which the camera-only model does "
+                             "not have: set them to 0 for a camera_vla preset")
+        return self
 
 
 # Every preset sees positions only relative to the hand: on the same data and recipe it is the frame whose
@@ -140,6 +194,16 @@ PRESETS: dict[str, TrainPreset] = {
     "paper": TrainPreset(
         name="paper", steps=30000, batch_size=256, lr=3e-4, warmup_steps=1000,
         model=ModelConfig(d_model=256, n_layers=6, n_heads=8, **HAND_FRAME),
+    ),
+    # the camera-only VLA at 64² (the trial of platform-facts.md: ~470 samples/s on 2 threads)
+    "camera": TrainPreset(
+        name="camera", steps=6000, batch_size=64, lr=5e-4, warmup_steps=200, obs_noise_std=0.0,
+        model=CameraModelConfig(),
+    ),
+    "camera-smoke": TrainPreset(
+        name="camera-smoke", steps=20, batch_size=16, lr=1e-3, warmup_steps=5, obs_noise_std=0.0,
+        model=CameraModelConfig(d_model=32, n_layers=2, n_heads=2, cnn_channels=(8, 16, 16), keypoints=8,
+                                image_patch_grid=2, chunk_len=4, n_execute=2),
     ),
 }
 
@@ -219,8 +283,10 @@ class FeatureStats(BaseModel):
 
     proprio_mean: tuple[float, ...] = Field(description="observation.state (+ observation.joint_pos)")
     proprio_std: tuple[float, ...]
-    object_pos_mean: tuple[float, float, float] = Field(description="pooled over all instances")
-    object_pos_std: tuple[float, float, float]
+    object_pos_mean: tuple[float, float, float] | None = Field(
+        None, description="pooled over all instances (None for the camera-only model, which reads no poses)"
+    )
+    object_pos_std: tuple[float, float, float] | None = None
     action_mean: tuple[float, ...]
     action_std: tuple[float, ...]
 
@@ -230,7 +296,7 @@ class PolicyConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    model: ModelConfig
+    model: ModelConfig | CameraModelConfig
     vocab: tuple[str, ...]
     instances: tuple[str, ...] = Field(description="instance names seen in training (for identity='learned')")
     stats: FeatureStats

@@ -21,6 +21,7 @@ import torch
 from actvla.evaluation.protocol import EpisodeJob
 from actvla.evaluation.steering import make_batch_controller, make_controller
 from actvla.policy.checkpoint import load_policy
+from actvla.policy.controller import env_options
 from actvla.process_pool import spawn_pool
 from actvla.sim.env import LiberoEnv
 from actvla.sim.rollout import rollout
@@ -58,7 +59,7 @@ class EpisodeRunner:
             self.close()
             self._task, self._init = task, load_init_states(task)
         while len(self._envs) < n:
-            self._envs.append(LiberoEnv(task))
+            self._envs.append(LiberoEnv(task, **env_options(self.policy)))
         return self._envs[:n]
 
     def run(self, jobs: list[EpisodeJob]) -> list[Trajectory]:

@@ -16,7 +16,9 @@ from safetensors.torch import load_file, save_file
 
 from actvla.policy.actvla_vla.configuration_actvla_vla import load_config, save_config
 from actvla.policy.actvla_vla.modeling_actvla_vla import ActVlaModel, ActVlaPolicy
-from schemas.policy import CheckpointRecord, ModelConfig
+from actvla.policy.camera_vla.modeling_camera_vla import CameraVlaModel, CameraVlaPolicy
+from actvla.policy.prefix import PrefixPolicy
+from schemas.policy import CameraModelConfig, CheckpointRecord, ModelConfig, PolicyConfig
 
 WEIGHTS_FILE = "model.safetensors"
 RECORD_FILE = "checkpoint.json"
@@ -30,7 +32,7 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
-def write_checkpoint(directory: Path, policy: ActVlaPolicy, record: CheckpointRecord, extra_files: dict[str, Path]) -> CheckpointRecord:
+def write_checkpoint(directory: Path, policy: PrefixPolicy, record: CheckpointRecord, extra_files: dict[str, Path]) -> CheckpointRecord:
     """Atomically create `directory`; returns the record with path and sha256 filled in."""
     directory = Path(directory)
     tmp = directory.with_name(f".{directory.name}.tmp-{os.getpid()}")
@@ -56,7 +58,14 @@ def read_record(directory: Path) -> CheckpointRecord:
     return CheckpointRecord.model_validate(json.loads(path.read_text()))
 
 
-def load_policy(directory: Path, expect: ModelConfig | None = None) -> ActVlaPolicy:
+def build_policy(config: PolicyConfig) -> PrefixPolicy:
+    """An untrained policy of the model type the config names."""
+    if isinstance(config.model, CameraModelConfig):
+        return CameraVlaPolicy(config, CameraVlaModel(config.model, len(config.vocab)))
+    return ActVlaPolicy(config, ActVlaModel(config.model, len(config.vocab), len(config.instances)))
+
+
+def load_policy(directory: Path, expect: ModelConfig | CameraModelConfig | None = None) -> PrefixPolicy:
     """Rebuild the policy of a checkpoint; refuses a mismatching config or altered weights."""
     directory = Path(directory)
     config = load_config(directory, expect)
@@ -65,10 +74,11 @@ def load_policy(directory: Path, expect: ModelConfig | None = None) -> ActVlaPol
     digest = sha256_file(weights)
     if digest != record.sha256:
         raise ValueError(f"{weights} has sha256 {digest[:12]}…, the record says {record.sha256[:12]}…: altered weights")
-    model = ActVlaModel(config.model, len(config.vocab), len(config.instances))
+    policy = build_policy(config)
     state = load_file(str(weights))
     try:
-        model.load_state_dict(state, strict=True)
+        policy.model.load_state_dict(state, strict=True)
     except RuntimeError as exc:
         raise ValueError(f"weights in {weights} do not match its config.json: {exc}") from exc
-    return ActVlaPolicy(config, model)
+    policy.model.eval()
+    return policy

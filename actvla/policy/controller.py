@@ -23,6 +23,13 @@ def model_config_of(policy):
     return getattr(getattr(policy, "config", None), "model", None)
 
 
+def env_options(policy) -> dict:
+    """LiberoEnv keywords the policy needs: both cameras rendered at its image size when it reads images
+    (rollouts of a state-reading policy run blind)."""
+    m = model_config_of(policy)
+    return {"render": True, "image_size": m.image_size} if m is not None and m.observation == "image" else {}
+
+
 def reads_previous_state(policy) -> bool:
     """Whether the policy's frames need PREVIOUS_STATE (our policy with finger_motion)."""
     return bool(getattr(model_config_of(policy), "finger_motion", False))

@@ -17,8 +17,9 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from actvla.policy.featurize import POSE_DIM, PREVIOUS_STATE
-from schemas.policy import DatasetSlice, ModelConfig
+from actvla.policy.featurize import CAMERA_KEYS, POSE_DIM, PREVIOUS_STATE
+from actvla.policy.frames import frame_cache
+from schemas.policy import CameraModelConfig, DatasetSlice, ModelConfig
 
 POSE_SUFFIXES = ("x", "y", "z", "qx", "qy", "qz", "qw")
 
@@ -69,8 +70,10 @@ class DatasetFrames:
         )
 
 
-def required_features(model: ModelConfig) -> dict[str, int | None]:
+def required_features(model: ModelConfig | CameraModelConfig) -> dict[str, int | None]:
     """Feature name -> required length (None: any) for a model config."""
+    if isinstance(model, CameraModelConfig):
+        return {"observation.state": model.state_dim, "action": model.action_dim, **dict.fromkeys(CAMERA_KEYS)}
     need: dict[str, int | None] = {
         "observation.state": model.state_dim,
         "observation.objects": None,
@@ -82,6 +85,81 @@ def required_features(model: ModelConfig) -> dict[str, int | None]:
         need["observation.images.image"] = None
         need["observation.images.wrist_image"] = None
     return need
+
+
+@dataclass
+class CameraFrames:
+    """All frames of one dataset for the camera-only model: state, actions, instructions and the decoded
+    cameras (memory-mapped from the frame cache), in (episode, frame) order. No object poses."""
+
+    root: Path
+    fingerprint: str
+    state: np.ndarray  # (F, 8)
+    action: np.ndarray  # (F, 7)
+    episode_index: np.ndarray  # (F,)
+    tasks: list[str]  # (F,)
+    rows: np.ndarray  # (F,) each frame's row in the cached camera arrays
+    images: dict[str, np.ndarray]  # camera key -> (F_all, H, W, 3) uint8
+
+    def __len__(self) -> int:
+        return len(self.action)
+
+    def batch(self, rows: np.ndarray, task: str) -> dict:
+        """A frame batch of these rows as CameraFeaturizer reads it (images (B, H, W, 3) uint8 as cached)."""
+        cached = self.rows[rows]
+        return {**{k: np.asarray(v[cached]) for k, v in self.images.items()}, "observation.state": self.state[rows],
+                "task": task}
+
+    def describe(self) -> DatasetSlice:
+        return DatasetSlice(root=str(self.root), fingerprint=self.fingerprint,
+                            episodes=tuple(int(e) for e in np.unique(self.episode_index)), frames=len(self),
+                            instances=())
+
+
+def load_camera_frames(
+    root: Path, model: CameraModelConfig, cache_dir: Path, episodes: Iterable[int] | None = None,
+    progress: bool = False,
+) -> CameraFrames:
+    """A dataset's frames for the camera-only model (or those of `episodes`); decodes its videos into the
+    frame cache under `cache_dir` the first time."""
+    root = Path(root).resolve()
+    feats = read_info(root).get("features", {})
+    for name, length in required_features(model).items():
+        if name not in feats:
+            hint = (f": the camera-only model reads {' and '.join(CAMERA_KEYS)}; record the originals with cameras "
+                    "(no --no-cameras)") if name in CAMERA_KEYS else ""
+            raise ValueError(f"dataset {root} lacks feature {name!r} that the camera-only model needs{hint}")
+        if length is not None and list(feats[name].get("shape") or []) != [length]:
+            raise ValueError(f"dataset {root}: feature {name!r} has shape {feats[name].get('shape')}, the model "
+                             f"expects [{length}]")
+        if name in CAMERA_KEYS and feats[name].get("dtype") not in ("video", "image"):
+            raise ValueError(f"dataset {root}: {name!r} is stored as {feats[name].get('dtype')!r}, not as a video "
+                             "or image feature")
+    columns = ["observation.state", "action", "episode_index", "frame_index", "task_index"]
+    table = pq.ParquetDataset([str(f) for f in data_files(root)]).read(columns=columns)
+    table = table.take(pc.sort_indices(table, [("episode_index", "ascending"), ("frame_index", "ascending")]))
+    rows, total = np.arange(len(table)), len(table)
+    if episodes is not None:
+        keep = _only_episodes(root, table.append_column("_row", pa.array(rows)), episodes)
+        rows, table = keep.column("_row").to_numpy(), keep.drop_columns(["_row"])
+    digest = fingerprint(root)
+    images = frame_cache(root, {k: feats[k]["dtype"] for k in CAMERA_KEYS}, model.image_size, digest, cache_dir,
+                         progress)
+    for key, frames in images.items():
+        if len(frames) != total:
+            raise ValueError(f"dataset {root}: {key!r} decodes to {len(frames)} frames, its data holds {total}: "
+                             "the videos and the parquet files disagree")
+    task_by_index = task_names(root)
+
+    def matrix(name: str) -> np.ndarray:
+        col = table.column(name).combine_chunks()
+        return col.values.to_numpy(zero_copy_only=False).reshape(len(table), -1).astype(np.float32)
+
+    return CameraFrames(
+        root=root, fingerprint=digest, state=matrix("observation.state"), action=matrix("action"),
+        episode_index=table.column("episode_index").to_numpy(),
+        tasks=[task_by_index[int(i)] for i in table.column("task_index").to_numpy()], rows=rows, images=images,
+    )
 
 
 def read_info(root: Path) -> dict:
@@ -192,3 +270,14 @@ def _only_episodes(root: Path, table: pa.Table, episodes: Iterable[int]) -> pa.T
                          "(meta/episodes, or the manifest's dataset_episode_index)")
     value_set = pa.array(wanted, table.schema.field("episode_index").type)
     return table.filter(pc.is_in(table.column("episode_index"), value_set=value_set))
+
+
+def chunk_indices(episode_index: np.ndarray, chunk_len: int) -> tuple[np.ndarray, np.ndarray]:
+    """For frame g: indices g..g+chunk_len-1 clipped at its episode's last frame, and which were clipped."""
+    n = len(episode_index)
+    last = np.empty(n, dtype=np.int64)
+    boundaries = np.flatnonzero(np.diff(episode_index)) + 1
+    for start, end in zip(np.r_[0, boundaries], np.r_[boundaries, n]):
+        last[start:end] = end - 1
+    raw = np.arange(n)[:, None] + np.arange(chunk_len)[None]
+    return np.minimum(raw, last[:, None]), raw > last[:, None]

@@ -81,14 +81,14 @@ def placed(poses: np.ndarray) -> np.ndarray:
     return np.isfinite(poses).all(axis=-1) & (np.abs(poses[..., 3:7]).sum(-1) > 0.5)
 
 
-def compute_stats(proprio: np.ndarray, positions: np.ndarray, actions: np.ndarray) -> FeatureStats:
-    """proprio (F, P), positions (M, 3) of present instances, actions (F, 7)."""
-    pos = positions[np.isfinite(positions).all(axis=1)]
+def compute_stats(proprio: np.ndarray, positions: np.ndarray | None, actions: np.ndarray) -> FeatureStats:
+    """proprio (F, P), positions (M, 3) of present instances (None: a model without object tokens), actions (F, 7)."""
+    pos = None if positions is None else positions[np.isfinite(positions).all(axis=1)]
     return FeatureStats(
         proprio_mean=tuple(proprio.mean(0).tolist()),
         proprio_std=tuple(np.maximum(proprio.std(0), _STD_FLOOR).tolist()),
-        object_pos_mean=tuple(pos.mean(0).tolist()),
-        object_pos_std=tuple(np.maximum(pos.std(0), _STD_FLOOR).tolist()),
+        object_pos_mean=None if pos is None else tuple(pos.mean(0).tolist()),
+        object_pos_std=None if pos is None else tuple(np.maximum(pos.std(0), _STD_FLOOR).tolist()),
         action_mean=tuple(actions.mean(0).tolist()),
         action_std=tuple(np.maximum(actions.std(0), _STD_FLOOR).tolist()),
     )
@@ -200,16 +200,24 @@ class Featurizer:
         return {**out, **self.instructions(tasks)}
 
     def normalize_actions(self, actions: np.ndarray) -> np.ndarray:
-        """Training targets; with gripper='classify' the gripper channel becomes 1 (close) / 0 (open)."""
-        out = (actions - self._action[0]) / self._action[1]
-        if self.config.model.gripper == "classify":
-            out[..., -1] = (actions[..., -1] > 0).astype(out.dtype)
-        return out
+        return normalize_actions(actions, self._action, self.config.model.gripper)
 
     def unnormalize_actions(self, outputs: np.ndarray) -> np.ndarray:
-        """Model outputs -> env actions; a gripper logit becomes the command +1 (close) / -1 (open)."""
-        actions = outputs * self._action[1] + self._action[0]
-        if self.config.model.gripper == "classify":
-            actions[..., -1] = np.where(outputs[..., -1] > 0, 1.0, -1.0)
-        return actions
+        return unnormalize_actions(outputs, self._action, self.config.model.gripper)
+
+
+def normalize_actions(actions: np.ndarray, stats: tuple[np.ndarray, np.ndarray], gripper: str) -> np.ndarray:
+    """Training targets; with gripper='classify' the gripper channel becomes 1 (close) / 0 (open)."""
+    out = (actions - stats[0]) / stats[1]
+    if gripper == "classify":
+        out[..., -1] = (actions[..., -1] > 0).astype(out.dtype)
+    return out
+
+
+def unnormalize_actions(outputs: np.ndarray, stats: tuple[np.ndarray, np.ndarray], gripper: str) -> np.ndarray:
+    """Model outputs -> env actions; a gripper logit becomes the command +1 (close) / -1 (open)."""
+    actions = outputs * stats[1] + stats[0]
+    if gripper == "classify":
+        actions[..., -1] = np.where(outputs[..., -1] > 0, 1.0, -1.0)
+    return actions
 

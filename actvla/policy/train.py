@@ -25,17 +25,18 @@ from tqdm import tqdm
 from actvla.manifest.checkpoints import record_checkpoint
 from actvla.manifest.db import open_manifest
 from actvla.manifest.episodes import ORIGINAL_ORIGINS, code_version
-from actvla.policy.actvla_vla.modeling_actvla_vla import ActVlaModel, ActVlaPolicy
-from actvla.policy.checkpoint import read_record, write_checkpoint
-from actvla.policy.data import DatasetFrames, load_frames
+from actvla.policy.camera_vla.processing_camera_vla import CameraFeaturizer
+from actvla.policy.camera_vla.training_camera_vla import CameraTrainingTensors, camera_config
+from actvla.policy.checkpoint import build_policy, read_record, write_checkpoint
+from actvla.policy.data import CameraFrames, DatasetFrames, chunk_indices, load_camera_frames, load_frames
 from actvla.policy.distractors import DistractorBank
 from actvla.policy.featurize import Featurizer, compute_stats, object_poses, placed, proprio_array
 from actvla.policy.text import text_inputs_for
 from actvla.policy.tokenizer import WordTokenizer
 from actvla.manifest.synthesis import synthetic_share
 from actvla.synthesis.plan import base_suite_of
-from actvla.workspace import checkpoints_dir, dataset_root
-from schemas.policy import CheckpointRecord, PolicyConfig, TrainPreset, get_preset
+from actvla.workspace import checkpoints_dir, dataset_root, frames_cache_dir
+from schemas.policy import CameraModelConfig, CheckpointRecord, ModelConfig, PolicyConfig, TrainPreset, get_preset
 
 
 def train(
@@ -61,10 +62,11 @@ def train(
     two on this 2-core machine when other work shares the cores (bench/bench_train.py).
     """
     preset = get_preset(preset) if isinstance(preset, str) else preset
-    if preset.model.observation == "image":
+    camera = isinstance(preset.model, CameraModelConfig)
+    if not camera and preset.model.observation == "image":
         raise ValueError(
-            "this trainer reads state features only (observation='state'); training the image encoder "
-            "needs decoded camera frames, which it does not load yet"
+            "the state-reading model trains on state features only (observation='state'); the camera-only "
+            "model is the camera_vla presets (--preset camera)"
         )
     if num_threads < 1:
         raise ValueError(f"num_threads is {num_threads}: torch needs at least 1 thread to train (--threads 1 or 2)")
@@ -79,7 +81,11 @@ def train(
                          "list those roots as datasets too, or drop their episodes")
     check_one_rate(roots)
     check_parity(workspace, roots, allow_imbalance, subsets)
-    datasets = [load_frames(r, preset.model, subsets.get(r)) for r in roots]  # validates features before any work
+    if camera:  # decodes each dataset's cameras into the frame cache once
+        cache = frames_cache_dir(workspace)
+        datasets = [load_camera_frames(r, preset.model, cache, subsets.get(r), progress) for r in roots]
+    else:
+        datasets = [load_frames(r, preset.model, subsets.get(r)) for r in roots]  # validates features before any work
     for d in datasets:
         if len(d) == 0:
             raise ValueError(f"dataset {d.root} has no frames")
@@ -99,12 +105,12 @@ def train(
     return record
 
 
-def _checkpoint_id(preset: TrainPreset, seed: int, datasets: list[DatasetFrames]) -> str:
+def _checkpoint_id(preset: TrainPreset, seed: int, datasets: list[DatasetFrames] | list[CameraFrames]) -> str:
     # a recipe field added later is hashed only when set, so checkpoints trained before it keep their ids
     exclude: dict = {}
     if preset.distractors == 0:
         exclude["distractors"] = True
-    if not preset.model.finger_motion:
+    if isinstance(preset.model, ModelConfig) and not preset.model.finger_motion:
         exclude["model"] = {"finger_motion"}
     h = hashlib.sha256(preset.model_dump_json(exclude=exclude or None).encode())
     h.update(str(seed).encode())
@@ -162,7 +168,7 @@ class TrainingTensors:
             n_texts += len(unique)
             dataset_row.append(np.full(len(d), i, dtype=np.int64))
             actions.append(featurizer.normalize_actions(d.action))
-            idx, pad = _chunk_indices(d.episode_index, chunk_len)
+            idx, pad = chunk_indices(d.episode_index, chunk_len)
             chunk_idx.append(idx + offset)
             chunk_pad.append(pad)
             offset += len(d)
@@ -194,17 +200,6 @@ def _pad_objects(key: str, value: torch.Tensor, n_max: int) -> torch.Tensor:
         return value.contiguous()
     pad = torch.zeros((value.shape[0], missing, *value.shape[2:]), dtype=value.dtype)
     return torch.cat([value, pad], 1)  # zeros: object_mask False, words <pad>
-
-
-def _chunk_indices(episode_index: np.ndarray, chunk_len: int) -> tuple[np.ndarray, np.ndarray]:
-    """For frame g: indices g..g+chunk_len-1 clipped at its episode's last frame, and which were clipped."""
-    n = len(episode_index)
-    last = np.empty(n, dtype=np.int64)
-    boundaries = np.flatnonzero(np.diff(episode_index)) + 1
-    for start, end in zip(np.r_[0, boundaries], np.r_[boundaries, n]):
-        last[start:end] = end - 1
-    raw = np.arange(n)[:, None] + np.arange(chunk_len)[None]
-    return np.minimum(raw, last[:, None]), raw > last[:, None]
 
 
 def _lr_at(step: int, preset: TrainPreset) -> float:
@@ -278,7 +273,7 @@ def chunk_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, pr
 
 
 def fit(
-    model: ActVlaModel, data: TrainingTensors, preset: TrainPreset, seed: int, progress: bool = True,
+    model: torch.nn.Module, data: TrainingTensors | CameraTrainingTensors, preset: TrainPreset, seed: int, progress: bool = True,
     distractors: DistractorBank | None = None,
 ) -> list[float]:
     """The optimisation loop; returns the per-step loss. `distractors`: phantoms added to every batch."""
@@ -296,7 +291,7 @@ def fit(
             delta = (2 * torch.rand(len(idx), 3, generator=gen) - 1) * preset.scene_shift_m
             inputs = data.featurizer.shifted(inputs, delta * torch.tensor([1.0, 1.0, 0.0]))
         if preset.obs_noise_std > 0:
-            for key in ("proprio", "objects"):
+            for key in ("proprio", "objects") if "objects" in inputs else ("proprio",):
                 inputs[key] = inputs[key] + preset.obs_noise_std * torch.randn(inputs[key].shape, generator=gen)
         loss = chunk_loss(model(inputs), target, valid, preset)
         for group in opt.param_groups:
@@ -316,13 +311,18 @@ def _fit_and_save(
     target: Path, checkpoint_id: str, preset: TrainPreset, seed: int, datasets: list[DatasetFrames], progress: bool
 ) -> CheckpointRecord:
     torch.manual_seed(seed)
-    config = build_config(preset, datasets)
-    featurizer = Featurizer(config)
-    data = TrainingTensors(featurizer, datasets, preset.model.chunk_len)
-    model = ActVlaModel(config.model, len(config.vocab), len(config.instances))
-    bank = DistractorBank(featurizer, datasets, preset.distractors, seed) if preset.distractors else None
+    bank = None
+    if isinstance(preset.model, CameraModelConfig):
+        config = camera_config(preset, datasets)
+        data = CameraTrainingTensors(CameraFeaturizer(config), datasets, preset.model.chunk_len, seed)
+    else:
+        config = build_config(preset, datasets)
+        featurizer = Featurizer(config)
+        data = TrainingTensors(featurizer, datasets, preset.model.chunk_len)
+        bank = DistractorBank(featurizer, datasets, preset.distractors, seed) if preset.distractors else None
+    policy = build_policy(config)
     start = time.perf_counter()
-    losses = fit(model, data, preset, seed, progress, distractors=bank)
+    losses = fit(policy.model, data, preset, seed, progress, distractors=bank)
     wall = time.perf_counter() - start
     record = CheckpointRecord(
         checkpoint_id=checkpoint_id,
@@ -343,7 +343,7 @@ def _fit_and_save(
         write_loss_curve(losses, curve_csv, curve_png, title=checkpoint_id)
         target.parent.mkdir(parents=True, exist_ok=True)
         return write_checkpoint(
-            target, ActVlaPolicy(config, model), record, {"loss.csv": curve_csv, "loss.png": curve_png}
+            target, policy, record, {"loss.csv": curve_csv, "loss.png": curve_png}
         )
 
 

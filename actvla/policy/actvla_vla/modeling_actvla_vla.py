@@ -19,8 +19,7 @@ batch before the blocks: no token ever reads them, and the object tokens are a s
 """
 from __future__ import annotations
 
-from contextlib import contextmanager
-from typing import Iterator, Literal, Mapping, NamedTuple
+from typing import Mapping, NamedTuple
 
 import numpy as np
 import torch
@@ -28,6 +27,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from actvla.policy.featurize import Featurizer, object_feature_count, proprio_feature_count
+from actvla.policy.prefix import PrefixPolicy
 from actvla.policy.text import MINILM_DIM
 from actvla.policy.tokenizer import PAD_ID
 from schemas.policy import ModelConfig, PolicyConfig
@@ -209,90 +209,11 @@ def present_objects(inputs: Mapping[str, torch.Tensor]) -> Mapping[str, torch.Te
     return {k: v[rows, order] if k.startswith("object") else v for k, v in inputs.items()}
 
 
-class ActVlaPolicy:
-    """The `Policy` protocol over ActVlaModel: acting, text-latent capture and steering."""
+class ActVlaPolicy(PrefixPolicy):
+    """The `Policy` protocol over ActVlaModel: acting, text-latent capture and steering (actvla.policy.prefix)."""
 
     def __init__(self, config: PolicyConfig, model: ActVlaModel | None = None):
         self.config = config
         self.featurizer = Featurizer(config)
         self.model = model or ActVlaModel(config.model, len(config.vocab), len(config.instances))
         self.model.eval()
-
-    @property
-    def n_layers(self) -> int:
-        return self.config.model.n_layers
-
-    @property
-    def text_len(self) -> int:
-        return self.config.model.max_text_len
-
-    @property
-    def chunk_len(self) -> int:
-        return self.config.model.chunk_len
-
-    @property
-    def n_execute(self) -> int:
-        return self.config.model.n_execute
-
-    @torch.no_grad()
-    def predict_chunk(self, batch: Mapping) -> np.ndarray:
-        """Unnormalised action chunks (B, chunk_len, action_dim) for a frame batch."""
-        out = self.model(self.featurizer(batch)).numpy()
-        return self.featurizer.unnormalize_actions(out)
-
-    @torch.no_grad()
-    def capture_text_latents(self, batch: Mapping) -> torch.Tensor:
-        """(B, n_layers, text_len, d): the residual stream entering each block, at the text slots."""
-        captured: list[torch.Tensor] = []
-        t = self.text_len
-
-        def grab(_module, args):
-            captured.append(args[0][:, :t].detach().clone())
-
-        inputs = self.featurizer(batch)
-        handles = [blk.register_forward_pre_hook(grab) for blk in self.model.blocks]
-        try:
-            self.model(inputs)
-        finally:
-            for h in handles:
-                h.remove()
-        latents = torch.stack(captured, 1)  # packed text: one row per distinct instruction
-        return latents[self.model.text_rows(inputs)[1]] if self.model.packs_text else latents
-
-    @contextmanager
-    def steer(
-        self, deltas_per_layer: Mapping[int, torch.Tensor], mode: Literal["add", "replace"] = "add"
-    ) -> Iterator[None]:
-        """Within the block, forward passes get h_l[text] += delta_l ('add') or := delta_l ('replace').
-
-        Keys are block indices 0..n_layers-1; values broadcast to (B, text_len, d), e.g. (text_len, d).
-        """
-        if mode not in ("add", "replace"):
-            raise ValueError(f"steering mode must be 'add' or 'replace', not {mode!r}")
-        bad = [k for k in deltas_per_layer if not 0 <= int(k) < self.n_layers]
-        if bad:
-            raise ValueError(f"steering layers {bad} out of range: the model has blocks 0..{self.n_layers - 1}")
-        t = self.text_len
-
-        def hook_for(delta: torch.Tensor):
-            delta = torch.as_tensor(delta, dtype=torch.float32)
-            if delta.shape[-2:] != (t, self.config.model.d_model):
-                raise ValueError(
-                    f"steering delta has shape {tuple(delta.shape)}; expected (..., {t}, {self.config.model.d_model})"
-                )
-
-            def hook(_module, args):
-                x = args[0].clone()
-                x[:, :t] = x[:, :t] + delta if mode == "add" else delta.expand_as(x[:, :t])
-                return (x, *args[1:])
-
-            return hook
-
-        hooks = [(self.model.blocks[int(k)], hook_for(v)) for k, v in deltas_per_layer.items()]
-        handles = [blk.register_forward_pre_hook(h) for blk, h in hooks]
-        try:
-            yield
-        finally:
-            for h in handles:
-                h.remove()
-
