@@ -83,10 +83,8 @@ def _parser() -> argparse.ArgumentParser:
                    "(pays off for a policy whose forward costs more than the physics)")
     e.add_argument("--n-execute", type=int, default=None,
                    help="actions executed before re-planning (1..chunk_len); default: the checkpoint's")
-    e.add_argument("--steering", choices=["latents", "prompt_switch", "relabel"], default=None,
-                   help="steer the composed tasks at inference (arm b); latents: the checkpoint's own (`actvla latents`)")
-    e.add_argument("--steer", action="append", default=[], metavar="KEY=VALUE",
-                   help="a steering setting, e.g. lam=24, scale=2, layers=1,2, relabel_backdrop=true (repeatable)")
+    _strategy_arguments(e, "steer the composed tasks at inference (arm b) with one strategy; default: none "
+                        "(the plain policy). Strategies that read text latents use the checkpoint's (`actvla latents`)")
     e.add_argument("--allow-scene-overlap", action="store_true",
                    help="score a checkpoint trained on episodes that start from evaluated scenes (the report counts them)")
 
@@ -114,31 +112,39 @@ def _synthesis_arguments(sy: argparse.ArgumentParser) -> None:
     sy.add_argument("--ood-suite", action="append", required=True, help="composed suite by name, e.g. libero_goal_ood (repeatable)")
     sy.add_argument("--task", action="append", default=None, help="composed instruction (repeatable); default: all")
     sy.add_argument("--checkpoint", type=Path, help="checkpoint directory; default: the newest in the manifest")
-    sy.add_argument("--mode", choices=("add", "replace", "none", "relabel"), default="add",
-                    help="how the latents steer; none: unsteered rollouts of the composed instruction (no latents); "
-                    "relabel: A's prompt and object name until the object is lifted, then B's (no latents)")
-    sy.add_argument("--relabel-backdrop", action="store_true",
-                    help="mode relabel: in B, the policy sees B's own scene around the held object and the target")
-    sy.add_argument("--probe-backdrop", action="store_true",
-                    help="mode relabel: probe with and without the backdrop per composition; keep the better yield")
-    sy.add_argument("--grasp-map", choices=("off", "a", "ab"), default="off",
-                    help="mode relabel: A's skill sees the composed object at A's grasp; once the fingers stop closing "
-                    "they are shown as A's originals held them (a), in B's phase too as B's (ab)")
-    sy.add_argument("--hide-a-object", action="store_true",
-                    help="mode relabel: in A's phase, hide the scene's own instance of A's object")
-    sy.add_argument("--probe-grasp", action="store_true",
-                    help="mode relabel: also probe --grasp-map ab --hide-a-object per composition; keep the better yield")
-    sy.add_argument("--lam", type=int, help="λ in policy queries for every composition; default: declared or searched")
-    sy.add_argument("--layer", dest="layers", type=int, action="append", default=None,
-                    help="steered layer (repeatable; 0 = the text embeddings); default: every layer but the first")
-    sy.add_argument("--scale", type=float, default=1.0, help="factor on the steering delta (mode add)")
-    sy.add_argument("--probe-unsteered", action="store_true",
-                    help="also probe the plain policy (mode none) beside λ (declared ones too); keep the better yield")
+    pick = _strategy_arguments(sy, "the steering strategy every attempt uses (default: tli)")
+    pick.add_argument("--probe", metavar="NAME[:KEY=VALUE...],NAME...",
+                      help="probe these strategies per composition on the same starts and roll out the better yield "
+                      "(a tie: the first listed), e.g. tli,relabel,none or relabel,relabel:backdrop=true,none; "
+                      "--set applies to each probed strategy that has the parameter")
     sy.add_argument("--max-attempts", type=int, default=400, help="attempt budget per composition and checkpoint")
     sy.add_argument("--seed", type=int, default=0,
                     help="env seed of attempt 0 (attempt k: seed + k); another seed rolls out from other starts")
     sy.add_argument("--workers", type=int, default=2)
     sy.add_argument("--no-cameras", action="store_true", help="record state-only episodes (for state-only originals)")
+
+
+def _strategy_arguments(p: argparse.ArgumentParser, what: str):
+    """--strategy NAME and --set strategy.KEY=VALUE (schemas.steering); returns their exclusive group."""
+    from schemas.steering import PARAMS  # the names actvla.steering registers (its import is heavy: not for --help)
+
+    lines = "; ".join(f"{name}: {model.__doc__.strip().splitlines()[0].rstrip('.')}" for name, model in PARAMS.items())
+    pick = p.add_mutually_exclusive_group()
+    pick.add_argument("--strategy", choices=list(PARAMS), help=f"{what}. Strategies (docs/strategies.md): {lines}")
+    p.add_argument("--set", dest="settings", action="append", default=[], metavar="strategy.KEY=VALUE",
+                   help="a strategy parameter (repeatable), e.g. strategy.lam=24, strategy.scale=2, "
+                   "strategy.layers=1,2, strategy.backdrop=true, strategy.grasp_map=ab")
+    return pick
+
+
+def _strategies(args: argparse.Namespace, default: str) -> tuple:
+    """The strategies that --strategy or --probe and --set name."""
+    from schemas.steering import parse_settings, probe_list, strategy_named
+
+    settings = parse_settings(args.settings)
+    if getattr(args, "probe", None):
+        return probe_list(args.probe, settings)
+    return (strategy_named(args.strategy or default, settings),)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -238,18 +244,19 @@ def _dispatch(args: argparse.Namespace) -> int:
         from actvla.latents import latents_dir
         from actvla.manifest.checkpoints import newest_checkpoint
         from actvla.policy.checkpoint import read_record
-        from schemas.evaluation import EvalPreset, get_eval_preset, steering_from_settings
+        from schemas.evaluation import EvalPreset, SteeringSpec, get_eval_preset
 
+        if args.settings and not args.strategy:
+            raise ValueError("--set strategy.KEY=VALUE sets a strategy's parameters: name the strategy with --strategy")
+        strategy, = _strategies(args, "none")
         checkpoint = args.checkpoint or newest_checkpoint(args.workspace)
         preset = get_eval_preset(args.preset)
         if args.n_execute is not None:
             preset = EvalPreset.model_validate({**preset.model_dump(), "n_execute": args.n_execute})
         steering = None
-        if args.steering:
-            latents = latents_dir(args.workspace, read_record(checkpoint).checkpoint_id)
-            steering = steering_from_settings(args.steering, args.steer, latents)
-        elif args.steer:
-            raise ValueError("--steer sets a steering's parameters: name the steering with --steering")
+        if strategy.name != "none":
+            latents = latents_dir(args.workspace, read_record(checkpoint).checkpoint_id) if strategy.uses_latents else None
+            steering = SteeringSpec(strategy=strategy, latents_file=latents)
         report = evaluate(args.workspace, checkpoint, args.suite, args.task, preset, steering, workers=args.workers,
                           allow_scene_overlap=args.allow_scene_overlap, envs_per_worker=args.envs_per_worker)
         print((report.run_dir / "results.md").read_text())
@@ -274,11 +281,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         from schemas.synthesis import SynthesisConfig
 
         recording = STATE_ONLY if args.no_cameras else RecordingConfig()
-        cfg = SynthesisConfig(mode=args.mode, relabel_backdrop=args.relabel_backdrop, probe_backdrop=args.probe_backdrop,
-                              grasp_map=args.grasp_map, hide_a_object=args.hide_a_object, probe_grasp=args.probe_grasp,
-                              scale=args.scale,
-                              layers=args.layers, lam=args.lam, probe_unsteered=args.probe_unsteered,
-                              max_attempts=args.max_attempts, seed=args.seed, workers=args.workers, recording=recording)
+        cfg = SynthesisConfig(strategies=_strategies(args, "tli"), max_attempts=args.max_attempts, seed=args.seed,
+                              workers=args.workers, recording=recording)
         suites = [composed_suite_name(args.workspace, s) for s in args.ood_suite]
         checkpoint = args.checkpoint or newest_checkpoint(args.workspace)
         if args.command == "synthesize":

@@ -175,7 +175,8 @@ def main() -> None:
         for workers in (1, 2):
             ws = Path(shutil.copytree(base, Path(tmp) / f"w{workers}"))
             walls[workers], _ = timed_synthesize(
-                ws, ws / "checkpoints" / checkpoint_name, workers=workers, envs_per_worker=args.envs, lam=24,
+                ws, ws / "checkpoints" / checkpoint_name, workers=workers, envs_per_worker=args.envs,
+                strategies=[{"name": "tli", "lam": 24}],
                 step_budget=args.budget, max_attempts=args.attempts, target_per_composition=args.attempts)
         ws = Path(shutil.copytree(base, Path(tmp) / "scripted"))
         wall, report = timed_synthesize(ws, ws / "checkpoints" / checkpoint_name, driver="scripted", workers=1,

@@ -1,13 +1,13 @@
-"""Evaluation stage: protocol presets, steering settings, and the records it hands back."""
+"""Evaluation stage: protocol presets, inference-time steering, and the records it hands back."""
 from __future__ import annotations
 
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Literal, Sequence
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from schemas.synthesis import RELABEL_LIFT_M, RelabelNames
+from schemas.steering import Strategy
+from schemas.synthesis import RelabelNames
 
 
 class EvalPreset(BaseModel):
@@ -49,64 +49,35 @@ def get_eval_preset(preset: str | EvalPreset) -> EvalPreset:
 
 
 class SteeringSpec(BaseModel):
-    """How composed tasks are steered during evaluation (None = the plain policy).
+    """How composed tasks are steered during evaluation (None = the plain policy): a steering strategy
+    (schemas.steering) at inference, as synthesis applies it.
 
-    Each evaluated task must be a composition with known base tasks A (object) and B
-    (target): from the workspace's compositions table, else from a `pairs.csv` next to the
-    suite's BDDL directory (the reference layout). 'latents': text-latent steering with the
-    mean latents T_A, T_B read from `latents_file` (a torch file {instruction: (n_layers,
-    text_len, d)}); 'prompt_switch': the baseline that prompts A's instruction until query
-    `switch_query` (default λ), then B's; 'relabel': synthesis's relabel mode at inference (A's
-    instruction and object name until the object is lifted `relabel_lift_m`, then B's:
-    actvla.synthesis.relabel), which needs the base tasks' suites to read their BDDL goals.
+    Each evaluated task must be a composition with known base tasks A (object) and B (target): from the
+    workspace's compositions table, else from a `pairs.csv` next to the suite's BDDL directory (the
+    reference layout). Strategies that read text latents take them from `latents_file` (a latents
+    directory of `actvla latents`, or a torch file {instruction: (n_layers, text_len, d)}); relabel
+    reads the base tasks' suites for their BDDL goals.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    method: Literal["latents", "prompt_switch", "relabel"]
+    strategy: Strategy
     latents_file: Path | None = None
-    mode: Literal["add", "replace"] = "add"
-    scale: float = 1.0
-    layers: tuple[int, ...] | None = Field(None, description="steered layers; None = every layer but the first")
-    lam: int | None = Field(None, ge=0, description="λ in policy queries; None = the composition's own λ")
-    switch_query: int | None = Field(None, ge=0, description="prompt_switch only; None = λ")
-    relabel_lift_m: float = Field(RELABEL_LIFT_M, gt=0, description="relabel only: the lift that hands over to B")
-    relabel_backdrop: bool = Field(False, description="relabel only: in B, B's own scene around the held object and "
-                                   "the target (SynthesisConfig.relabel_backdrop)")
 
     @model_validator(mode="after")
     def _check(self) -> "SteeringSpec":
-        if self.method == "latents" and self.latents_file is None:
-            raise ValueError("steering method 'latents' needs latents_file (a torch file {instruction: latents})")
-        if self.method != "latents" and self.latents_file is not None:
-            raise ValueError(f"steering method {self.method!r} takes no latents_file")
-        if self.method != "relabel" and self.relabel_backdrop:
-            raise ValueError(f"relabel_backdrop is a part of steering method 'relabel', not of {self.method!r}")
+        name = self.strategy.name
+        if name == "none":
+            raise ValueError("strategy 'none' is the plain policy: evaluate without a SteeringSpec (steering=None)")
+        if self.strategy.uses_latents and self.latents_file is None:
+            raise ValueError(f"strategy {name!r} needs latents_file (the checkpoint's `actvla latents` directory)")
+        if not self.strategy.uses_latents and self.latents_file is not None:
+            raise ValueError(f"strategy {name!r} reads no latents: drop latents_file")
         return self
 
     def describe(self) -> str:
         """Canonical one-line description (λ = each task's own): the steering column of `evaluations`."""
-        if self.method == "prompt_switch":
-            q = "λ" if self.switch_query is None else str(self.switch_query)
-            return f"prompt_switch(q={q})"
-        if self.method == "relabel":
-            return f"relabel(lift={self.relabel_lift_m:g}{', backdrop=b' if self.relabel_backdrop else ''})"
-        layers = "1.." if self.layers is None else ",".join(map(str, self.layers))
-        lam = "λ" if self.lam is None else str(self.lam)
-        return f"latents({self.mode}, scale={self.scale:g}, layers={layers}, lam={lam}, file={Path(self.latents_file).name})"
-
-
-def steering_from_settings(method: str, settings: Sequence[str] = (), latents_file: Path | None = None) -> SteeringSpec:
-    """A SteeringSpec from command-line words: the method and KEY=VALUE settings (`scale=2`, `layers=1,2`);
-    `latents_file` is the latents method's default file (a setting `latents_file=...` overrides it)."""
-    data: dict = {"method": method, "latents_file": latents_file if method == "latents" else None}
-    keys = [k for k in SteeringSpec.model_fields if k != "method"]
-    for item in settings:
-        key, sep, value = (part.strip() for part in item.partition("="))
-        if not sep or key not in keys:
-            raise ValueError(f"steering setting {item!r} is not KEY=VALUE with a known key; keys: {', '.join(keys)}")
-        data[key] = tuple(int(v) for v in value.split(",")) if key == "layers" else value
-    return SteeringSpec.model_validate(data)
+        return self.strategy.describe(Path(self.latents_file).name if self.latents_file else "")
 
 
 class TaskSteering(BaseModel):
@@ -118,7 +89,7 @@ class TaskSteering(BaseModel):
     base_a: str
     base_b: str
     lam: int
-    relabel: RelabelNames | None = Field(None, description="method relabel: the names it swaps (and B's scene)")
+    relabel: RelabelNames | None = Field(None, description="strategy relabel: the names it swaps (and B's scene)")
 
 
 class EpisodeResult(BaseModel):

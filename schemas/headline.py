@@ -41,7 +41,10 @@ KITCHEN = (
     "LIVING_ROOM_SCENE5_put_the_red_mug_on_the_left_plate", "LIVING_ROOM_SCENE5_put_the_white_mug_on_the_left_plate",
     "LIVING_ROOM_SCENE6_put_the_red_mug_on_the_plate", "LIVING_ROOM_SCENE6_put_the_white_mug_on_the_plate",
 )
-RELABEL_PROBES = {"mode": "relabel", "probe_backdrop": True, "probe_grasp": True, "probe_unsteered": True}
+# relabel probed beside its backdrop, its grasp map (with A's own object hidden) and the plain policy
+RELABEL_PROBES = {"strategies": [{"name": "relabel"}, {"name": "relabel", "backdrop": True},
+                                 {"name": "relabel", "grasp_map": "ab", "hide_a_object": True}, {"name": "none"}]}
+TLI_24 = {"strategies": [{"name": "tli", "lam": 24}]}
 
 PRESETS: dict[str, dict[str, Any]] = {
     # CI, minutes: every arm on the first composition, two training seeds, the scripted driver (plumbing only)
@@ -52,10 +55,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         "ood_tasks": [DEMO_COMPOSITION],
         "recipe": "smoke",
         "training_seeds": [0, 1],
-        "synthesis": {"driver": "scripted", "lam": 24, "workers": 1, "envs_per_worker": 2, "max_attempts": 2,
+        "synthesis": {**TLI_24, "driver": "scripted", "workers": 1, "envs_per_worker": 2, "max_attempts": 2,
                       "recording": NO_CAMERAS},
-        "tli_synthesis": {"driver": "scripted", "mode": "add", "lam": 24, "workers": 1, "envs_per_worker": 2,
-                          "max_attempts": 2, "recording": NO_CAMERAS},
+        "tli_synthesis": {**TLI_24, "driver": "scripted", "workers": 1, "envs_per_worker": 2, "max_attempts": 2,
+                          "recording": NO_CAMERAS},
         "evaluation": {"name": "headline-smoke", "seeds": 1, "episodes": 1, "videos_per_suite": 0, "step_budget": 10},
         "inference_evaluation": {"name": "headline-smoke", "seeds": 1, "episodes": 1, "videos_per_suite": 0,
                                  "step_budget": 10},
@@ -76,7 +79,7 @@ PRESETS: dict[str, dict[str, Any]] = {
                              "model.finger_motion=true"],
         "training_seeds": [0, 1],
         "synthesis": {**RELABEL_PROBES, "max_attempts": 48, "workers": 2, "recording": NO_CAMERAS},
-        "tli_synthesis": {"mode": "add", "max_attempts": 48, "workers": 2, "recording": NO_CAMERAS},
+        "tli_synthesis": {"strategies": [{"name": "tli"}], "max_attempts": 48, "workers": 2, "recording": NO_CAMERAS},
         "iterations": 3,
         "evaluation": {"name": "headline-50", "seeds": 1, "episodes": 50, "videos_per_suite": 1},
         "inference_evaluation": {"name": "headline-20", "seeds": 1, "episodes": 20, "videos_per_suite": 1},
@@ -120,8 +123,9 @@ class HeadlineConfig(BaseModel):
     @model_validator(mode="after")
     def _checked(self) -> "HeadlineConfig":
         self.train_preset  # a bad recipe or override fails here, before anything runs
-        if self.tli_synthesis is not None and self.tli_synthesis.mode not in ("add", "replace"):
-            raise ValueError(f"tli_synthesis steers text latents (mode add or replace), not {self.tli_synthesis.mode!r}")
+        other = [s.name for s in self.tli_synthesis.strategies if not s.uses_latents] if self.tli_synthesis else []
+        if other:
+            raise ValueError(f"tli_synthesis steers text latents only (strategies tli, replace), not {', '.join(other)}")
         return self
 
     @property

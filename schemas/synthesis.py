@@ -3,16 +3,8 @@
 λ is counted in policy queries (one query per `n_execute` executed actions; 5 for the
 default model): α = min(i / (λ + 1), 1) at query i, so steering has fully moved from A
 to B after λ + 1 queries, i.e. (λ + 1) · n_execute control steps (λ = 24: 125 steps at
-20 Hz, 6.25 s). Mode 'none' rolls the policy out on the composed instruction with no delta
-(self-training through the same filter: the ablation of steering, and the rollouts of a
-composition a retraining already performs); its attempts record λ = 0 and no latents.
-Mode 'relabel' (beyond the paper, `actvla.synthesis.relabel`) chains the two base skills on
-the policy's inputs instead of its hidden states: A's instruction with the composed object
-named as A's object until that object is lifted, then B's instruction with it named as B's
-object; it reads no latents and has no λ (recorded as 0): the switch is the lift itself. With
-`relabel_backdrop`, B's skill also sees B's own scene around the held object and the target. With
-`grasp_map` (`actvla.synthesis.grasp_map`), A's skill sees the composed object where A's grasp of A's object
-would take it, and each skill sees the closed hand as its own demonstrations held theirs.
+20 Hz, 6.25 s). How rollouts are steered is a list of strategies (schemas.steering: tli,
+replace, prompt-switch, relabel, none); strategies without a λ schedule (relabel, none) record λ = 0.
 """
 from __future__ import annotations
 
@@ -24,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from schemas.policy import CheckpointRecord
 from schemas.recording import RecordingConfig
+from schemas.steering import Strategy, TliParams, parse_key
 
 
 class LatentConfig(BaseModel):
@@ -63,8 +56,6 @@ class LatentRecord(BaseModel):
 
 
 Driver = Literal["policy", "scripted"]
-GraspMapping = Literal["off", "a", "ab"]
-RELABEL_LIFT_M = 0.05  # relabel steering hands over to B at this lift (notebook/results.md §27), in synthesis and evaluation
 
 
 class TargetScope(BaseModel):
@@ -87,44 +78,15 @@ class SynthesisConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    mode: Literal["add", "replace", "none", "relabel"] = Field(
-        "add", description="add: h += scale·(1−2α)(T_A − T_B); replace: h := (1−α)T_A + αT_B; none: no steering "
-        "(the composed instruction alone; no latents read, λ has no effect and is recorded as 0); relabel: A's "
-        "prompt and object name until the composed object is lifted, then B's (no latents, λ recorded as 0)")
-    relabel_lift_m: float = Field(
-        RELABEL_LIFT_M, gt=0, description="mode relabel: how far (m) the composed object must rise above its lowest height "
-        "so far before the policy is prompted with B's task (notebook/results.md §27: 3 and 8 cm switch too early or "
-        "too late for the bowl at table center on the cabinet, 0 of 8 each, 5 cm 5 of 8)")
-    relabel_backdrop: bool = Field(
-        False, description="mode relabel: once in B, the policy sees B's base scene (its first frame) with the held "
-        "object and the composed target at their true poses, instead of the composed scene (notebook/results.md §28: "
-        "the bowl at table center on the stove 8 of 8 from one checkpoint, without 0 of 8; 0 of 8 from its retraining)")
-    probe_backdrop: bool = Field(
-        False, description="mode relabel: probe B's skill with and without the backdrop (relabel_backdrop's value "
-        "listed first, so it wins a tie) and roll out whichever yields more; the budget counts both (notebook/results.md "
-        "§28: the backdrop helps or not by checkpoint)")
-    grasp_map: GraspMapping = Field(
-        "off", description="mode relabel: 'a': in A's phase the composed object is shown at A's object's orientation, "
-        "shifted by the difference of the two grasp points (the demonstrator's grasp model), and once the closing "
-        "fingers stop they are shown at A's originals' median held finger state; 'ab': in B's phase too, at B's "
-        "(notebook/results.md §30: the milk and the orange juice on the plate 2 and 3 of 8 with 'ab', never lifted without)")
-    hide_a_object: bool = Field(
-        False, description="mode relabel: in A's phase, hide the composed scene's own instance of A's object (the swap "
-        "shows it under the composed object's name) where it is another object than the composed one")
-    probe_grasp: bool = Field(
-        False, description="mode relabel: probe one more variant, grasp_map='ab' with hide_a_object and no backdrop, "
-        "beside the others, and roll out whichever yields more; the budget counts it (notebook/results.md §30: it wins "
-        "some compositions and loses others)")
-    scale: float = Field(1.0, gt=0)
-    layers: tuple[int, ...] | None = Field(None, description="steered layers; None = every layer but the first")
-    lam: int | None = Field(None, gt=0, description="λ for every composition (policy queries); None = each one's own")
+    strategies: tuple[Strategy, ...] = Field(
+        (TliParams(),), min_length=1, description="steering strategies (schemas.steering); more than one: each "
+        "is probed per composition on the same starts (every λ candidate of one with an unset λ) and the best yield "
+        "rolls out, a tie going to the one listed first; the budget counts every one")
     lam_candidates: tuple[int, ...] = Field(
-        (8, 16, 24, 32), description="λ values probed for a composition that declares none"
+        (8, 16, 24, 32), description="λ values probed for a strategy with a λ schedule (tli, replace, "
+        "prompt-switch) where neither it nor the composition gives one"
     )
-    probe_attempts: int = Field(8, gt=0, description="attempts per λ candidate in the search")
-    probe_unsteered: bool = Field(
-        False, description="also probe the plain policy (mode 'none') beside the λ candidates, or beside a declared "
-        "or configured λ, and roll out whichever yields more; the budget counts both")
+    probe_attempts: int = Field(8, gt=0, description="attempts per probed candidate (strategy and λ)")
     target_per_composition: int | None = Field(
         None, gt=0, description="accepted episodes wanted per composition; None = the base suite's originals per task"
     )
@@ -151,45 +113,27 @@ class SynthesisConfig(BaseModel):
             raise ValueError(f"lam_candidates must be a non-empty list of λ > 0 policy queries, got {values}")
         return tuple(dict.fromkeys(values))
 
-    @model_validator(mode="after")
-    def _steering_options_only_when_steered(self) -> "SynthesisConfig":
-        if not self.uses_latents and self.lam is not None:
-            raise ValueError(f"lam={self.lam} has no effect with mode={self.mode!r}, which steers no latents: leave lam unset")
-        if self.relabel_backdrop and self.mode != "relabel":
-            raise ValueError(f"relabel_backdrop is a part of mode 'relabel', not of mode {self.mode!r}: use "
-                             "mode='relabel' or drop relabel_backdrop")
-        relabel_only = {"probe_backdrop": self.probe_backdrop, "grasp_map": self.grasp_map != "off",
-                         "hide_a_object": self.hide_a_object, "probe_grasp": self.probe_grasp}
-        for name, used in relabel_only.items():
-            if used and self.mode != "relabel":
-                raise ValueError(f"{name} is a part of mode 'relabel', not of mode {self.mode!r}: use "
-                                 f"mode='relabel' or drop {name}")
-        if not self.steered and self.probe_unsteered:
-            raise ValueError("probe_unsteered compares steering with mode 'none'; with mode='none' there is nothing "
-                             "to compare: use mode 'add' or 'replace', or drop probe_unsteered")
-        return self
-
-    @property
-    def steered(self) -> bool:
-        """Whether rollouts are steered at all (anything but the plain composed instruction)."""
-        return self.mode != "none"
+    @field_validator("strategies")
+    @classmethod
+    def _distinct_strategies(cls, values: tuple) -> tuple:
+        seen, twice = set(), []
+        for v in values:
+            ident = (v.key(""), getattr(v, "lam", None))
+            twice += [v.key("")[1:]] if ident in seen else []
+            seen.add(ident)
+        if twice:
+            raise ValueError(f"strategies lists the same strategy twice ({', '.join(twice)}): list each once")
+        return values
 
     @property
     def uses_latents(self) -> bool:
-        """Whether rollouts add a latent delta (and so need the base tasks' latents and a λ)."""
-        return self.mode in ("add", "replace")
+        """Whether some strategy reads the base tasks' mean text latents."""
+        return any(s.uses_latents for s in self.strategies)
 
-    def steering_key(self) -> str:
-        """What, besides the checkpoint and λ, makes two steered attempts different (part of the uid)."""
-        if not self.steered:
-            return f"{self.driver}:none"
-        if self.mode == "relabel":
-            backdrop = ":backdrop=b" if self.relabel_backdrop else ""
-            grasp = f":grasp={self.grasp_map}" if self.grasp_map != "off" else ""
-            hide = ":hide=a" if self.hide_a_object else ""
-            return f"{self.driver}:relabel:lift={self.relabel_lift_m:g}{backdrop}{grasp}{hide}"
-        layers = "1.." if self.layers is None else ",".join(map(str, self.layers))
-        return f"{self.driver}:{self.mode}:scale={self.scale:g}:layers={layers}"
+    def steering_key(self, strategy: Strategy | None = None) -> str:
+        """What, besides the checkpoint and λ, makes two attempts different (part of the uid): `strategy`'s
+        key under this config's driver (default: the first strategy's)."""
+        return (strategy or self.strategies[0]).key(self.driver)
 
 
 class BaseScene(BaseModel):
@@ -210,7 +154,7 @@ class BaseScene(BaseModel):
 
 
 class BaseGrasps(BaseModel):
-    """Mode relabel with grasp_map: A's object's grasp as A's first frame shows it and the closed hand of A's and
+    """Strategy relabel with grasp_map: A's object's grasp as A's first frame shows it and the closed hand of A's and
     B's originals (actvla.synthesis.grasp_map)."""
 
     model_config = ConfigDict(frozen=True)
@@ -225,7 +169,7 @@ class BaseGrasps(BaseModel):
 
 
 class RelabelNames(BaseModel):
-    """Mode relabel: the composed task's moved object and the names A's and B's scenes give their moved objects
+    """Strategy relabel: the composed task's moved object and the names A's and B's scenes give their moved objects
     (recorder names, actvla.sim.naming), so A's and B's skills see the composed object as their own."""
 
     model_config = ConfigDict(frozen=True)
@@ -235,8 +179,8 @@ class RelabelNames(BaseModel):
     b_obj: str = Field(description="the object B's task moves, as B's scene names it")
     target: str = Field(description="the instance the composed task puts its object on or in, as its scene names it")
     b_scene: BaseScene | None = Field(
-        None, description="relabel_backdrop: B's scene, what the policy sees in B but the held object and the target")
-    grasp: BaseGrasps | None = Field(None, description="grasp_map: how A's and B's originals grasp their objects")
+        None, description="a relabel with backdrop: B's scene, what the policy sees in B but the held object and the target")
+    grasp: BaseGrasps | None = Field(None, description="a relabel with grasp_map: how A's and B's originals grasp their objects")
 
 
 class CompositionPlan(BaseModel):
@@ -251,17 +195,17 @@ class CompositionPlan(BaseModel):
     base_a: str
     base_b_suite: str
     base_b: str
-    latent_a: str = Field("", description="latent_id of T_A; '' for unsteered rollouts (mode 'none')")
-    latent_b: str = Field("", description="latent_id of T_B; '' for unsteered rollouts")
+    latent_a: str = Field("", description="latent_id of T_A; '' where no strategy reads latents")
+    latent_b: str = Field("", description="latent_id of T_B; '' where no strategy reads latents")
     latent_a_path: str = Field("", description="its safetensors file, relative to the workspace")
     latent_b_path: str = ""
     declared_lam: int | None
     target: int = Field(gt=0)
-    relabel: RelabelNames | None = Field(None, description="mode relabel: the instance names it swaps")
+    relabel: RelabelNames | None = Field(None, description="strategy relabel: the instance names it swaps")
 
 
 class ShardJob(BaseModel):
-    """What one worker rolls out: some attempts (indices k) of one (composition, λ) sequence."""
+    """What one worker rolls out: some attempts (indices k) of one (composition, strategy, λ) sequence."""
 
     model_config = ConfigDict(frozen=True)
 
@@ -269,7 +213,8 @@ class ShardJob(BaseModel):
     checkpoint_dir: Path
     checkpoint_sha256: str
     plan: CompositionPlan
-    lam: int = Field(ge=0, description="0: unsteered (mode 'none')")
+    strategy: Strategy = Field(description="how the attempts are steered (one of cfg.strategies)")
+    lam: int = Field(ge=0, description="0 for a strategy without a λ schedule (relabel, none)")
     phase: Literal["probe", "main"]
     attempts: tuple[int, ...] = Field(min_length=1, description="attempt k: env seed cfg.seed + k")
     worker: str = Field(description="shard name; its staged files go to a directory of that name")
@@ -336,17 +281,19 @@ class CompositionOutcome(BaseModel):
 
     @property
     def lam_label(self) -> str:
-        """λ and where it came from; 'unsteered' where the plain policy rolled out, 'relabel' (+ backdrop, + grasp
-        map, + hidden A object) where the relabeled one did."""
-        for kind in ("none", "relabel"):
-            if f":{kind}" in self.steering:
-                name = "unsteered" if kind == "none" else " + ".join(
-                    [kind] + [RELABEL_PARTS[part] for part in self.steering.split(":") if part in RELABEL_PARTS])
-                return name if self.lam_source in ("unsteered", "relabel") else f"{name} ({self.lam_source})"
-        return f"{self.lam} ({self.lam_source})"
+        """The strategy that rolled out and its λ, with where the λ came from ('unsteered', 'relabel + backdrop', ...)."""
+        _, strategy = parse_key(self.steering)
+        if strategy.name == "none":
+            name = "unsteered"
+        elif strategy.name == "relabel":
+            name = " + ".join(["relabel"] + [RELABEL_PARTS[p] for p in self.steering.split(":") if p in RELABEL_PARTS])
+        else:
+            label = f"{self.lam} ({self.lam_source})"
+            return label if strategy.name == "tli" else f"{strategy.name} {label}"
+        return name if self.lam_source in ("unsteered", "relabel") else f"{name} ({self.lam_source})"
 
 
-# the optional parts of a relabel steering key (SynthesisConfig.steering_key) in words (lam_label)
+# the optional parts of a relabel steering key (RelabelParams.key) in words (lam_label)
 RELABEL_PARTS = {"backdrop=b": "backdrop", "grasp=a": "grasp map a", "grasp=ab": "grasp map ab", "hide=a": "A object hidden"}
 
 

@@ -23,6 +23,20 @@ from actvla.cli import main
         (["latents", "--ood-suite", "/tmp"], "'/tmp' is a directory, not a composed suite of this workspace"),
         (["synthesize", "--ood-suite", "/tmp"], "give the suite's name as `actvla compose` wrote it"),
         (["iterate", "--ood-suite", "libero_goal_ood"], "no checkpoint in"),
+        (["synthesize", "--ood-suite", "libero_goal_ood", "--strategy", "none", "--set", "strategy.lam=4"],
+         "steering strategy 'none' has no parameter 'lam'; its parameters: none"),
+        (["synthesize", "--ood-suite", "libero_goal_ood", "--strategy", "relabel", "--set", "strategy.scale=2"],
+         "steering strategy 'relabel' has no parameter 'scale'; its parameters: lift_m, backdrop, grasp_map, hide_a_object"),
+        (["synthesize", "--ood-suite", "libero_goal_ood", "--set", "scale=2"], "setting 'scale=2' is not strategy.KEY=VALUE"),
+        (["synthesize", "--ood-suite", "libero_goal_ood", "--probe", "tli,juggle"],
+         "unknown steering strategy 'juggle' in probe 'tli,juggle'; choose one of tli, replace, prompt-switch, relabel, none"),
+        (["synthesize", "--ood-suite", "libero_goal_ood", "--probe", "relabel,none", "--set", "strategy.scale=2"],
+         "no probed strategy has parameter(s) scale"),
+        (["iterate", "--ood-suite", "libero_goal_ood", "--probe", "tli,relabel:lift_m=-1"],
+         "steering strategy 'relabel': lift_m: Input should be greater than 0"),
+        (["evaluate", "--suite", "libero_goal", "--set", "strategy.lam=3"], "name the strategy with --strategy"),
+        (["evaluate", "--suite", "libero_goal", "--strategy", "tli", "--set", "strategy.backdrop=true"],
+         "steering strategy 'tli' has no parameter 'backdrop'; its parameters: scale, layers, lam"),
         (["iterate", "--ood-suite", "libero_goal_ood", "--checkpoint", "/tmp", "--iterations", "0"], "iterations is 0: ask for at least 1"),
     ],
 )
@@ -31,6 +45,23 @@ def test_bad_input_is_a_clear_error(tmp_path, capsys, argv, message):
     (line,) = [l for l in capsys.readouterr().err.splitlines() if l.startswith(f"actvla {argv[0]}: error: ")]
     assert message in line
     assert not (tmp_path / "ws").exists()  # a failed command leaves no (empty) manifest, nor a workspace it made
+
+
+@pytest.mark.parametrize("command", ["synthesize", "iterate", "evaluate"])
+def test_strategies_are_chosen_by_name_and_an_unknown_one_lists_the_choices(command, capsys):
+    with pytest.raises(SystemExit):
+        main([command, "--help"])
+    usage = capsys.readouterr().out
+    assert "--strategy {tli,replace,prompt-switch,relabel,none}" in usage and "--set strategy.KEY=VALUE" in usage
+    for research_flag in ("--mode", "--relabel-backdrop", "--probe-backdrop", "--grasp-map", "--hide-a-object",
+                          "--probe-grasp", "--probe-unsteered", "--scale", "--layer", "--lam", "--steering", "--steer "):
+        assert research_flag not in usage
+    assert ("--probe" in usage) == (command != "evaluate")
+    with pytest.raises(SystemExit):
+        main([command, "--strategy", "juggle"])
+    err = capsys.readouterr().err
+    assert "argument --strategy: invalid choice: 'juggle'" in err
+    assert all(name in err.split("choose from")[1] for name in ("tli", "replace", "prompt-switch", "relabel", "none"))
 
 
 def test_a_failed_command_keeps_the_directory_it_was_given_and_any_manifest_with_rows(tmp_path, capsys):

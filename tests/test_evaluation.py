@@ -33,6 +33,7 @@ from actvla.sim.suites import load_init_states, load_suite
 from actvla.trajectories import load_trajectory
 from schemas.compose import Composition, CompositionSource, CompositionVerdict, TaskRef
 from schemas.evaluation import EpisodeResult, EvalPreset, SteeringSpec, TaskEvaluation, get_eval_preset
+from schemas.steering import PromptSwitchParams, RelabelParams, TliParams
 from reference_data import REFERENCE_OOD
 
 TASK_A = "put the cream cheese in the bowl"
@@ -164,15 +165,16 @@ def test_steering_is_part_of_the_key(workspace, checkpoint, tmp_path):
 
     args = (workspace, checkpoint, [str(OOD_DIR)], [OOD_TASK], ONE)
     plain = evaluate(*args, workers=1, progress=False)
-    switch = evaluate(*args, SteeringSpec(method="prompt_switch", switch_query=1), workers=1, progress=False)
-    steered = evaluate(*args, SteeringSpec(method="latents", latents_file=tmp_path / "latents.pt", scale=4.0),
+    switch = evaluate(*args, SteeringSpec(strategy=PromptSwitchParams(lam=1)), workers=1, progress=False)
+    steered = evaluate(*args, SteeringSpec(strategy=TliParams(scale=4.0), latents_file=tmp_path / "latents.pt"),
                        workers=1, progress=False)
-    relabeled = evaluate(*args, SteeringSpec(method="relabel"), workers=1, progress=False)
-    backdropped = evaluate(*args, SteeringSpec(method="relabel", relabel_backdrop=True), workers=1, progress=False)
+    relabeled = evaluate(*args, SteeringSpec(strategy=RelabelParams()), workers=1, progress=False)
+    backdropped = evaluate(*args, SteeringSpec(strategy=RelabelParams(backdrop=True)), workers=1, progress=False)
     rows = [r.evaluations[0] for r in (plain, switch, steered, relabeled, backdropped)]
     assert [r.steering for r in rows] == [None, "prompt_switch(q=1)", "latents(add, scale=4, layers=1.., lam=λ, file=latents.pt)",
                                           "relabel(lift=0.05)", "relabel(lift=0.05, backdrop=b)"]
-    assert [r.steering_lam for r in rows] == [None, 24, 24, 0, 0]  # from the reference pairs.csv next to the BDDL directory
+    # the switch query set, else the reference pairs.csv's λ next to the BDDL directory
+    assert [r.steering_lam for r in rows] == [None, 1, 24, 0, 0]
     assert len({r.evaluation_id for r in rows}) == 5 and not any(r.reused for r in rows)
     assert len(manifest_table(workspace).splitlines()) == 2 + 5  # header, rule, one row per steering
     plain_actions, steered_actions, relabeled_actions, backdropped_actions = (
@@ -201,7 +203,7 @@ def test_composed_suite_of_the_workspace_steers_with_its_compositions_table(work
             base_b=TaskRef(suite="libero_goal", instruction=TASK_B), instruction=OOD_TASK, bddl_path=Path(bddl),
             verdict=CompositionVerdict.VALID, lambda_policy_queries=7, source=CompositionSource.ENUMERATED,
         )])
-    report = evaluate(workspace, checkpoint, ["my_goal_ood"], None, ONE, SteeringSpec(method="prompt_switch"),
+    report = evaluate(workspace, checkpoint, ["my_goal_ood"], None, ONE, SteeringSpec(strategy=PromptSwitchParams()),
                       workers=1, progress=False)
     (row,) = report.evaluations
     assert (row.suite, row.task, row.steering, row.steering_lam) == ("my_goal_ood", OOD_TASK, "prompt_switch(q=λ)", 7)
@@ -224,10 +226,10 @@ def test_bad_input_is_refused_before_any_work(workspace, checkpoint, tmp_path):
         evaluate(workspace, broken, ["libero_goal"], [TASK_A], ONE, workers=1)
 
     with pytest.raises(ValueError, match="base tasks"):  # a base task is no composition
-        evaluate(workspace, checkpoint, ["libero_goal"], [TASK_A], ONE, SteeringSpec(method="prompt_switch"), workers=1)
+        evaluate(workspace, checkpoint, ["libero_goal"], [TASK_A], ONE, SteeringSpec(strategy=PromptSwitchParams()), workers=1)
     with pytest.raises(FileNotFoundError, match="latents file"):
         evaluate(workspace, checkpoint, [str(OOD_DIR)], [OOD_TASK], ONE,
-                 SteeringSpec(method="latents", latents_file=tmp_path / "none.pt"), workers=1)
+                 SteeringSpec(strategy=TliParams(), latents_file=tmp_path / "none.pt"), workers=1)
     unsuited = tmp_path / "unsuited" / "libero_goal_ood"  # a pairs.csv without the base tasks' suites
     unsuited.mkdir(parents=True)
     shutil.copy(OOD_DIR / "put_the_cream_cheese_on_the_plate.bddl", unsuited)
@@ -235,7 +237,7 @@ def test_bad_input_is_refused_before_any_work(workspace, checkpoint, tmp_path):
         f"suite,instruction,task_a_instruction,task_b_instruction,lambda_policy_queries\n"
         f"libero_goal_ood,{OOD_TASK},{TASK_A},{TASK_B},24\n")
     with pytest.raises(ValueError, match="add task_a_suite and task_b_suite columns"):
-        evaluate(workspace, checkpoint, [str(unsuited)], [OOD_TASK], ONE, SteeringSpec(method="relabel"), workers=1)
+        evaluate(workspace, checkpoint, [str(unsuited)], [OOD_TASK], ONE, SteeringSpec(strategy=RelabelParams()), workers=1)
     assert not evaluations_dir(workspace).exists()
     if (workspace / "manifest.duckdb").exists():
         with open_manifest(workspace) as m:

@@ -21,6 +21,7 @@ from actvla.manifest.compositions import read_compositions
 from flows.pipeline import act_pipeline
 from schemas.pipeline import DEMO_COMPOSITION, DEMO_TASKS, ComposeConfig, PipelineConfig
 from schemas.runner import RunnerConfig
+from schemas.steering import TliParams
 
 CHEESE, BOWL = DEMO_TASKS
 STAGES = ["originals libero_goal", "compose", "train", "evaluate", "latents", "synthesize", "retrain",
@@ -39,7 +40,7 @@ def test_presets_fill_what_the_caller_leaves_out():
     ]
     # smoke synthesizes with the scripted driver (the accept path), λ fixed, the originals' state-only features
     synth = smoke.synthesize.config
-    assert (synth.driver, synth.lam, synth.recording) == ("scripted", 24, smoke.originals[0].recording)
+    assert (synth.driver, synth.strategies, synth.recording) == ("scripted", (TliParams(lam=24),), smoke.originals[0].recording)
     assert smoke.synthesize.tasks == (DEMO_COMPOSITION,) and smoke.runner == RunnerConfig(kind="threads")
     for name in ("smoke", "default", "paper"):  # retraining: the same recipe, originals + synthetic
         config = PipelineConfig(preset=name)

@@ -42,7 +42,7 @@ def test_the_smoke_headline_runs_every_arm_per_seed_on_held_out_scenes(prefect_h
 @pytest.mark.parametrize(("update", "message"), [
     ({"recipe": "huge"}, "unknown training preset 'huge'"),
     ({"recipe_overrides": ["stepz=3"]}, "not KEY=VALUE with a known key"),
-    ({"preset": "paper", "tli_synthesis": {"mode": "none"}}, "tli_synthesis steers text latents"),
+    ({"preset": "paper", "tli_synthesis": {"strategies": [{"name": "none"}]}}, "tli_synthesis steers text latents only"),
     ({"preset": "tiny"}, "unknown headline preset 'tiny'"),
 ])
 def test_a_bad_headline_config_names_the_problem(update, message):

@@ -22,6 +22,7 @@ from actvla.policy.data import load_frames
 from actvla.policy.train import train
 from schemas.compose import TaskRef
 from schemas.evaluation import SteeringSpec
+from schemas.steering import TliParams
 from schemas.synthesis import LatentConfig
 from policy_datasets import write_goal_dataset
 
@@ -71,7 +72,7 @@ def test_mean_over_first_frames_of_first_episodes_with_provenance(setup):
     with open_manifest(ws) as m:
         assert set(latents_of_checkpoint(m, record.sha256)) >= {TASK_A, TASK_B}
     # evaluation's steering reads the stage's output directory directly
-    table = load_latents(SteeringSpec(method="latents", latents_file=latents_dir(ws, record.checkpoint_id)),
+    table = load_latents(SteeringSpec(strategy=TliParams(), latents_file=latents_dir(ws, record.checkpoint_id)),
                          {TASK_A, TASK_B}, policy.n_layers)
     torch.testing.assert_close(table[TASK_A], expected)
 

@@ -37,7 +37,7 @@ from actvla.synthesis import synthesize, worker
 from actvla.synthesis.iterate import (
     chain_scope, iteration_data, recorded_retraining, retrainings_of, synthesize_iterations,
 )
-from actvla.synthesis.lam import best_probe, probe_candidates, searched_source, steerings, unsteered, variants
+from actvla.synthesis.lam import best_probe, probe_candidates, searched_source, steerings
 from actvla.synthesis.lockstep import ScriptedBatch, Start, SteeredPolicyBatch, lockstep_rollouts
 from actvla.synthesis.plan import plan_compositions
 from actvla.synthesis.grasp_map import first_frame_grasp, grasp_offset, held_fingers
@@ -49,6 +49,7 @@ from actvla.trajectories import load_trajectory
 from schemas.compose import Composition, CompositionSource, CompositionVerdict, TaskRef
 from schemas.config import OriginalsConfig
 from schemas.recording import STATE_ONLY
+from schemas.steering import NoneParams, RelabelParams, TliParams, probe_list, strategy_named
 from schemas.synthesis import (
     BaseGrasps, CompositionPlan, LambdaProbe, LatentConfig, RelabelNames, ShardJob, SynthesisConfig,
 )
@@ -268,32 +269,33 @@ def test_smoke_policy_fills_the_budget_and_searches_lambda(ws):
     assert not list(staging_root(ws, "search_ood").glob("*/*.npz"))  # every staged attempt was recorded
     assert outcome.new_attempts == 6 and "made no attempt" not in report.as_table()
     # another λ on the same checkpoint finds the budget spent: it counts attempts of every λ, and says so
-    again = synthesize(ws, checkpoint_of(ws), ["search_ood"], cfg.model_copy(update={"lam": 4}), progress=False)
+    again = synthesize(ws, checkpoint_of(ws), ["search_ood"], cfg.model_copy(update={"strategies": (TliParams(lam=4),)}),
+                       progress=False)
     assert (again.compositions[0].attempts, again.compositions[0].new_attempts) == (6, 0)
     assert "1 of 1 compositions made no attempt" in again.as_table() and "raise max_attempts" in again.as_table()
 
 
-def without_latents(ws: Path, mode: str) -> tuple[Path, str, SynthesisConfig]:
+def without_latents(ws: Path, name: str) -> tuple[Path, str, SynthesisConfig]:
     """Deletes the workspace's latents (only text-latent steering reads them); its checkpoint, sha256 and a
-    2-attempt, 7-step config of `mode`, after checking that `mode` refuses a λ."""
-    with pytest.raises(pydantic.ValidationError, match=f"no effect with mode='{mode}'"):
-        SynthesisConfig(mode=mode, lam=4)
+    2-attempt, 7-step config of strategy `name`, after checking that `name` has no λ to set."""
+    with pytest.raises(ValueError, match=f"steering strategy '{name}' has no parameter 'lam'; its parameters: "):
+        strategy_named(name, {"lam": 4})
     with open_manifest(ws) as m, m.transaction() as con:
         con.execute("DELETE FROM latents")
     shutil.rmtree(ws / "latents")
     checkpoint = checkpoint_of(ws)
-    cfg = SynthesisConfig(mode=mode, max_attempts=2, step_budget=7, target_per_composition=1, workers=1,
+    cfg = SynthesisConfig(strategies=(strategy_named(name),), max_attempts=2, step_budget=7, target_per_composition=1, workers=1,
                           envs_per_worker=2, recording=STATE_ONLY)
     return checkpoint, read_record(checkpoint).sha256, cfg
 
 
 def test_unsteered_rollouts_read_no_latents_and_are_the_plain_policys(ws):
-    """mode 'none': the checkpoint on the composed instruction alone, through the same workers and filter."""
+    """strategy 'none': the checkpoint on the composed instruction alone, through the same workers and filter."""
     checkpoint, sha, cfg = without_latents(ws, "none")
     (plan,) = plan_compositions(ws, sha, ["libero_goal_ood"], cfg, None)
     assert (plan.latent_a, plan.latent_b, plan.declared_lam) == ("", "", 24)
     job = ShardJob(workspace=ws, checkpoint_dir=checkpoint, checkpoint_sha256=sha, plan=plan, lam=0, phase="main",
-                   attempts=(1,), worker="unsteered-k1", cfg=cfg)
+                   attempts=(1,), worker="unsteered-k1", cfg=cfg, strategy=cfg.strategies[0])
     (staged_file,) = run_shard(job).paths
     _, traj, extra = load_trajectory(staged_file)
     task = load_suite(str(ws / "compositions" / "libero_goal_ood")).task(OOD_TASK)
@@ -417,23 +419,23 @@ def test_a_backdrop_shows_b_scene_but_the_held_object_and_the_target():
     np.testing.assert_allclose(by_name["basket_1"], real[1])
     for other in set(names.b_scene.instances) - {"akita_black_bowl_1"}:
         np.testing.assert_allclose(by_name[other][:3], home[other][:3], err_msg=other)
-    cfg = SynthesisConfig(mode="relabel", relabel_backdrop=True, probe_unsteered=True)
-    assert cfg.steering_key() == "policy:relabel:lift=0.05:backdrop=b" != SynthesisConfig(mode="relabel").steering_key()
-    # its plain-policy probe is a valid config (shard jobs validate theirs)
-    assert SynthesisConfig.model_validate(unsteered(cfg).model_dump()).steering_key() == "policy:none"
-    with pytest.raises(pydantic.ValidationError, match="relabel_backdrop is a part of mode 'relabel'"):
-        SynthesisConfig(mode="add", relabel_backdrop=True)
+    cfg = SynthesisConfig(strategies=(RelabelParams(backdrop=True), NoneParams()))
+    assert cfg.steering_key() == "policy:relabel:lift=0.05:backdrop=b" != SynthesisConfig(
+        strategies=(RelabelParams(),)).steering_key()
+    assert SynthesisConfig.model_validate(cfg.model_dump()).steering_key(cfg.strategies[1]) == "policy:none"
+    with pytest.raises(ValueError, match="strategy 'tli' has no parameter 'backdrop'; its parameters: scale, layers, lam"):
+        strategy_named("tli", {"backdrop": True})
 
 
 def test_relabeled_rollouts_read_no_latents_and_keep_apart_from_other_chains(ws):
-    """mode 'relabel': no latents, no λ; the attempts record the composed instruction and their steering key,
+    """strategy 'relabel': no latents, no λ; the attempts record the composed instruction and their steering key,
     and a chain scoped to another steering does not count them."""
     checkpoint, sha, cfg = without_latents(ws, "relabel")
     (plan,) = plan_compositions(ws, sha, ["libero_goal_ood"], cfg, None)
     assert (plan.latent_a, plan.relabel) == ("", RelabelNames(obj="cream_cheese_1", a_obj="cream_cheese_1",
                                                               b_obj="akita_black_bowl_1", target="plate_1"))
     job = ShardJob(workspace=ws, checkpoint_dir=checkpoint, checkpoint_sha256=sha, plan=plan, lam=0, phase="main",
-                   attempts=(1,), worker="relabel-k1", cfg=cfg)
+                   attempts=(1,), worker="relabel-k1", cfg=cfg, strategy=cfg.strategies[0])
     (staged_file,) = run_shard(job).paths
     _, traj, extra = load_trajectory(staged_file)
     env = LiberoEnv(load_suite(str(ws / "compositions" / "libero_goal_ood")).task(OOD_TASK))
@@ -451,7 +453,7 @@ def test_relabeled_rollouts_read_no_latents_and_keep_apart_from_other_chains(ws)
         0, "relabel", "relabel", "policy:relabel:lift=0.05", 2, 1)
 
     # scripted episodes of the same checkpoint are accepted; a relabel chain's scope does not count them
-    synthesize(ws, checkpoint, ["libero_goal_ood"], SynthesisConfig(mode="none", max_attempts=2,
+    synthesize(ws, checkpoint, ["libero_goal_ood"], SynthesisConfig(strategies=(NoneParams(),), max_attempts=2,
                                                                     target_per_composition=1, **SCRIPTED), progress=False)
     with open_manifest(ws, read_only=True) as m:
         counts = [accepted_in_dataset(m, "cmp-libero_goal_ood", chain_scope(ws, read_record(checkpoint),
@@ -463,21 +465,21 @@ def test_relabeled_rollouts_read_no_latents_and_keep_apart_from_other_chains(ws)
 
 
 def test_the_unsteered_candidate_wins_the_search_where_the_plain_policy_yields_more(ws, monkeypatch):
-    """probe_unsteered: the plain policy is probed beside the declared λ on the same starts and the
+    """A probe of tli and none: the plain policy is probed beside the declared λ on the same starts and the
     better yield rolls out; the budget and tallies count both. The plain policy is played by the
     scripted demonstrator (the smoke policy accepts nothing), so the search has a winner to find."""
-    with pytest.raises(pydantic.ValidationError, match="nothing to compare"):
-        SynthesisConfig(mode="none", probe_unsteered=True)
+    with pytest.raises(pydantic.ValidationError, match=r"lists the same strategy twice \(none\)"):
+        SynthesisConfig(strategies=(NoneParams(), NoneParams()))
     steered_controller = worker._controller
 
     def plain_is_scripted(job, task):
-        return steered_controller(job, task) if job.cfg.steered else ScriptedBatch()
+        return steered_controller(job, task) if job.strategy.name != "none" else ScriptedBatch()
 
     monkeypatch.setattr(worker, "_controller", plain_is_scripted)
-    cfg = SynthesisConfig(probe_unsteered=True, probe_attempts=2, max_attempts=6, target_per_composition=2,
+    cfg = SynthesisConfig(strategies=probe_list("tli,none"), probe_attempts=2, max_attempts=6, target_per_composition=2,
                           workers=1, envs_per_worker=2, recording=STATE_ONLY)
     add_composition(ws, "search_ood", lam=None)
-    with pytest.raises(ValueError, match="λ search needs 2 × 5 attempts per composition but max_attempts is 6"):
+    with pytest.raises(ValueError, match="probe needs 2 × 5 attempts per composition but max_attempts is 6"):
         synthesize(ws, checkpoint_of(ws), ["search_ood"], cfg.model_copy(update={"lam_candidates": (1, 2, 3, 4)}),
                    progress=False)
     report = synthesize(ws, checkpoint_of(ws), ["libero_goal_ood"], cfg, progress=False)
@@ -513,24 +515,24 @@ def test_the_unsteered_candidate_wins_the_search_where_the_plain_policy_yields_m
 
 
 def test_the_backdrop_is_probed_against_plain_relabeling_and_the_better_rolls_out(ws, monkeypatch):
-    """probe_backdrop: relabeling without and with B's backdrop are probed on the same starts and the
+    """A probe of relabel and relabel:backdrop=true: relabeling without and with B's backdrop are probed on the same starts and the
     better yield rolls out. The backdrop variant is played by the scripted demonstrator (the smoke
     policy accepts nothing), so the search has a winner; the plain variant is the real relabeled
     policy and must not see B's scene, though the plan carries it for the other."""
-    with pytest.raises(pydantic.ValidationError, match="probe_backdrop is a part of mode 'relabel'"):
-        SynthesisConfig(mode="add", probe_backdrop=True)
+    with pytest.raises(ValueError, match="steering strategy 'tli' has no parameter 'backdrop'"):
+        probe_list("tli:backdrop=true,none")
     checkpoint, _, _ = without_latents(ws, "relabel")
     relabeling, seen = worker._controller, []
 
     def backdrop_is_scripted(job, task):
-        if job.cfg.relabel_backdrop:
+        if job.strategy.backdrop:
             return ScriptedBatch()
         controller = relabeling(job, task)
         seen.append((job.plan.relabel.b_scene is not None, controller.names.b_scene))
         return controller
 
     monkeypatch.setattr(worker, "_controller", backdrop_is_scripted)
-    cfg = SynthesisConfig(mode="relabel", probe_backdrop=True, probe_attempts=2, max_attempts=6,
+    cfg = SynthesisConfig(strategies=probe_list("relabel,relabel:backdrop=true"), probe_attempts=2, max_attempts=6,
                           target_per_composition=2, workers=1, envs_per_worker=2, recording=STATE_ONLY)
     plain, backdrop = "policy:relabel:lift=0.05", "policy:relabel:lift=0.05:backdrop=b"
     (o,) = synthesize(ws, checkpoint, ["libero_goal_ood"], cfg, progress=False).compositions
@@ -611,27 +613,26 @@ def test_held_fingers_are_the_median_closed_hand_of_the_originals(base):
 
 
 def test_the_grasp_map_is_probed_beside_relabeling_and_the_better_rolls_out(ws, monkeypatch):
-    """probe_grasp: relabeling with the grasp map 'ab' and the scene's own A object hidden is one more candidate
+    """Relabeling with the grasp map 'ab' and the scene's own A object hidden is one more probed candidate
     (played by the scripted demonstrator, so it wins); its plan carries the base tasks' grasps."""
-    with pytest.raises(pydantic.ValidationError, match="probe_grasp is a part of mode 'relabel'"):
-        SynthesisConfig(mode="none", probe_grasp=True)
+    with pytest.raises(ValueError, match="a probe compares strategies: list two or more"):
+        probe_list("relabel")
     checkpoint, _, _ = without_latents(ws, "relabel")
     relabeling, seen = worker._controller, []
 
     def grasp_is_scripted(job, task):
-        if job.cfg.grasp_map != "off":
+        if job.strategy.grasp_map != "off":
             seen.append(job.plan.relabel.grasp)
             return ScriptedBatch()
         return relabeling(job, task)
 
     monkeypatch.setattr(worker, "_controller", grasp_is_scripted)
-    cfg = SynthesisConfig(mode="relabel", probe_backdrop=True, probe_grasp=True, probe_attempts=2, max_attempts=8,
+    cfg = SynthesisConfig(strategies=probe_list("relabel,relabel:backdrop=true,relabel:grasp_map=ab:hide_a_object=true"),
+                          probe_attempts=2, max_attempts=8,
                           target_per_composition=2, workers=1, envs_per_worker=2, recording=STATE_ONLY)
     plain, backdrop = "policy:relabel:lift=0.05", "policy:relabel:lift=0.05:backdrop=b"
     grasp = "policy:relabel:lift=0.05:grasp=ab:hide=a"
-    assert [v.steering_key() for v in variants(cfg)] == [plain, backdrop, grasp]
-    assert [v.steering_key() for v in variants(cfg.model_copy(update={"grasp_map": "ab", "hide_a_object": True}))] == [
-        grasp, "policy:relabel:lift=0.05:backdrop=b:grasp=ab:hide=a"]  # the grasp variant is the config itself: once
+    assert steerings(cfg) == (plain, backdrop, grasp)
     (o,) = synthesize(ws, checkpoint, ["libero_goal_ood"], cfg, progress=False).compositions
     (grasps,) = set(seen)
     assert grasps.a_category == "cream_cheese" and grasps.a_held == held_fingers(ws, TaskRef(suite="libero_goal",
@@ -645,7 +646,7 @@ def test_the_grasp_map_is_probed_beside_relabeling_and_the_better_rolls_out(ws, 
 def test_bad_input_is_refused_before_any_rollout(ws, tmp_path):
     checkpoint = checkpoint_of(ws)
     with pytest.raises(pydantic.ValidationError, match="greater than 0"):
-        SynthesisConfig(lam=0)
+        SynthesisConfig(strategies=[{"name": "tli", "lam": 0}])
     with pytest.raises(pydantic.ValidationError, match="λ > 0"):
         SynthesisConfig(lam_candidates=(8, -1))
     cfg = SynthesisConfig(target_per_composition=1, **SCRIPTED)
@@ -660,7 +661,7 @@ def test_bad_input_is_refused_before_any_rollout(ws, tmp_path):
     with pytest.raises(ValueError, match="original demonstrations of its base task 'put the bowl on the stove'"):
         synthesize(ws, checkpoint, ["stove_ood"], cfg, progress=False)
     add_composition(ws, "search_ood", lam=None)
-    with pytest.raises(ValueError, match="λ search needs 8 × 4 attempts"):
+    with pytest.raises(ValueError, match="probe needs 8 × 4 attempts"):
         synthesize(ws, checkpoint, ["search_ood"], SynthesisConfig(target_per_composition=1, max_attempts=10,
                                                                    **SCRIPTED), progress=False)
     with pytest.raises(ValueError, match=r"no valid composition has the instruction\(s\) \['juggle'\]; valid ones: \["):
@@ -727,7 +728,7 @@ def test_killed_run_loses_no_accepted_episode_and_rerun_does_not_duplicate(ws):
 
 def test_two_worker_processes_share_a_round_and_agree_with_one(ws, tmp_path):
     other = Path(shutil.copytree(ws, tmp_path / "other"))
-    cfg = dict(lam=3, max_attempts=4, step_budget=5, target_per_composition=1, envs_per_worker=2, recording=STATE_ONLY)
+    cfg = dict(strategies=[{"name": "tli", "lam": 3}], max_attempts=4, step_budget=5, target_per_composition=1, envs_per_worker=2, recording=STATE_ONLY)
     synthesize(ws, checkpoint_of(ws), ["libero_goal_ood"], SynthesisConfig(workers=1, **cfg), progress=False)
     synthesize(other, checkpoint_of(other), ["libero_goal_ood"], SynthesisConfig(workers=2, **cfg), progress=False)
     query = """SELECT e.episode_uid, e.seed, e.verdict, e.steps, s.attempt, s.worker FROM episodes e
@@ -743,25 +744,29 @@ def test_a_searched_choice_names_where_its_lambda_came_from():
         return CompositionPlan(composition_id="c", ood_suite="o", instruction=OOD_TASK, base_a_suite="g", base_a=TASK_A,
                                base_b_suite="g", base_b=TASK_B, declared_lam=declared, target=1)
 
-    cfg = SynthesisConfig(probe_unsteered=True, lam_candidates=(8, 16))
+    cfg = SynthesisConfig(strategies=probe_list("tli,none"), lam_candidates=(8, 16))
     declared_steered, declared_plain = probe_candidates(plan(24), cfg)
     assert (declared_steered.lam, declared_plain.steering) == (24, "policy:none")
-    assert searched_source(plan(24), cfg, declared_steered) == "declared"  # the declared λ beat the plain policy
-    assert searched_source(plan(24), cfg, declared_plain) == "search"
-    configured = cfg.model_copy(update={"lam": 16})
+    assert searched_source(plan(24), declared_steered) == "declared"  # the declared λ beat the plain policy
+    assert searched_source(plan(24), declared_plain) == "search"
+    configured = cfg.model_copy(update={"strategies": (TliParams(lam=16), NoneParams())})
     configured_steered = probe_candidates(plan(24), configured)[0]
-    assert configured_steered.lam == 16 and searched_source(plan(24), configured, configured_steered) == "config"
+    assert configured_steered.lam == 16 and searched_source(plan(24), configured_steered) == "config"
     searched = probe_candidates(plan(None), cfg)
-    assert [c.lam for c in searched] == [8, 16, 0]
-    assert {searched_source(plan(None), cfg, c) for c in searched} == {"search"}
-    # probe_backdrop: the configured relabeling first (it wins a tie), then the backdrop switched, then the plain policy
-    relabel = SynthesisConfig(mode="relabel", relabel_backdrop=True, probe_backdrop=True, probe_unsteered=True)
+    assert [(c.strategy.name, c.lam) for c in searched] == [("tli", 8), ("tli", 16), ("none", 0)]
+    assert {searched_source(plan(None), c) for c in searched} == {"search"}
+    # candidates in the listed order (the first wins a tie), each strategy once
+    relabel = SynthesisConfig(strategies=probe_list("relabel:backdrop=true,relabel,none"))
     keys = ["policy:relabel:lift=0.05:backdrop=b", "policy:relabel:lift=0.05", "policy:none"]
     both = probe_candidates(plan(24), relabel)
     assert [c.steering for c in both] == keys == list(steerings(relabel)) and {c.lam for c in both} == {0}
-    assert [searched_source(plan(24), relabel, c) for c in both] == ["relabel", "relabel", "search"]
-    assert probe_candidates(plan(24), relabel.model_copy(update={"probe_backdrop": False, "probe_unsteered": False})) == []
-    assert not unsteered(relabel).probe_backdrop
+    assert [searched_source(plan(24), c) for c in both] == ["relabel", "relabel", "search"]
+    assert probe_candidates(plan(24), relabel.model_copy(update={"strategies": (RelabelParams(),)})) == []
+    # a prompt switch at the declared query, and one searched over the λ candidates, beside text latents at λ 16
+    switch = SynthesisConfig(strategies=probe_list("prompt-switch,tli:lam=16"), lam_candidates=(8, 16))
+    assert [(c.steering, c.lam) for c in probe_candidates(plan(24), switch)] == [
+        ("policy:prompt-switch", 24), ("policy:add:scale=1:layers=1..", 16)]
+    assert [c.lam for c in probe_candidates(plan(None), switch)] == [8, 16, 16]
 
 
 def test_lambda_choice_and_round_size():

@@ -159,10 +159,10 @@ def _steering_setup(workspace, checkpoint_dir, spec, selection, policy) -> tuple
     resolved: dict[tuple[str, str], TaskSteering] = {}
     with open_manifest(workspace) as manifest:
         for suite, tasks in selection:
-            for instruction, s in resolve_steering(manifest, spec, suite, tasks).items():
+            for instruction, s in resolve_steering(manifest, workspace, spec, suite, tasks).items():
                 resolved[(suite.name, instruction)] = s
     latents = None
-    if spec.method == "latents":
+    if spec.strategy.uses_latents:
         bases = {x for s in resolved.values() for x in (s.base_a, s.base_b)}
         latents = load_latents(spec, bases, policy.n_layers)
     return WorkerSetup(checkpoint_dir, spec, resolved, latents), resolved

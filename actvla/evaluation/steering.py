@@ -1,4 +1,4 @@
-"""Resolve a SteeringSpec per evaluated task, and build the controller that applies it.
+"""Resolve a SteeringSpec per evaluated task, and build the controller its strategy (actvla.steering) applies.
 
 Resolution happens once, in the parent process, before any episode runs, so a composed
 task without known base tasks (or a latents file missing one of them) fails up front.
@@ -14,11 +14,13 @@ from actvla.latents import read_latent_dir
 from actvla.manifest.compositions import read_compositions
 from actvla.manifest.db import Manifest
 from actvla.policy.controller import PolicyController
-from actvla.policy.steering import TextSteering
+from actvla.steering import Steered, strategy_of
+from actvla.synthesis.grasp_map import base_grasps
 from actvla.synthesis.lockstep import SteeredPolicyBatch
-from actvla.synthesis.relabel import RelabeledController, RelabeledPolicyBatch, relabel_names
+from actvla.synthesis.relabel import relabel_names
 from schemas.compose import TaskRef
 from schemas.evaluation import SteeringSpec, TaskSteering
+from schemas.steering import RelabelParams
 from schemas.synthesis import RelabelNames
 from schemas.suite import SuiteSpec, TaskSpec
 
@@ -26,7 +28,7 @@ PAIRS_FILE = "pairs.csv"
 
 
 def resolve_steering(
-    manifest: Manifest, spec: SteeringSpec, suite: SuiteSpec, tasks: list[TaskSpec]
+    manifest: Manifest, workspace: Path, spec: SteeringSpec, suite: SuiteSpec, tasks: list[TaskSpec]
 ) -> dict[str, TaskSteering]:
     """{instruction: base tasks and λ} for every task, or a ValueError naming those without."""
     known = _pairs_from_compositions(manifest, suite.name)
@@ -38,28 +40,34 @@ def resolve_steering(
             f"{missing}: run `actvla compose` for it, or put a {PAIRS_FILE} (columns instruction, task_a_instruction, "
             f"task_b_instruction, lambda_policy_queries) next to its BDDL directory; or evaluate without steering"
         )
+    strategy = spec.strategy
     out = {}
     for t in tasks:
         a, b, lam = known[t.instruction]
-        lam = spec.lam if spec.lam is not None else lam
-        if spec.method == "relabel":
+        if strategy.name == "relabel":
             out[t.instruction] = TaskSteering(task=t.instruction, base_a=a.instruction, base_b=b.instruction, lam=0,
-                                              relabel=_relabel_names(t, a, b, suite, spec.relabel_backdrop))
+                                              relabel=_relabel_names(workspace, t, a, b, suite, strategy))
             continue
+        lam = strategy.lam if strategy.lam is not None else lam
         if lam is None:
-            raise ValueError(f"the composition {t.instruction!r} of suite {suite.name!r} has no λ; pass SteeringSpec(lam=...)")
+            raise ValueError(f"the composition {t.instruction!r} of suite {suite.name!r} has no λ; set the "
+                             f"strategy's λ (strategy.lam=...)")
         out[t.instruction] = TaskSteering(task=t.instruction, base_a=a.instruction, base_b=b.instruction, lam=lam)
     return out
 
 
-def _relabel_names(task: TaskSpec, a: TaskRef, b: TaskRef, suite: SuiteSpec, backdrop: bool) -> RelabelNames:
+def _relabel_names(workspace: Path, task: TaskSpec, a: TaskRef, b: TaskRef, suite: SuiteSpec,
+                   strategy: RelabelParams) -> RelabelNames:
     if not (a.suite and b.suite):
         raise ValueError(
             f"relabel steering reads the goals of {task.instruction!r}'s base tasks, but suite {suite.name!r} does not "
             f"say which suites they are from: add task_a_suite and task_b_suite columns to its {PAIRS_FILE}, or "
             "run `actvla compose` for it"
         )
-    return relabel_names(task.bddl_path, a, b, backdrop)
+    names = relabel_names(task.bddl_path, a, b, strategy.backdrop)
+    if strategy.grasp_map == "off":
+        return names
+    return names.model_copy(update={"grasp": base_grasps(workspace, a, b)})
 
 
 def _pairs_from_compositions(manifest: Manifest, suite_name: str) -> dict[str, tuple[TaskRef, TaskRef, int | None]]:
@@ -114,21 +122,20 @@ def load_latents(spec: SteeringSpec, needed: set[str], n_layers: int) -> dict[st
     return out
 
 
-def make_controller(policy, instruction: str, spec: SteeringSpec | None, steer: TaskSteering | None,
-                    latents: dict[str, torch.Tensor] | None, n_execute: int | None = None):
-    """The rollout controller of one task: plain, text-latent steered, prompt-switched or relabeled."""
-    if spec is None:
-        return PolicyController(policy, instruction, n_execute=n_execute)
+def _steered(instruction: str, spec: SteeringSpec, steer: TaskSteering | None,
+             latents: dict[str, torch.Tensor] | None) -> Steered:
     if steer is None:
         raise ValueError(f"no resolved steering for {instruction!r}")
-    if spec.method == "prompt_switch":
-        q = spec.switch_query if spec.switch_query is not None else steer.lam
-        return PolicyController(policy, steer.base_a, n_execute=n_execute, switch=(q, steer.base_b))
-    if spec.method == "relabel":
-        return RelabeledController(policy, steer.relabel, steer.base_a, steer.base_b, spec.relabel_lift_m, n_execute)
-    t_a, t_b = latents[steer.base_a], latents[steer.base_b]
-    text = TextSteering(t_a, t_b, lam=steer.lam, layers=spec.layers, mode=spec.mode, scale=spec.scale)
-    return PolicyController(policy, instruction, n_execute=n_execute, steering=text)
+    pair = (latents[steer.base_a], latents[steer.base_b]) if spec.strategy.uses_latents else None
+    return Steered(instruction, steer.base_a, steer.base_b, steer.lam, pair, steer.relabel)
+
+
+def make_controller(policy, instruction: str, spec: SteeringSpec | None, steer: TaskSteering | None,
+                    latents: dict[str, torch.Tensor] | None, n_execute: int | None = None):
+    """The rollout controller of one task: the plain policy, or the spec's strategy."""
+    if spec is None:
+        return PolicyController(policy, instruction, n_execute=n_execute)
+    return strategy_of(spec.strategy).single(policy, _steered(instruction, spec, steer, latents), n_execute)
 
 
 def make_batch_controller(policy, instruction: str, spec: SteeringSpec | None, steer: TaskSteering | None,
@@ -136,13 +143,4 @@ def make_batch_controller(policy, instruction: str, spec: SteeringSpec | None, s
     """The lockstep counterpart of `make_controller`: one batched forward per query for several envs of a task."""
     if spec is None:
         return SteeredPolicyBatch(policy, instruction, None, n_execute)
-    if steer is None:
-        raise ValueError(f"no resolved steering for {instruction!r}")
-    if spec.method == "prompt_switch":
-        q = spec.switch_query if spec.switch_query is not None else steer.lam
-        return SteeredPolicyBatch(policy, steer.base_a, None, n_execute, switch=(q, steer.base_b))
-    if spec.method == "relabel":
-        return RelabeledPolicyBatch(policy, steer.relabel, steer.base_a, steer.base_b, spec.relabel_lift_m, n_execute)
-    t_a, t_b = latents[steer.base_a], latents[steer.base_b]
-    text = TextSteering(t_a, t_b, lam=steer.lam, layers=spec.layers, mode=spec.mode, scale=spec.scale)
-    return SteeredPolicyBatch(policy, instruction, text, n_execute)
+    return strategy_of(spec.strategy).batch(policy, _steered(instruction, spec, steer, latents), n_execute)

@@ -13,18 +13,16 @@ from pathlib import Path
 
 from actvla.files import write_atomic
 from actvla.headline.plot import plot
+from actvla.steering import strategy_of
 from schemas.evaluation import EvaluationReport
 from schemas.headline import HeadlineConfig
+from schemas.steering import TliParams
 from schemas.synthesis import IterationsReport
 
 INFERENCE_ARMS = ("inference_tli", "inference_strategy")
-# what each arm's policy and steering read: this policy reads object poses and identities (observation.objects)
-PRIVILEGED = {
-    "policy": "reads every object's simulator pose and identity (observation.objects): privileged state",
-    "relabel": "rewrites the policy's object names and (backdrop, grasp map, hide) poses: privileged state",
-    "latents": "adds text-latent deltas at the text positions: what a camera-only VLA could be given",
-    "none": "the plain composed instruction: what a camera-only VLA could be given",
-}
+# what each arm's policy reads (this policy reads object poses and identities, observation.objects); a
+# strategy's own line is `reads` of its class (actvla.steering)
+POLICY_READS = "reads every object's simulator pose and identity (observation.objects): privileged state"
 
 
 def suite_scores(*reports: EvaluationReport) -> dict[str, float]:
@@ -91,7 +89,8 @@ def headline_results(
     spread = {a: _spread([s[a] for s in per_seed.values() if a in s]) for a in names}
     episodes = {a: (cfg.inference_evaluation if a in INFERENCE_ARMS else cfg.evaluation) for a in names}
     first = next(iter(chains.values()), {}).get("synthetic")
-    strategy = cfg.synthesis.mode if cfg.synthesis.mode in ("relabel", "none") else "latents"
+    strategy = strategy_of(cfg.synthesis.strategies[0]).reads
+    tli = strategy_of(TliParams()).reads
     return {
         "command": command,
         "date": date.today().isoformat(),
@@ -102,9 +101,8 @@ def headline_results(
         "spread": spread,
         "episodes_per_task": {a: p.seeds * p.episodes for a, p in episodes.items()},
         "scene_overlap": scene_overlap,
-        "privileged": {"policy": PRIVILEGED["policy"], "synthetic": PRIVILEGED[strategy],
-                       "synthetic_tli": PRIVILEGED["latents"], "inference_tli": PRIVILEGED["latents"],
-                       "inference_strategy": PRIVILEGED[strategy]},
+        "privileged": {"policy": POLICY_READS, "synthetic": strategy, "synthetic_tli": tli, "inference_tli": tli,
+                       "inference_strategy": strategy},
         "per_task": {a: per_task(*(r for by_arm in arms.values() for r in by_arm.get(a, []))) for a in names},
         "chains": {str(seed): {arm: chain_summary(c) for arm, c in by_arm.items()} for seed, by_arm in chains.items()},
         # the first seed's arm (c) chain, as the plot reads it

@@ -18,6 +18,7 @@ from schemas.config import OriginalsConfig
 from schemas.evaluation import EvalPreset, EvaluationReport, SteeringSpec
 from schemas.headline import HeadlineConfig
 from schemas.policy import CheckpointRecord
+from schemas.steering import TliParams
 from schemas.synthesis import IterationsReport, SynthesisConfig
 
 
@@ -78,18 +79,16 @@ def arm_evaluation(
 
 
 def inference_steerings(cfg: HeadlineConfig, checkpoint: CheckpointRecord, ood: dict[str, list[str]]) -> dict[str, SteeringSpec]:
-    """Arms (b) and (b'): the paper's text-latent steering with (a)'s own latents, and the synthesis's steering
-    (relabel as it relabels; the text-latent steering when it steers latents; none when it steers nothing)."""
+    """Arms (b) and (b'): the paper's text-latent steering with (a)'s own latents, and the synthesis's first
+    strategy (at each composition's own λ; no arm (b') when it steers nothing)."""
     extract_latents(cfg.workspace, Path(checkpoint.path),
                     composition_base_tasks(cfg.workspace, list(ood), [t for ts in ood.values() for t in ts]))
-    tli = SteeringSpec(method="latents", latents_file=latents_dir(cfg.workspace, checkpoint.checkpoint_id))
-    out = {"inference_tli": tli}
-    s = cfg.synthesis
-    if s.mode == "relabel":
-        out["inference_strategy"] = SteeringSpec(method="relabel", relabel_lift_m=s.relabel_lift_m,
-                                                 relabel_backdrop=s.relabel_backdrop)
-    elif s.uses_latents:
-        out["inference_strategy"] = tli.model_copy(update={"mode": s.mode, "scale": s.scale})
+    latents = latents_dir(cfg.workspace, checkpoint.checkpoint_id)
+    out = {"inference_tli": SteeringSpec(strategy=TliParams(), latents_file=latents)}
+    first = cfg.synthesis.strategies[0]
+    if first.name != "none":
+        strategy = first.model_copy(update={"lam": None}) if first.schedule else first
+        out["inference_strategy"] = SteeringSpec(strategy=strategy, latents_file=latents if first.uses_latents else None)
     return out
 
 

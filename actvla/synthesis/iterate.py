@@ -9,7 +9,7 @@ dataset; the budget counts this checkpoint's attempts, from starts no earlier it
 then the starting checkpoint's recipe and seed retrained on its datasets plus the rollouts accepted
 from the checkpoints this chain steered so far (iterations 1..i, nobody else's; with its steering: a
 relabel chain and a text-latent chain from one start keep apart). Iterations stop
-at parity, after one that accepts nothing, or when they run out. With mode 'none' the passes roll
+at parity, after one that accepts nothing, or when they run out. With strategy 'none' the passes roll
 out unsteered (self-training through the filter alone: the ablation of steering). A rerun from the same
 checkpoint replays the chain: each iteration finds its attempts recorded and its retraining
 trained (matched by the episodes it took, since later iterations have grown the synthetic
@@ -55,7 +55,7 @@ def synthesize_iterations(
         record = read_record(current)
         steered.append(record.sha256)
         if progress:
-            what = "steering" if cfg.uses_latents else f"rolling out ({cfg.mode if cfg.steered else 'unsteered'})"
+            what = f"rolling out ({', '.join(s.name for s in cfg.strategies)})"
             print(f"iteration {i} of {iterations}: {what} checkpoint {record.checkpoint_id}", flush=True)
         if cfg.uses_latents:
             extract_latents(workspace, current, composition_base_tasks(workspace, ood_suites, tasks), latents)

@@ -4,9 +4,9 @@ A composition's base tasks A/B, its declared λ and its id come from the `compos
 table (the compose stage's output, the source evaluation's steering resolver reads first);
 T_A and T_B from the `latents` table of the checkpoint. Refused up front: an OOD suite
 without valid compositions, a base task without accepted original demonstrations, a base
-task without latents (or with latents of another shape; unsteered and relabeled rollouts read none), a
-declared λ ≤ 0, a recording config whose camera features differ from the originals', and (grasp
-mapping) a base task whose originals never close the gripper.
+task without latents (or with latents of another shape; only strategies that steer text latents read
+them), a declared λ ≤ 0, a recording config whose camera features differ from the originals', and
+(relabel with a grasp map) a base task whose originals never close the gripper.
 """
 from __future__ import annotations
 
@@ -61,7 +61,7 @@ def plan_compositions(
                 if c.lambda_policy_queries is not None and c.lambda_policy_queries <= 0:
                     raise ValueError(
                         f"composition {c.instruction!r} ({c.composition_id}) declares λ = {c.lambda_policy_queries}; "
-                        "λ counts policy queries and must be > 0: fix its compositions table row, or pass lam=..."
+                        "λ counts policy queries and must be > 0: fix its compositions table row, or set the strategy's λ (strategy.lam=...)"
                     )
                 for base in (c.base_a, c.base_b):
                     check_same_recording(workspace, base.suite, cfg.recording)
@@ -72,12 +72,14 @@ def plan_compositions(
                             f"`actvla originals --suite {base.suite} --task '{base.instruction}'` first"
                         )
                 drafts.append((c, target))
-    if cfg.mode == "relabel":
-        backdrop = cfg.relabel_backdrop or cfg.probe_backdrop  # B's scene, for the variant that shows it
-        grasp = cfg.grasp_map != "off" or cfg.probe_grasp  # the base tasks' grasps, for the variant that maps them
-        return [_plan(c, target, None, relabel=_relabel_names(workspace, c, backdrop, grasp)) for c, target in drafts]
+    relabels = [s for s in cfg.strategies if s.name == "relabel"]
+    names = {}
+    if relabels:
+        backdrop = any(s.backdrop for s in relabels)  # B's scene, for the relabels that show it
+        grasp = any(s.grasp_map != "off" for s in relabels)  # the base tasks' grasps, for those that map them
+        names = {c.composition_id: _relabel_names(workspace, c, backdrop, grasp) for c, _ in drafts}
     if not cfg.uses_latents:
-        return [_plan(c, target, None) for c, target in drafts]
+        return [_plan(c, target, None, names.get(c.composition_id)) for c, target in drafts]
     bases = [x for c, _ in drafts for x in (c.base_a.instruction, c.base_b.instruction)]
     latents = latents_for(workspace, checkpoint_sha256, bases)
     if policy_shape is not None:
@@ -87,11 +89,11 @@ def plan_compositions(
                 raise ValueError(
                     f"latents {record.latent_id} of {instruction!r} have shape {shape}, the policy needs {policy_shape}"
                 )
-    return [_plan(c, target, latents) for c, target in drafts]
+    return [_plan(c, target, latents, names.get(c.composition_id)) for c, target in drafts]
 
 
 def _relabel_names(workspace: Path, c: Composition, backdrop: bool, grasp: bool) -> RelabelNames:
-    """Mode relabel: the objects the composed task and its base tasks move, from their BDDL files (and
+    """Strategy relabel: the objects the composed task and its base tasks move, from their BDDL files (and
     B's scene, with `backdrop`; the base tasks' grasps, with `grasp`)."""
     composed = load_suite(str(compositions_dir(workspace, c.ood_suite).resolve())).task(c.instruction).bddl_path
     names = relabel_names(composed, c.base_a, c.base_b, backdrop)
@@ -99,7 +101,7 @@ def _relabel_names(workspace: Path, c: Composition, backdrop: bool, grasp: bool)
 
 
 def _plan(c: Composition, target: int, latents: dict | None, relabel: RelabelNames | None = None) -> CompositionPlan:
-    """The plan of composition `c`; `latents`: {base instruction: (LatentRecord, tensor)}, None when unsteered."""
+    """The plan of composition `c`; `latents`: {base instruction: (LatentRecord, tensor)}, None when no strategy reads them."""
     steering = {} if latents is None else dict(
         latent_a=latents[c.base_a.instruction][0].latent_id, latent_b=latents[c.base_b.instruction][0].latent_id,
         latent_a_path=latents[c.base_a.instruction][0].path, latent_b_path=latents[c.base_b.instruction][0].path,

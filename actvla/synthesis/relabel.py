@@ -4,14 +4,14 @@ Text-latent steering moves the hidden states of the instruction; on our compact 
 moves the grasp but not the place: holding the composed object, the policy carries it to
 where A's demonstrations took that object, whatever the text says (notebook/results.md §12, §26,
 §27). It has both halves, A's grasp of the object and B's carry of B's object to B's target,
-but never saw this object with that target. So this mode shows it what its demonstrations showed: until the
+but never saw this object with that target. So this strategy shows it what its demonstrations showed: until the
 composed object is lifted, A's instruction with the object named as A's object (A's skill: grasp
 it); from then on, B's instruction with the held object named as B's object (B's skill: carry it
 to B's target). A name swaps with the scene's own instance of that name, so the scene keeps
-one object per name. With a backdrop (SynthesisConfig.relabel_backdrop), B's skill also sees
+one object per name. With a backdrop (RelabelParams.backdrop), B's skill also sees
 B's own scene: every other instance where B's first frame has it, the held object and the
 composed target where they really are, since B's carry follows the scene it was shown as
-much as the target (notebook/results.md §28). With a grasp mapping (SynthesisConfig.grasp_map,
+much as the target (notebook/results.md §28). With a grasp mapping (RelabelParams.grasp_map,
 actvla.synthesis.grasp_map), A's skill sees the composed object where its grasp of A's object lands on
 it, and each skill sees the closed hand as its originals held theirs. Recorded episodes keep the true names, poses and
 the composed instruction: the relabeling is how the rollout is driven, never what is recorded.
@@ -35,7 +35,8 @@ from actvla.synthesis.grasp_map import GraspView
 from actvla.synthesis.lockstep import Observe, remember_before_replans, stack_frames
 from schemas.compose import TaskRef
 from schemas.recording import STATE_ONLY
-from schemas.synthesis import BaseScene, GraspMapping, RelabelNames
+from schemas.steering import GraspMapping
+from schemas.synthesis import BaseScene, RelabelNames
 
 
 def placement_of(bddl_path: Path) -> tuple[str, str]:
@@ -184,8 +185,8 @@ class RelabeledController:
     """The same on one env (the rollout Controller protocol): relabel steering at inference."""
 
     def __init__(self, policy, names: RelabelNames, prompt_a: str, prompt_b: str, lift_m: float,
-                 n_execute: int | None = None):
-        self._batch = RelabeledPolicyBatch(policy, names, prompt_a, prompt_b, lift_m, n_execute)
+                 n_execute: int | None = None, grasp_map: GraspMapping = "off", hide_a_object: bool = False):
+        self._batch = RelabeledPolicyBatch(policy, names, prompt_a, prompt_b, lift_m, n_execute, grasp_map, hide_a_object)
         self.gave_up = ""
 
     def reset(self, env: LiberoEnv, obs: dict) -> None:

@@ -1,8 +1,8 @@
 """The synthesis stage: steered rollouts of composed tasks, dual filter, recording at parity.
 
 `synthesize` resolves every composition (refusing bad input first), records what a killed
-run left staged, probes λ where none is given (and the plain policy beside it, with
-`probe_unsteered`: `actvla.synthesis.lam`), then works in rounds: each round hands
+run left staged, probes the config's strategies (and λ where none is given: `actvla.synthesis.lam`)
+where there is more than one candidate, then works in rounds: each round hands
 every unfinished composition up to workers × envs_per_worker new attempts (shards of
 envs_per_worker lockstep envs) to the workers, then records the round: every attempt's
 provenance to `synthetic_episodes`, every attempt to `episodes` (accepted, failed,
@@ -37,7 +37,7 @@ from actvla.recording.staged import record_staged
 from actvla.sim.outcome import failure_mode_of
 from actvla.sim.suites import load_suite
 from actvla.synthesis.lam import (
-    Candidate, LamSource, best_probe, fixed_lambda, probe_candidates, relabel_variant, searched_source, steerings,
+    Candidate, LamSource, best_probe, fixed_lambda, probe_candidates, searched_source, steerings,
 )
 from actvla.synthesis.plan import base_suite_of, plan_compositions
 from actvla.synthesis.worker import ORIGIN, ShardResult, close_worker, run_shard, staging_root
@@ -75,8 +75,9 @@ def synthesize(
     widest = max(map(len, candidates.values()), default=0)
     if cfg.probe_attempts * widest > cfg.max_attempts:
         raise ValueError(
-            f"the λ search needs {cfg.probe_attempts} × {widest} attempts per composition but max_attempts is "
-            f"{cfg.max_attempts}: raise max_attempts, lower probe_attempts, or fix λ with lam=... (without probe_unsteered)"
+            f"the probe needs {cfg.probe_attempts} × {widest} attempts per composition but max_attempts is "
+            f"{cfg.max_attempts}: raise max_attempts, lower probe_attempts, or probe fewer strategies and λ values "
+            "(strategy.lam=...)"
         )
     del policy
     run = _Run(workspace, checkpoint_dir, record.sha256, cfg, uuid.uuid4().hex[:12], progress, map_shards,
@@ -98,11 +99,12 @@ def synthesize(
 
 def _choice(plan: CompositionPlan, cfg: SynthesisConfig, searched: tuple | None) -> tuple[Candidate, LamSource]:
     """What a composition rolls out with after the probes: the search's winner (`searched` = its
-    (candidate, probes)), else its fixed λ."""
+    (candidate, probes)), else its one strategy at its fixed λ."""
     if searched is not None:
-        return searched[0], searched_source(plan, cfg, searched[0])
-    lam, source = fixed_lambda(plan, cfg)
-    return Candidate(cfg, lam), source
+        return searched[0], searched_source(plan, searched[0])
+    strategy = cfg.strategies[0]
+    lam, source = fixed_lambda(plan, strategy)
+    return Candidate(cfg, strategy, lam), source
 
 
 def _shape(policy) -> tuple[int, int, int]:
@@ -115,7 +117,7 @@ def _check_policy_fits(policy, plans: list[CompositionPlan], cfg: SynthesisConfi
             "steered rollouts run blind (no cameras), so they need a state-observation policy; this checkpoint "
             "reads images (observation='image')"
         )
-    bad = [l for l in cfg.layers or () if not 0 <= l < policy.n_layers]
+    bad = [l for s in cfg.strategies for l in getattr(s, "layers", None) or () if not 0 <= l < policy.n_layers]
     if bad:
         raise ValueError(f"steered layers {bad} out of range: the policy has layers 0..{policy.n_layers - 1}")
     for plan in plans:
@@ -228,10 +230,10 @@ class _Run:
             have = recorded_attempts(m, plan.composition_id, self.sha, c.steering, c.lam)
         ks = list(_missing(have, n, limit))
         size = self.cfg.envs_per_worker
-        name = f"lam{c.lam}" if c.cfg.uses_latents else relabel_variant(c.cfg) if c.cfg.mode == "relabel" else c.cfg.mode
+        name = shard_name(c.strategy, c.lam)
         return [
             ShardJob(workspace=self.workspace, checkpoint_dir=self.checkpoint_dir, checkpoint_sha256=self.sha, plan=plan,
-                     lam=c.lam, phase=phase, attempts=tuple(ks[i:i + size]), cfg=c.cfg,
+                     strategy=c.strategy, lam=c.lam, phase=phase, attempts=tuple(ks[i:i + size]), cfg=c.cfg,
                      worker=f"{plan.composition_id[-8:]}-{name}-k{ks[i]}")
             for i in range(0, len(ks), size)
         ]
@@ -263,6 +265,17 @@ class _Run:
         if self._pool is not None:
             self._pool.shutdown(cancel_futures=True)
         close_worker()
+
+
+def shard_name(strategy, lam: int) -> str:
+    """A shard's directory name part (as the mode flags named them): 'lam24', 'relabel-backdrop-grasp-ab-hide', 'none'."""
+    if strategy.uses_latents:
+        return f"lam{lam}"
+    if strategy.name == "relabel":
+        parts = ["relabel", "backdrop" if strategy.backdrop else "",
+                 f"grasp-{strategy.grasp_map}" if strategy.grasp_map != "off" else "", "hide" if strategy.hide_a_object else ""]
+        return "-".join(p for p in parts if p)
+    return f"{strategy.name}-lam{lam}" if strategy.schedule else strategy.name
 
 
 def record_synthetic(workspace: Path, ood_suite: str, recording: RecordingConfig, run_id: str, progress: bool) -> None:

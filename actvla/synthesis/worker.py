@@ -19,16 +19,16 @@ from pydantic import BaseModel
 
 from actvla.latents import read_latent_file
 from actvla.policy.checkpoint import load_policy
-from actvla.policy.steering import TextSteering
 from actvla.sim.env import LiberoEnv
 from actvla.sim.scene_id import check_training_seed
 from actvla.sim.suites import load_init_states, load_suite
-from actvla.synthesis.lockstep import BatchController, ScriptedBatch, Start, SteeredPolicyBatch, lockstep_rollouts
-from actvla.synthesis.relabel import RelabeledPolicyBatch
+from actvla.steering import Steered, strategy_of
+from actvla.synthesis.lockstep import BatchController, ScriptedBatch, Start, lockstep_rollouts
 from actvla.trajectories import episode_uid, save_trajectory
 from actvla.workspace import compositions_dir, runs_dir
 from schemas.episode import Origin
 from schemas.suite import TaskSpec
+from schemas.steering import Strategy
 from schemas.synthesis import CompositionPlan, ShardJob, SynthesisConfig, SyntheticAttempt
 
 ORIGIN = Origin.SYNTHETIC
@@ -57,10 +57,11 @@ def attempt_start(cfg: SynthesisConfig, k: int, n_init: int | None) -> tuple[int
 
 
 def attempt_uid(
-    plan: CompositionPlan, checkpoint_sha256: str, cfg: SynthesisConfig, lam: int, k: int, n_init: int | None
+    plan: CompositionPlan, checkpoint_sha256: str, cfg: SynthesisConfig, strategy: Strategy, lam: int, k: int,
+    n_init: int | None,
 ) -> str:
     seed, init_id = attempt_start(cfg, k, n_init)
-    salt = f"{checkpoint_sha256[:16]}|{cfg.steering_key()}|lam={lam}|{plan.composition_id}"
+    salt = f"{checkpoint_sha256[:16]}|{cfg.steering_key(strategy)}|lam={lam}|{plan.composition_id}"
     return episode_uid(ORIGIN.value, plan.ood_suite, plan.instruction, seed, init_id, salt)
 
 
@@ -133,7 +134,7 @@ def _run_shard(job: ShardJob) -> ShardResult:
             extra = SyntheticAttempt(
                 episode_uid=uid, composition_id=plan.composition_id, ood_suite=plan.ood_suite, task=plan.instruction,
                 base_a=plan.base_a, base_b=plan.base_b, latent_a=plan.latent_a, latent_b=plan.latent_b, lam=job.lam,
-                phase=job.phase, attempt=k, checkpoint_sha256=job.checkpoint_sha256, steering=cfg.steering_key(),
+                phase=job.phase, attempt=k, checkpoint_sha256=job.checkpoint_sha256, steering=cfg.steering_key(job.strategy),
                 seed=traj.seed, init_state_id=traj.init_state_id, worker=worker, verdict=traj.verdict.value,
                 reason=traj.reason,
             )
@@ -145,7 +146,7 @@ def _run_shard(job: ShardJob) -> ShardResult:
 
 
 def _uid(job: ShardJob, k: int, n_init: int | None) -> str:
-    return attempt_uid(job.plan, job.checkpoint_sha256, job.cfg, job.lam, k, n_init)
+    return attempt_uid(job.plan, job.checkpoint_sha256, job.cfg, job.strategy, job.lam, k, n_init)
 
 
 def _groups(items: list[int], size: int) -> list[list[int]]:
@@ -153,22 +154,14 @@ def _groups(items: list[int], size: int) -> list[list[int]]:
 
 
 def _controller(job: ShardJob, task: TaskSpec) -> BatchController:
-    cfg = job.cfg
-    if cfg.driver == "scripted":
+    if job.cfg.driver == "scripted":
         return ScriptedBatch()
-    policy = _CACHE.policy_of(job.checkpoint_dir)
-    if cfg.mode == "relabel":
-        names = job.plan.relabel  # carries B's scene whenever the run may use the backdrop (probe_backdrop)
-        if not cfg.relabel_backdrop:
-            names = names.model_copy(update={"b_scene": None})
-        return RelabeledPolicyBatch(policy, names, job.plan.base_a, job.plan.base_b, cfg.relabel_lift_m,
-                                    grasp_map=cfg.grasp_map, hide_a_object=cfg.hide_a_object)
-    if not cfg.steered:
-        return SteeredPolicyBatch(policy, task.instruction, None)
-    t_a = read_latent_file(job.workspace / job.plan.latent_a_path)[1]
-    t_b = read_latent_file(job.workspace / job.plan.latent_b_path)[1]
-    steering = TextSteering(t_a, t_b, lam=job.lam, layers=cfg.layers, mode=cfg.mode, scale=cfg.scale)
-    return SteeredPolicyBatch(policy, task.instruction, steering)
+    plan = job.plan
+    latents = None
+    if job.strategy.uses_latents:
+        latents = tuple(read_latent_file(job.workspace / path)[1] for path in (plan.latent_a_path, plan.latent_b_path))
+    steered = Steered(task.instruction, plan.base_a, plan.base_b, job.lam, latents, plan.relabel)
+    return strategy_of(job.strategy).batch(_CACHE.policy_of(job.checkpoint_dir), steered)
 
 
 def close_worker() -> None:
