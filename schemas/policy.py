@@ -113,10 +113,13 @@ class CameraModelConfig(BaseModel):
     )
     image_size: int = Field(64, gt=0, description="both cameras are fed at image_size² (resolution is the cost lever)")
     cnn_channels: tuple[int, ...] = Field(
-        (32, 64, 64, 64), min_length=2, description="channels of the per-camera CNN; the first two convs halve the size"
+        (32, 32, 64, 64), min_length=2, description="channels of the per-camera CNN; the first two convs halve the size"
     )
     keypoints: int = Field(32, ge=1, description="spatial-softmax keypoints per camera (one token per camera)")
-    image_patch_grid: int = Field(4, ge=1, description="patch tokens per camera = grid²")
+    image_patch_grid: int = Field(
+        2, ge=1, description="patch tokens per camera = grid² (2: 4 patches beside the keypoint token; 4 costs 1.3x "
+        "the step for 16)"
+    )
     random_shift_px: int = Field(4, ge=0, description="training augmentation: random image shift of up to this many pixels")
     gripper: Literal["classify", "regress"] = "classify"
     chunk_len: int = Field(10, ge=1)

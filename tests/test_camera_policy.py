@@ -200,3 +200,42 @@ def test_an_ingested_lerobot_camera_dataset_trains_without_object_poses(tmp_path
     assert isinstance(policy, CameraVlaPolicy)
     again = train(ws, [root], preset, seed=0, progress=False)
     assert again.checkpoint_id == record.checkpoint_id and again.sha256 == record.sha256
+
+
+def test_the_camera_policy_steers_synthesis_with_its_own_text_latents_on_rendered_envs(tmp_path):
+    """Real LIBERO: camera originals, a camera-smoke checkpoint, its latents, tli-steered attempts of a composed
+    task that see both cameras (a frame without them would end the attempt in an error, not over the budget)."""
+    from actvla.latents import extract_latents
+    from actvla.manifest.db import open_manifest
+    from actvla.originals import run_originals
+    from actvla.policy.train import train
+    from actvla.synthesis import synthesize
+    from schemas.compose import TaskRef
+    from schemas.config import OriginalsConfig
+    from schemas.recording import RecordingConfig
+    from schemas.steering import RelabelParams, TliParams
+    from schemas.synthesis import LatentConfig, SynthesisConfig
+    from test_synthesis import TASK_A, TASK_B, add_composition
+
+    ws = tmp_path / "ws"
+    os.environ.setdefault("HF_DATASETS_CACHE", str(tmp_path / ".hf-cache"))
+    cameras = RecordingConfig(image_size=64)
+    run_originals(OriginalsConfig(workspace=ws, suite="libero_goal", tasks=(TASK_A, TASK_B), episodes=1,
+                                  recording=cameras), progress=False)
+    record = train(ws, [ws / "datasets" / "libero_goal" / "scripted"], "camera-smoke", seed=0, progress=False)
+    refs = [TaskRef(suite="libero_goal", instruction=t) for t in (TASK_A, TASK_B)]
+    latents = extract_latents(ws, Path(record.path), refs, LatentConfig(frames_per_episode=20))
+    m = get_preset("camera-smoke").model
+    assert [(x.n_layers, x.text_len, x.d_model) for x in latents] == [(m.n_layers, m.max_text_len, m.d_model)] * 2
+    add_composition(ws, "camera_ood", lam=4)
+    cfg = SynthesisConfig(strategies=(TliParams(lam=4),), max_attempts=2, step_budget=8, target_per_composition=1,
+                          workers=1, envs_per_worker=2, recording=cameras)
+    (outcome,) = synthesize(ws, Path(record.path), ["camera_ood"], cfg, progress=False).compositions
+    assert outcome.attempts == 2
+    with open_manifest(ws, read_only=True) as manifest:
+        rows = manifest.fetchall("""SELECT s.steering, e.verdict FROM synthetic_episodes s JOIN episodes e
+                                    USING (episode_uid)""")
+    assert rows == [("policy:add:scale=1:layers=1..", "over_budget")] * 2
+    with pytest.raises(ValueError, match="relabel rewrites object poses or identities"):
+        synthesize(ws, Path(record.path), ["camera_ood"], cfg.model_copy(update={"strategies": (RelabelParams(),)}),
+                   progress=False)

@@ -36,6 +36,7 @@ from actvla.process_pool import spawn_pool
 from actvla.recording.staged import record_staged
 from actvla.sim.outcome import failure_mode_of
 from actvla.sim.suites import load_suite
+from actvla.steering import strategy_of
 from actvla.synthesis.lam import (
     Candidate, LamSource, best_probe, fixed_lambda, probe_candidates, searched_source, steerings,
 )
@@ -43,6 +44,7 @@ from actvla.synthesis.plan import base_suite_of, plan_compositions
 from actvla.synthesis.worker import ORIGIN, ShardResult, close_worker, run_shard, staging_root
 from actvla.trajectories import load_trajectory, staged
 from actvla.workspace import compositions_dir
+from schemas.policy import CameraModelConfig
 from schemas.recording import RecordingConfig
 from schemas.synthesis import (
     CompositionOutcome, CompositionPlan, LambdaProbe, ShardJob, SynthesisConfig, SynthesisReport, SyntheticAttempt,
@@ -112,11 +114,13 @@ def _shape(policy) -> tuple[int, int, int]:
 
 
 def _check_policy_fits(policy, plans: list[CompositionPlan], cfg: SynthesisConfig) -> None:
-    if cfg.driver == "policy" and policy.config.model.observation != "state":
-        raise ValueError(
-            "steered rollouts run blind (no cameras), so they need a state-observation policy; this checkpoint "
-            "reads images (observation='image')"
-        )
+    if cfg.driver == "policy" and isinstance(policy.config.model, CameraModelConfig):
+        privileged = [s.name for s in cfg.strategies if strategy_of(s).privileged]
+        if privileged:
+            raise ValueError(
+                f"strategy {', '.join(privileged)} rewrites object poses or identities, which the camera-only policy "
+                "does not read: steer it with tli, replace, prompt-switch or none (docs/strategies.md)"
+            )
     bad = [l for s in cfg.strategies for l in getattr(s, "layers", None) or () if not 0 <= l < policy.n_layers]
     if bad:
         raise ValueError(f"steered layers {bad} out of range: the policy has layers 0..{policy.n_layers - 1}")

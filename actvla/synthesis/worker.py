@@ -19,6 +19,7 @@ from pydantic import BaseModel
 
 from actvla.latents import read_latent_file
 from actvla.policy.checkpoint import load_policy
+from actvla.policy.controller import env_options
 from actvla.sim.env import LiberoEnv
 from actvla.sim.scene_id import check_training_seed
 from actvla.sim.suites import load_init_states, load_suite
@@ -75,7 +76,7 @@ class _Cache:
     def __init__(self):
         self.policy_dir: Path | None = None
         self.policy = None
-        self.task: TaskSpec | None = None
+        self.task: tuple | None = None  # (task, env options) of the envs held
         self.envs: list[LiberoEnv] = []
 
     def policy_of(self, checkpoint_dir: Path):
@@ -83,12 +84,14 @@ class _Cache:
             self.policy, self.policy_dir = load_policy(checkpoint_dir), Path(checkpoint_dir)
         return self.policy
 
-    def envs_of(self, task: TaskSpec, n: int) -> list[LiberoEnv]:
-        if self.task != task:
+    def envs_of(self, task: TaskSpec, n: int, options: dict) -> list[LiberoEnv]:
+        """`n` envs of `task` built with `options` (LiberoEnv keywords: cameras for a policy that reads them)."""
+        key = (task, tuple(sorted(options.items())))
+        if self.task != key:
             self.close()
-            self.task = task
+            self.task = key
         while len(self.envs) < n:
-            self.envs.append(LiberoEnv(task))
+            self.envs.append(LiberoEnv(task, **options))
         return self.envs[:n]
 
     def close(self) -> None:
@@ -123,8 +126,9 @@ def _run_shard(job: ShardJob) -> ShardResult:
     todo = [k for k in job.attempts if not (directory / f"{_uid(job, k, n_init)}.npz").exists()]
     paths = [directory / f"{_uid(job, k, n_init)}.npz" for k in job.attempts if k not in todo]
     accepted = steps = 0
+    options = env_options(_CACHE.policy_of(job.checkpoint_dir)) if cfg.driver == "policy" else {}
     for group in _groups(todo, cfg.envs_per_worker):
-        envs = _CACHE.envs_of(task, len(group))
+        envs = _CACHE.envs_of(task, len(group), options)
         starts = []
         for k in group:
             seed, init_id = attempt_start(cfg, k, n_init)
