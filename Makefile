@@ -35,11 +35,13 @@ $(VENV)/.apt-stamp: Makefile
 
 ## The virtual environment with every dependency (Python 3.12).
 setup: $(VENV)/.installed
-$(VENV)/.installed: pyproject.toml | $(VENV)/.apt-stamp
+$(VENV)/.installed: pyproject.toml plugins/lerobot_policy_actvla/pyproject.toml | $(VENV)/.apt-stamp
 	@test -n "$(PYTHON312)" || { echo "error: Python 3.12 not found; install it (e.g. pyenv install 3.12) or set PYTHON312=/path/to/python3.12"; exit 1; }
 	@test -x $(BIN)/python || $(PYTHON312) -m venv $(VENV)
 	$(BIN)/pip install -q -U pip
 	$(BIN)/pip install -q -e '.[dev]'
+	@# the camera-only VLA as the LeRobot policy type actvla_camera, for lerobot-train / lerobot-eval (docs/lerobot.md)
+	$(BIN)/pip install -q -e plugins/lerobot_policy_actvla
 	@# robosuite's defaults as its private macro file: without one it nags on every import
 	@site=$$($(BIN)/python -c "import sysconfig; print(sysconfig.get_paths()['purelib'])"); \
 	  test -f $$site/robosuite/macros_private.py || cp $$site/robosuite/macros.py $$site/robosuite/macros_private.py
