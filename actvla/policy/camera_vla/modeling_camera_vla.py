@@ -51,7 +51,7 @@ class CameraEncoder(nn.Module):
         maps = self.keypoint_maps(feats)
         b, k, h, w = maps.shape
         attn = maps.flatten(2).softmax(-1).view(b, k, h, w)
-        ys, xs = torch.linspace(-1, 1, h), torch.linspace(-1, 1, w)
+        ys, xs = torch.linspace(-1, 1, h, device=maps.device), torch.linspace(-1, 1, w, device=maps.device)
         keypoints = torch.stack([(attn.sum(2) * xs).sum(-1), (attn.sum(3) * ys).sum(-1)], -1)  # (B, K, 2)
         patches = self.patch_in(self.pool(feats).flatten(2).transpose(1, 2)) + self.patch_pos
         return torch.cat([self.keypoint_in(keypoints.flatten(1)).unsqueeze(1), patches], 1)
@@ -92,7 +92,7 @@ class CameraVlaModel(nn.Module):
         tokens.append((self.readout + self.kind.weight[READOUT]).expand(b, -1, -1))
         x = torch.cat(tokens, 1)
         s = x.shape[1]
-        key_ok = torch.cat([text_mask, torch.ones(b, s - t, dtype=torch.bool)], 1)
+        key_ok = torch.cat([text_mask, torch.ones(b, s - t, dtype=torch.bool, device=x.device)], 1)
         allowed = key_ok[:, None, :].expand(b, s, s).clone()
         allowed[:, : s - 1, s - 1] = False  # the prefix never reads the readout token
         if self.m.text_attends_to == "text":
@@ -115,9 +115,10 @@ def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> 
     b, c, ch, h, w = images.shape
     padded = F.pad(images.flatten(0, 1), (pad, pad, pad, pad), mode="replicate")
     dx, dy = (torch.randint(0, 2 * pad + 1, (2, b * c), generator=generator))
-    rows = (dy[:, None] + torch.arange(h))[:, :, None]  # (N, H, 1)
-    cols = (dx[:, None] + torch.arange(w))[:, None, :]  # (N, 1, W)
-    n = torch.arange(b * c)[:, None, None]
+    dx, dy = dx.to(images.device), dy.to(images.device)
+    rows = (dy[:, None] + torch.arange(h, device=images.device))[:, :, None]  # (N, H, 1)
+    cols = (dx[:, None] + torch.arange(w, device=images.device))[:, None, :]  # (N, 1, W)
+    n = torch.arange(b * c, device=images.device)[:, None, None]
     shifted = padded.permute(0, 2, 3, 1)[n, rows, cols]  # (N, H, W, 3)
     return shifted.permute(0, 3, 1, 2).reshape(b, c, ch, h, w)
 

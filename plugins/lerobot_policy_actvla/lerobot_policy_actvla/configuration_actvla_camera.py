@@ -62,7 +62,7 @@ class ActvlaCameraConfig(PreTrainedConfig):
             "ACTION": NormalizationMode.IDENTITY,
         }
     )
-    # CameraVlaModel builds its coordinate grids and masks on the CPU: it runs there only
+    # the policy's inputs (text ids, normalised state) are built on the CPU and no CUDA run has checked a move
     device: str | None = "cpu"
 
     # the network (schemas.policy.CameraModelConfig)
@@ -101,8 +101,8 @@ class ActvlaCameraConfig(PreTrainedConfig):
     def __post_init__(self):
         super().__post_init__()
         if self.device != "cpu":
-            raise ValueError(f"policy.device={self.device!r}: actvla_camera runs on the CPU only (CameraVlaModel "
-                             "builds its coordinate grids and attention masks there); pass --policy.device=cpu")
+            raise ValueError(f"policy.device={self.device!r}: actvla_camera runs on the CPU only (its inputs "
+                             "are built there and no CUDA run has checked it); pass --policy.device=cpu")
         if self.n_obs_steps != 1:
             raise ValueError(f"n_obs_steps={self.n_obs_steps}: actvla_camera reads the current frame only")
         self.model_config()  # the shape's own checks (heads divide d_model, n_action_steps <= chunk_size, ...)
