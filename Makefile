@@ -29,7 +29,8 @@ $(VENV)/.apt-stamp: Makefile
 	if [ -n "$$missing" ]; then \
 	  echo "installing Debian packages:$$missing"; \
 	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
-	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing; \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing \
+	    >$(VENV)/apt-install.log || { cat $(VENV)/apt-install.log; exit 1; }; \
 	fi
 	@touch $@
 
@@ -48,8 +49,11 @@ $(VENV)/.installed: pyproject.toml plugins/lerobot_policy_actvla/pyproject.toml 
 	@touch $@
 
 ## The main job on the embedded default preset: the act-pipeline flow without a server, then the audit.
+## Console: progress bars and one line per stage; library output goes to $(WORKSPACE)/logs/pipeline.log
+## (VERBOSE=1 shows it here too).
 demo: setup
-	$(BIN)/python -m flows.pipeline --preset default --workspace $(WORKSPACE)
+	@mkdir -p "$$PREFECT_HOME"  # Prefect warns on import when its home is missing
+	$(BIN)/python -m flows.pipeline --preset default --workspace $(WORKSPACE) $(if $(VERBOSE),--verbose)
 	$(BIN)/actvla --workspace $(WORKSPACE) audit
 
 SUITE ?= libero_goal

@@ -2,9 +2,11 @@
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 from pathlib import Path
 
+from actvla.console import LOGS_DIR, console
 from actvla.manifest.db import MANIFEST_FILE, ManifestBusy, open_manifest
 
 
@@ -17,6 +19,9 @@ STRICT_HELP = ("refuse a BDDL directory that holds a file LIBERO cannot load; by
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="actvla", description=__doc__)
     p.add_argument("--workspace", type=Path, default=Path("workspace"), help="where datasets, manifest and runs live")
+    p.add_argument("--verbose", "-v", action="store_true",
+                   help="library output on the console too (encoder statistics, LIBERO's prints, Python warnings); "
+                   "it always goes to <workspace>/logs/<command>.log")
     sub = p.add_subparsers(dest="command", required=True)
 
     o = sub.add_parser("originals", help="record scripted demonstrations of base tasks")
@@ -152,7 +157,8 @@ def main(argv: list[str] | None = None) -> int:
     had_workspace, had_manifest = args.workspace.exists(), (args.workspace / MANIFEST_FILE).exists()
     status = 1  # what an unexpected exception leaves
     try:
-        status = _dispatch(args)
+        with console(args.workspace, args.command, verbose=args.verbose):
+            status = _dispatch(args)
     except (ValueError, FileNotFoundError, PermissionError, ManifestBusy) as exc:
         print(f"actvla {args.command}: error: {exc}", file=sys.stderr)
         status = 2
@@ -168,7 +174,8 @@ def _undo_empty_workspace(workspace: Path, had_workspace: bool) -> None:
     failing keeps them)."""
     if (workspace / MANIFEST_FILE).exists():
         open_manifest(workspace).discard_if_empty()
-    if not had_workspace and workspace.is_dir() and not any(workspace.iterdir()):
+    if not had_workspace and workspace.is_dir() and all(p.name == LOGS_DIR for p in workspace.iterdir()):
+        shutil.rmtree(workspace / LOGS_DIR, ignore_errors=True)  # the failed command's log
         workspace.rmdir()
 
 

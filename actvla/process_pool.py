@@ -25,6 +25,9 @@ def spawn_pool(max_workers: int, initializer: Callable[..., None] | None = None,
 
 def _init_worker(initializer: Callable[..., None] | None, initargs: tuple[Any, ...]) -> None:
     threading.Thread(target=_exit_with_parent, name="exit-with-parent", daemon=True).start()
+    from actvla.console import from_environment
+
+    from_environment()  # an entry point's log file and console (actvla.console), if it made the pool
     if initializer is not None:
         initializer(*initargs)
 

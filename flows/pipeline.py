@@ -24,6 +24,7 @@ from pathlib import Path
 from prefect import flow
 from prefect.artifacts import create_markdown_artifact
 
+from actvla.console import console
 from actvla.originals import OriginalsReport
 from actvla.synthesis.iterate import chain_scope, iteration_config
 from actvla.synthesis.lam import steerings
@@ -125,13 +126,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workspace", type=Path, default=Path("workspace"))
     p.add_argument("--runner", choices=["threads", "processes", "dask"], help="task runner of the steered shards")
     p.add_argument("--dask-address", help="scheduler of an existing Dask cluster (with --runner dask)")
+    p.add_argument("--verbose", "-v", action="store_true",
+                   help="Prefect's run logs and library output on the console too; they always go to "
+                   "<workspace>/logs/pipeline.log")
     args = p.parse_args(argv)
     runner = {"kind": args.runner or ("dask" if args.dask_address else None), "address": args.dask_address}
     runner = {k: v for k, v in runner.items() if v is not None}  # the rest comes from the preset
     config = PipelineConfig(preset=args.preset, workspace=args.workspace, **({"runner": runner} if runner else {}))
-    with ephemeral_settings():
-        report = act_pipeline(config)
-    print(report.as_markdown())
+    with console(args.workspace, "pipeline", verbose=args.verbose):  # Prefect's run logs: the log file
+        with ephemeral_settings():
+            report = act_pipeline(config)
+        print(report.as_markdown())
     return 0
 
 

@@ -3,11 +3,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from prefect import task
+from prefect import get_run_logger, task
 from prefect.artifacts import (
     create_markdown_artifact, create_progress_artifact, create_table_artifact, update_progress_artifact,
 )
 
+from actvla.console import progress_bars
 from actvla.evaluation import evaluate
 from schemas.config import EvaluateConfig
 from schemas.evaluation import EvaluationReport
@@ -22,10 +23,12 @@ def evaluation(workspace: Path, checkpoint_dir: Path, cfg: EvaluateConfig) -> Ev
         update_progress_artifact(progress, progress=100.0 * done / total, description=f"episodes {done}/{total}")
 
     report = evaluate(workspace, checkpoint_dir, cfg.suites, cfg.tasks, cfg.preset, workers=cfg.workers,
-                      progress=False, on_episode=on_episode)
+                      progress=progress_bars(), on_episode=on_episode)
     ran = sum(r.episodes for r in report.evaluations if not r.reused)
     update_progress_artifact(progress, progress=100.0, description=f"done: {ran} episodes run, the rest reused")
     publish_evaluation(report)
+    get_run_logger().info("evaluate: checkpoint %s: %s", report.checkpoint_id,
+                          ", ".join(f"{s.suite} {s.success_rate:.0%}" for s in report.suites))
     return report
 
 

@@ -3,9 +3,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from prefect import task
+from prefect import get_run_logger, task
 
 from actvla import originals
+from actvla.console import progress_bars
 from actvla.recording.staged import record_staged
 from actvla.trajectories import staged
 from schemas.config import AttemptOutcome, OriginalsConfig
@@ -38,9 +39,13 @@ def leftover_staged(cfg: OriginalsConfig, suite: SuiteSpec) -> list[Path]:
 @task(name="recorded-originals")
 def recorded_originals(cfg: OriginalsConfig, suite: SuiteSpec, paths: list[Path], run_id: str) -> list[EpisodeAttempt]:
     """Replay with cameras, verify, write the dataset and the manifest (one writer per dataset)."""
-    return record_staged(cfg.workspace, suite, originals.ORIGIN, set(paths), cfg.recording, run_id, progress=False)
+    return record_staged(cfg.workspace, suite, originals.ORIGIN, set(paths), cfg.recording, run_id,
+                        progress=progress_bars())
 
 
 @task(name="originals-report")
 def originals_report(cfg: OriginalsConfig, suite: SuiteSpec, tasks: list[TaskSpec], skipped: dict[str, str], run_id: str):
-    return originals.summarize(cfg, suite, tasks, skipped, run_id)
+    report = originals.summarize(cfg, suite, tasks, skipped, run_id)
+    get_run_logger().info("originals %s: %d accepted of %d attempts over %d tasks", suite.name,
+                          sum(t.accepted for t in report.tasks), sum(t.attempts for t in report.tasks), len(report.tasks))
+    return report

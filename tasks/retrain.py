@@ -6,6 +6,7 @@ from pathlib import Path
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
+from actvla.console import progress_bars
 from actvla.synthesis.iterate import retrain_chain
 from schemas.config import TrainConfig
 from schemas.policy import CheckpointRecord
@@ -19,5 +20,5 @@ def retrained_checkpoint(
 ) -> ChainRetraining:
     """Retrain `start` on its datasets plus the rollouts the `steered` checkpoints accepted under `steerings`
     (every steering when empty), or find it trained."""
-    return retrain_chain(workspace, start, ood_suites, steered, synthesis, progress=False,
+    return retrain_chain(workspace, start, ood_suites, steered, synthesis, progress=progress_bars(),
                          allow_imbalance=cfg.allow_imbalance, steerings=steerings)

@@ -19,6 +19,7 @@ from prefect.artifacts import create_progress_artifact, create_table_artifact, u
 from prefect.cache_policies import NO_CACHE
 from prefect.futures import as_completed
 
+from actvla.console import from_environment, progress_bars
 from actvla.manifest.db import open_manifest
 from actvla.manifest.synthesis import accepted_in_dataset
 from actvla.policy.checkpoint import read_record
@@ -43,6 +44,7 @@ def steered_shard(job: ShardJob) -> ShardResult:
 
     Task runners pickle this function by value (cloudpickle), so it refers to the lock only through
     a module-level function, which pickles by reference."""
+    from_environment()  # on a process runner: Prefect's and the libraries' lines to the entry point's log file
     return run_one_shard_at_a_time(job)
 
 
@@ -116,7 +118,7 @@ def synthesize_with_shards(workspace: Path, checkpoint_dir: Path, stage: Synthes
     sha = read_record(checkpoint_dir).sha256
     plans = plan_compositions(workspace, sha, stage.ood_suites, stage.config, None, stage.tasks)
     progress = SynthesisProgress(workspace, plans, stage.config.target_scope)
-    report = synthesize(workspace, checkpoint_dir, stage.ood_suites, stage.config, tasks=stage.tasks, progress=False,
+    report = synthesize(workspace, checkpoint_dir, stage.ood_suites, stage.config, tasks=stage.tasks, progress=progress_bars(),
                         map_shards=ShardFanOut(progress), recorder=synthetic_episodes)
     progress.finished()
     publish_synthesis(workspace, report)

@@ -3,8 +3,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from prefect import task
+from prefect import get_run_logger, task
 
+from actvla.console import progress_bars
 from actvla.policy.train import train
 from actvla.workspace import dataset_roots
 from schemas.config import TrainConfig
@@ -15,4 +16,7 @@ from schemas.policy import CheckpointRecord
 def trained_checkpoint(workspace: Path, cfg: TrainConfig) -> CheckpointRecord:
     """Train on the workspace's datasets of the configured origins (or find the identical checkpoint)."""
     roots = dataset_roots(workspace, cfg.origins)
-    return train(workspace, roots, cfg.preset, cfg.seed, progress=False, allow_imbalance=cfg.allow_imbalance)
+    record = train(workspace, roots, cfg.preset, cfg.seed, progress=progress_bars(), allow_imbalance=cfg.allow_imbalance)
+    get_run_logger().info("train: checkpoint %s (loss %.4f, %d episodes)", record.checkpoint_id, record.final_loss,
+                          record.episodes)
+    return record

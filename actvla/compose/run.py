@@ -16,6 +16,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Sequence
 
+from tqdm import tqdm
+
 from actvla.compose.base_tasks import load_base_tasks
 from actvla.compose.bddl import render_bddl, sha256_text
 from actvla.compose.declared import DeclaredRow, read_declared_table
@@ -67,9 +69,11 @@ class _Draft:
         return "cmp-" + hashlib.sha256(key.encode()).hexdigest()[:16]
 
 
-def compose(workspace: Path, suites: Sequence[str], from_table: Path | None = None) -> ComposeReport:
+def compose(workspace: Path, suites: Sequence[str], from_table: Path | None = None, *,
+            progress: bool = True) -> ComposeReport:
     """Enumerate compositions of `suites`, register the declared ones of `from_table`, write and
-    validate their BDDL files and upsert every composition (valid or not) into the manifest."""
+    validate their BDDL files and upsert every composition (valid or not) into the manifest; `progress`: a
+    bar over the drafts (validating one in an env takes about a second)."""
     if not suites and from_table is None:
         raise ValueError("nothing to compose: pass at least one --suite or a --from-table FILE")
     workspace = Path(workspace)
@@ -81,7 +85,7 @@ def compose(workspace: Path, suites: Sequence[str], from_table: Path | None = No
     with open_manifest(workspace) as manifest:
         verdicts, validated = {}, 0
         claimed = {(d.ood_suite, d.file_name) for d in drafts if d.text is not None}
-        for d in drafts:
+        for d in tqdm(drafts, desc="validate compositions", unit="draft", disable=not progress):
             if d.superseded and (d.ood_suite, d.file_name) not in claimed:
                 _valid_path(workspace, d).unlink(missing_ok=True)  # an earlier run's file for this task
             if d.text is None or (d.ood_suite, d.file_name) in verdicts:

@@ -6,6 +6,7 @@ through PyAV. Frames are flipped upright (robosuite renders in OpenGL row order)
 """
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 
@@ -19,6 +20,7 @@ from schemas.recording import FPS
 from schemas.suite import TaskSpec
 
 CAMERA_KEY = "agentview_image"
+FFMPEG_LOG = logging.getLogger("ffmpeg")
 
 
 def pick_for_videos(episodes: list[tuple[TaskSpec, Trajectory]], count: int) -> list[tuple[TaskSpec, Trajectory]]:
@@ -56,6 +58,22 @@ def write_mp4(frames: list[np.ndarray], path: Path, fps: int = FPS) -> Path:
         raise ValueError(f"no frames to write to {path}")
     tmp = path.with_name(f".{path.stem}.tmp.mp4")
     height, width = frames[0].shape[:2]
+    # FFmpeg's messages (libx264's encoder statistics, ~20 lines a video) become records of the "ffmpeg" logger,
+    # not stderr lines: lerobot's encoder restores FFmpeg's printing callback after each recording
+    level, logs = av.logging.get_level(), []
+    av.logging.set_level(av.logging.INFO)
+    try:
+        with av.logging.Capture(local=False) as logs:
+            _encode(frames, tmp, fps, width, height)
+    finally:
+        av.logging.set_level(level)
+        for lib_level, name, message in logs:
+            FFMPEG_LOG.log(av.logging.adapt_level(lib_level), "[%s] %s", name, message.strip())
+    os.replace(tmp, path)
+    return path
+
+
+def _encode(frames: list[np.ndarray], tmp: Path, fps: int, width: int, height: int) -> None:
     with av.open(str(tmp), mode="w") as container:
         stream = container.add_stream("h264", rate=fps)
         stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
@@ -64,5 +82,3 @@ def write_mp4(frames: list[np.ndarray], path: Path, fps: int = FPS) -> Path:
                 container.mux(packet)
         for packet in stream.encode():
             container.mux(packet)
-    os.replace(tmp, path)
-    return path

@@ -183,6 +183,9 @@ class EpisodeWriter:
     def _open_dataset(self):
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+        from actvla.console import quiet_datasets
+
+        quiet_datasets()  # no "Map" bar per episode on the console
         common = {"streaming_encoding": self.config.streaming_encoding}
         if self.num_episodes() == 0:
             import shutil

@@ -21,6 +21,16 @@ DEFAULT_STEP_BUDGET = 300
 _LANGUAGE = re.compile(r"\(:language\s+([^)]*)\)", re.IGNORECASE)
 
 
+def libero_benchmark():
+    """LIBERO's benchmark module, whose "[info] Applying task order ..." prints (one per suite a registry
+    lookup instantiates) become records of the "libero" logger (actvla.console: the log file, not the console)."""
+    from libero.libero import benchmark
+
+    from actvla.console import route_prints
+
+    return route_prints(benchmark, "libero")
+
+
 def step_budget_for(suite_name: str) -> int:
     """Budget of a suite; an OOD suite inherits its base suite's ('libero_goal_ood' → goal)."""
     for base, budget in STEP_BUDGETS.items():
@@ -37,7 +47,9 @@ def load_suite(name_or_dir: str) -> SuiteSpec:
         return _suite_from_dir(path)
     if name_or_dir in PACKAGED_SUITES:
         return _suite_from_dir(PACKAGED_SUITES[name_or_dir]).model_copy(update={"kind": "packaged"})
-    from libero.libero import benchmark, get_libero_path
+    from libero.libero import get_libero_path
+
+    benchmark = libero_benchmark()
 
     registry = benchmark.get_benchmark_dict()
     if name_or_dir not in registry:
@@ -143,7 +155,7 @@ def libero_task_names() -> dict[str, str]:
     ("put the cream cheese in the bowl" has "… on the bowl"), so a copy of a LIBERO file in a
     directory keeps LIBERO's instruction and `subset` never renames a task.
     """
-    from libero.libero import benchmark
+    benchmark = libero_benchmark()
 
     registry = benchmark.get_benchmark_dict()
     names = {}
