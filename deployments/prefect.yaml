@@ -54,6 +54,13 @@ deployments:
     parameters:
       config: {preset: smoke}
     work_pool: *process_pool
+  - name: camera
+    description: "act-headline, preset camera: the same comparison for the camera-only VLA, camera-compatible strategies only (hours)"
+    entrypoint: flows/headline.py:act_headline
+    tags: [actvla, headline, camera]
+    parameters:
+      config: {preset: camera}
+    work_pool: *process_pool
 
   # one deployment per stage, in pipeline order
   - name: default

@@ -20,7 +20,7 @@ from schemas.policy import PRESETS as TRAIN_PRESETS
 from schemas.policy import TrainPreset, with_overrides
 from schemas.synthesis import SynthesisConfig
 
-HeadlinePresetName = Literal["smoke", "paper"]
+HeadlinePresetName = Literal["smoke", "paper", "camera"]
 
 
 class SubsetSpec(BaseModel):
@@ -44,6 +44,7 @@ KITCHEN = (
 # relabel probed beside its backdrop, its grasp map (with A's own object hidden) and the plain policy
 RELABEL_PROBES = {"strategies": [{"name": "relabel"}, {"name": "relabel", "backdrop": True},
                                  {"name": "relabel", "grasp_map": "ab", "hide_a_object": True}, {"name": "none"}]}
+CAMERAS_64 = {"image_size": 64}  # both cameras, at the camera recipe's size
 TLI_24 = {"strategies": [{"name": "tli", "lam": 24}]}
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -84,6 +85,23 @@ PRESETS: dict[str, dict[str, Any]] = {
         "evaluation": {"name": "headline-50", "seeds": 1, "episodes": 50, "videos_per_suite": 1},
         "inference_evaluation": {"name": "headline-20", "seeds": 1, "episodes": 20, "videos_per_suite": 1},
         "threads": 2,
+    },
+    # the same comparison for the camera-only VLA (issue 43): originals with both cameras at 64², the camera
+    # recipe, and only the strategies a policy that sees through cameras can take (docs/strategies.md)
+    "camera": {
+        "originals": [
+            {"suite": "libero_goal", "episodes": 25, "recording": CAMERAS_64, "noise": DART},
+            {"suite": "libero_spatial", "episodes": 25, "recording": CAMERAS_64, "noise": DART},
+        ],
+        "recipe": "camera",
+        "training_seeds": [0, 1],
+        "synthesis": {"strategies": [{"name": "tli"}, {"name": "prompt-switch"}, {"name": "none"}],
+                      "max_attempts": 48, "workers": 2, "recording": CAMERAS_64},
+        "tli_synthesis": {"strategies": [{"name": "tli"}], "max_attempts": 48, "workers": 2, "recording": CAMERAS_64},
+        "iterations": 3,
+        "evaluation": {"name": "headline-50", "seeds": 1, "episodes": 50, "videos_per_suite": 1},
+        "inference_evaluation": {"name": "headline-20", "seeds": 1, "episodes": 20, "videos_per_suite": 1},
+        "threads": 1,
     },
 }
 

@@ -239,3 +239,15 @@ def test_the_camera_policy_steers_synthesis_with_its_own_text_latents_on_rendere
     with pytest.raises(ValueError, match="relabel rewrites object poses or identities"):
         synthesize(ws, Path(record.path), ["camera_ood"], cfg.model_copy(update={"strategies": (RelabelParams(),)}),
                    progress=False)
+
+
+def test_the_camera_headline_preset_trains_the_camera_recipe_and_steers_without_privileged_state():
+    from actvla.steering import strategy_of
+    from schemas.headline import HeadlineConfig
+
+    cfg = HeadlineConfig(preset="camera")
+    assert isinstance(cfg.train_preset.model, CameraModelConfig)
+    chains = [cfg.synthesis, cfg.tli_synthesis]
+    assert not [s.name for c in chains for s in c.strategies if strategy_of(s).privileged]
+    sizes = {o.recording.image_size for o in cfg.originals} | {c.recording.image_size for c in chains}
+    assert sizes == {cfg.train_preset.model.image_size} and all(o.recording.cameras for o in cfg.originals)
