@@ -7,6 +7,7 @@ from pathlib import Path
 from pydantic import BaseModel, Field, computed_field
 
 from actvla.manifest.db import open_manifest
+from actvla.manifest.teacher import teacher_counts
 from actvla.recording.journal import STATE_FILE
 
 
@@ -15,6 +16,9 @@ class ParityRow(BaseModel):
     original_accepted: int
     synthetic_accepted: int
     ratio: float | None  # synthetic / original; None when there are no originals yet
+    teacher_accepted: int = Field(
+        default=0, description="accepted teacher episodes (actvla.teacher) of the suite and the suites measured "
+        "against it: another policy's rollouts replayed with cameras, never counted as synthetic")
 
 
 class TaskCount(BaseModel):
@@ -100,8 +104,9 @@ def audit(workspace: Path) -> AuditReport:
         attempted, accepted = con.execute(
             "SELECT count(*), count(*) FILTER (WHERE verdict = 'accepted') FROM episodes"
         ).fetchone()
+        teacher = teacher_counts(con)
         parity = [
-            ParityRow(suite=s, original_accepted=o, synthetic_accepted=y, ratio=r)
+            ParityRow(suite=s, original_accepted=o, synthetic_accepted=y, ratio=r, teacher_accepted=teacher.get(s, 0))
             for s, o, y, r in con.execute("SELECT suite, original_accepted, synthetic_accepted, ratio FROM parity")
             .fetchall()
         ]
@@ -146,11 +151,12 @@ def render_text(report: AuditReport) -> str:
         f"manifest: {report.workspace}/manifest.duckdb (schema v{report.schema_version}); "
         f"{report.accepted} accepted of {report.attempted} attempted episodes",
         "",
-        "parity (synthetic vs original = scripted + ingested, accepted episodes)",
+        "parity (synthetic vs original = scripted + ingested, accepted episodes; teacher: another policy's "
+        "rollouts replayed with cameras, counted apart)",
         _table(
-            ["suite", "original", "synthetic", "ratio"],
-            [[p.suite, p.original_accepted, p.synthetic_accepted, "-" if p.ratio is None else f"{p.ratio:.2f}"]
-             for p in report.parity],
+            ["suite", "original", "synthetic", "ratio", "teacher"],
+            [[p.suite, p.original_accepted, p.synthetic_accepted, "-" if p.ratio is None else f"{p.ratio:.2f}",
+              p.teacher_accepted] for p in report.parity],
         ),
         "",
         "per task",

@@ -107,6 +107,14 @@ def _parser() -> argparse.ArgumentParser:
     it.add_argument("--allow-imbalance", action="store_true",
                     help="retrain even when the chain's synthetic episodes exceed parity with the base suite's originals")
 
+    tc = sub.add_parser("teach", help="teacher data: another workspace's accepted policy rollouts of composed tasks, "
+                        "replayed with both cameras (origin teacher, never counted as synthetic)")
+    tc.add_argument("--from", dest="source", type=Path, required=True,
+                    help="workspace whose accepted synthetic episodes (driven by a policy) are replayed")
+    tc.add_argument("--ood-suite", action="append", required=True, help="composed suite by name (repeatable)")
+    tc.add_argument("--image-size", type=int, default=64, help="camera images, pixels per side (both cameras)")
+    tc.add_argument("--stock-render", action="store_true", help="render with robosuite's renderer, not the fast profile")
+
     a = sub.add_parser("audit", help="parity and per-task episode counts from the manifest")
     a.add_argument("--json", action="store_true", help="machine-readable output")
 
@@ -297,6 +305,14 @@ def _dispatch(args: argparse.Namespace) -> int:
         else:
             report = synthesize_iterations(args.workspace, checkpoint, suites, cfg, args.iterations, tasks=args.task,
                                            train_threads=args.threads, allow_imbalance=args.allow_imbalance)
+        print(report.as_table())
+        return 0
+    if args.command == "teach":
+        from actvla.teacher import teach
+        from schemas.recording import RecordingConfig
+
+        recording = RecordingConfig(image_size=args.image_size, render_profile="stock" if args.stock_render else "fast")
+        report = teach(args.workspace, args.source, args.ood_suite, recording)
         print(report.as_table())
         return 0
     if args.command == "audit":

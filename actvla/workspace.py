@@ -49,7 +49,8 @@ def dataset_roots(workspace: Path, origins: Sequence[str] = tuple(ORIGINAL_ORIGI
     """The workspace's LeRobot datasets of these origins (those with a meta/info.json), suite by suite.
 
     Originals only unless `origins` names "synthetic": a policy trained on a workspace's synthetic
-    demos is arm (c), not (a), so they are never picked up by default."""
+    demos is arm (c), not (a), so they are never picked up by default (nor are teacher datasets, origin
+    "teacher": arm (c'), named by their roots)."""
     base = Path(workspace) / "datasets"
     roots = sorted(p.parent.parent for p in base.glob("*/*/meta/info.json") if p.parent.parent.name in origins)
     if not roots:

@@ -12,6 +12,9 @@ class Origin(StrEnum):
     SCRIPTED = "scripted"  # our waypoint demonstrator, standing in for human teleoperation
     INGESTED = "ingested"  # a user's existing LeRobot LIBERO dataset
     SYNTHETIC = "synthetic"  # steered policy rollouts that passed the filter
+    # another policy's accepted composed-task rollouts replayed with both cameras (actvla.teacher): training data
+    # for the camera-only policy from a MimicGen-like generator, never counted as synthetic (self-steering)
+    TEACHER = "teacher"
 
 
 class Verdict(StrEnum):

@@ -57,14 +57,14 @@ def code_schema_version() -> int:
 
 
 # Modules that register migrations; version ranges: episodes/suites/tasks 1-19 (ingests 10-14),
-# compositions 20-29, checkpoints/evaluations 30-39, latents/synthesis 40-49, scenes 50-59.
+# compositions 20-29, checkpoints/evaluations 30-39, latents/synthesis 40-49, scenes 50, teacher 51-59.
 TABLE_MODULES = (
     "actvla.manifest.tables", "actvla.manifest.ingests",
     "actvla.manifest.compositions",
     "actvla.manifest.checkpoints",
     "actvla.manifest.evaluations",
     "actvla.manifest.latents", "actvla.manifest.synthesis",
-    "actvla.manifest.scenes",
+    "actvla.manifest.scenes", "actvla.manifest.teacher",
 )
 
 

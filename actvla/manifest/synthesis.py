@@ -203,21 +203,25 @@ def recorded_attempts(manifest: Manifest, composition_id: str, checkpoint_sha256
 
 
 def synthetic_share(
-    manifest: Manifest, ood_suite: str, base_suite: str, taken: Sequence[int] | None = None
+    manifest: Manifest, ood_suite: str, base_suite: str, taken: Sequence[int] | None = None,
+    origin: str = "synthetic",
 ) -> tuple[float, str] | None:
     """Parity per task, as the method means it: (the most synthetic episodes one composed task of an OOD suite
     holds over its base suite's accepted originals per task, that task); None without originals or synthetic
-    episodes. `taken`: the only dataset episodes of the OOD suite's synthetic data a training mix takes."""
+    episodes. `taken`: the only dataset episodes of the OOD suite's synthetic data a training mix takes.
+    `origin='teacher'`: the same share of its teacher episodes (actvla.teacher), counted apart from the synthetic."""
+    if origin not in ("synthetic", "teacher"):
+        raise ValueError(f"origin {origin!r}: parity is measured for synthetic or teacher episodes")
     original, tasks = manifest.fetchone(
         "SELECT count(*), count(DISTINCT task) FROM episodes WHERE verdict = 'accepted' AND suite = ? "
         "AND origin IN ('scripted', 'ingested')",
         [base_suite],
     )
     top = manifest.fetchone(
-        """SELECT task, count(*) FROM episodes WHERE verdict = 'accepted' AND suite = ? AND origin = 'synthetic'
+        """SELECT task, count(*) FROM episodes WHERE verdict = 'accepted' AND suite = ? AND origin = ?
              AND (? IS NULL OR list_contains(?, dataset_episode_index))
            GROUP BY task ORDER BY 2 DESC, 1 LIMIT 1""",
-        [ood_suite, None if taken is None else list(taken), None if taken is None else list(taken)],
+        [ood_suite, origin, None if taken is None else list(taken), None if taken is None else list(taken)],
     )
     if not original or top is None:
         return None

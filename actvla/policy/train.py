@@ -220,6 +220,7 @@ def check_one_rate(roots: Sequence[Path]) -> None:
 
 
 PARITY_LIMIT = 1.25  # synthetic episodes of one composed task per original episode of a base task a mix may hold
+GENERATED_ORIGINS = ("synthetic", "teacher")  # datasets held to parity, each counted on its own origin
 
 
 def check_parity(
@@ -229,32 +230,36 @@ def check_parity(
     """Refuse original + synthetic mixes the method did not validate: a composed task with more synthetic
     episodes than `limit` × its base suite's originals per task (the method's parity, per task: ≈30–40
     synthetic demos per composition beside ≈30–40 originals per base task), or synthetic data without
-    those originals in the mix.
+    those originals in the mix. A teacher dataset (`datasets/<ood>/teacher`) is held to the same rule,
+    its teacher episodes counted per composed task.
 
     `episodes`: the only episodes the mix takes of some roots (an iteration chain's slice of a synthetic
     dataset that other chains record into too): those count, not the whole dataset."""
     episodes = episodes or {}
-    synthetic = [r for r in roots if r.name == "synthetic"]
-    if not synthetic or allow_imbalance:
+    # teacher data (actvla.teacher: another policy's rollouts replayed with cameras) is held to the same parity,
+    # counted on its own origin: it is never counted as synthetic
+    generated = [r for r in roots if r.name in GENERATED_ORIGINS]
+    if not generated or allow_imbalance:
         return
     with open_manifest(workspace) as manifest:
-        for root in synthetic:
-            ood = root.parent.name
+        for root in generated:
+            ood, origin = root.parent.name, root.name
             base = base_suite_of(manifest, ood)
             originals = [dataset_root(workspace, base, o.value).resolve() for o in ORIGINAL_ORIGINS] if base else []
             if not any(o in roots for o in originals):
                 raise ValueError(
-                    f"{root} is synthetic data of {ood} but the mix lacks its base suite's originals "
+                    f"{root} is {origin} data of {ood} but the mix lacks its base suite's originals "
                     f"({base or 'unknown base suite'}): add {originals[0] if originals else 'them'} or pass "
                     "allow_imbalance=True (--allow-imbalance)"
                 )
-            found = synthetic_share(manifest, ood, base, episodes.get(root))
+            found = synthetic_share(manifest, ood, base, episodes.get(root), origin=origin)
             if found is not None and found[0] > limit:
                 share, task = found
                 raise ValueError(
-                    f"{ood} holds {share:.2f} synthetic episodes per original episode of {base} for {task!r} (its "
-                    f"synthetic episodes over the originals per task of {base}), above parity (≤ {limit}): lower the "
-                    "synthesis target or pass allow_imbalance=True (--allow-imbalance)"
+                    f"{ood} holds {share:.2f} {origin} episodes per original episode of {base} for {task!r} (its "
+                    f"{origin} episodes over the originals per task of {base}), above parity (≤ {limit}): lower the "
+                    f"{'synthesis target' if origin == 'synthetic' else 'teacher episodes taken'} or pass "
+                    "allow_imbalance=True (--allow-imbalance)"
                 )
 
 

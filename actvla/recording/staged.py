@@ -1,6 +1,6 @@
 """Recording staged trajectories: replay with cameras, verify bitwise, write dataset + manifest.
 
-Shared by every origin (scripted originals, steered synthetic rollouts): a rollout worker
+Shared by every origin (scripted originals, steered synthetic rollouts, teacher replays): a rollout worker
 stages blind trajectories (actvla.trajectories), and this single writer per dataset turns
 them into LeRobot episodes. A replay that does not reproduce its rollout is rejected as
 `replay_mismatch` and rolled back, so no dataset holds frames of an episode that did not happen.
