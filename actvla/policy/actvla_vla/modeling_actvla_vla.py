@@ -98,15 +98,28 @@ class ImageEncoder(nn.Module):
         return (feats.view(b, c, -1, feats.shape[-1]) + self.camera).flatten(1, 2)
 
 
-class ActVlaModel(nn.Module):
+class TextInputs(nn.Module):
+    """The text slots' input embeddings: learned word embeddings, or a linear map of frozen MiniLM states
+    (actvla.policy.text), plus a position per slot. Mixed into a model rather than held by it, so the
+    parameters keep their names (word, text_in, text_pos) in the checkpoints."""
+
+    def add_text_inputs(self, m, vocab_size: int) -> None:
+        d = m.d_model
+        self.word = nn.Embedding(vocab_size, d, padding_idx=PAD_ID) if m.text_encoder == "words" else None
+        self.text_in = nn.Linear(MINILM_DIM, d) if m.text_encoder == "minilm" else None
+        self.text_pos = nn.Parameter(torch.randn(m.max_text_len, d) * 0.02)
+
+    def text_embeddings(self, inputs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        text = self.word(inputs["text"]) if self.word is not None else self.text_in(inputs["text_emb"])
+        return text + self.text_pos
+
+
+class ActVlaModel(TextInputs):
     def __init__(self, m: ModelConfig, vocab_size: int, n_instances: int):
         super().__init__()
         self.m = m
         d = m.d_model
-        # text inputs: learned word embeddings, or a linear map of frozen MiniLM states (actvla.policy.text)
-        self.word = nn.Embedding(vocab_size, d, padding_idx=PAD_ID) if m.text_encoder == "words" else None
-        self.text_in = nn.Linear(MINILM_DIM, d) if m.text_encoder == "minilm" else None
-        self.text_pos = nn.Parameter(torch.randn(m.max_text_len, d) * 0.02)
+        self.add_text_inputs(m, vocab_size)
         self.kind = nn.Embedding(5, d)
         self.proprio_in = nn.Linear(proprio_feature_count(m), d)
         self.object_in = nn.Sequential(nn.Linear(object_feature_count(m), d), nn.GELU(), nn.Linear(d, d))
@@ -140,8 +153,7 @@ class ActVlaModel(nn.Module):
         return first.scatter_reduce(0, rows, torch.arange(len(rows)), "amin"), rows
 
     def text_tokens(self, inputs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        text = self.word(inputs["text"]) if self.word is not None else self.text_in(inputs["text_emb"])
-        return text + self.text_pos + self.kind.weight[TEXT]
+        return self.text_embeddings(inputs) + self.kind.weight[TEXT]
 
     def embed(self, inputs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """(tokens (B, S, d), allowed-attention mask (B, S, S))."""

@@ -17,12 +17,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from actvla.policy.actvla_vla.modeling_actvla_vla import Block
+from actvla.policy.actvla_vla.modeling_actvla_vla import Block, TextInputs
 from actvla.policy.camera_vla.configuration_camera_vla import CAMERA_KEYS
 from actvla.policy.camera_vla.processing_camera_vla import CameraFeaturizer
 from actvla.policy.prefix import PrefixPolicy
-from actvla.policy.text import MINILM_DIM
-from actvla.policy.tokenizer import PAD_ID
 from schemas.policy import CameraModelConfig, PolicyConfig
 
 TEXT, STATE, IMAGE, READOUT = range(4)
@@ -57,16 +55,14 @@ class CameraEncoder(nn.Module):
         return torch.cat([self.keypoint_in(keypoints.flatten(1)).unsqueeze(1), patches], 1)
 
 
-class CameraVlaModel(nn.Module):
+class CameraVlaModel(TextInputs):
     packs_text = False  # text slots are computed per row; the CNNs, not the text, are the cost
 
     def __init__(self, m: CameraModelConfig, vocab_size: int):
         super().__init__()
         self.m = m
         d = m.d_model
-        self.word = nn.Embedding(vocab_size, d, padding_idx=PAD_ID) if m.text_encoder == "words" else None
-        self.text_in = nn.Linear(MINILM_DIM, d) if m.text_encoder == "minilm" else None
-        self.text_pos = nn.Parameter(torch.randn(m.max_text_len, d) * 0.02)
+        self.add_text_inputs(m, vocab_size)
         self.kind = nn.Embedding(4, d)
         self.state_in = nn.Linear(m.state_dim, d)
         self.cameras = nn.ModuleList(CameraEncoder(m) for _ in CAMERA_KEYS)
@@ -84,9 +80,8 @@ class CameraVlaModel(nn.Module):
         """(tokens (B, S, d), allowed-attention mask (B, S, S))."""
         text_mask = inputs["text_mask"]
         b, t = text_mask.shape
-        text = self.word(inputs["text"]) if self.word is not None else self.text_in(inputs["text_emb"])
         images = inputs["images"]
-        tokens = [text + self.text_pos + self.kind.weight[TEXT],
+        tokens = [self.text_embeddings(inputs) + self.kind.weight[TEXT],
                   (self.state_in(inputs["proprio"]) + self.kind.weight[STATE]).unsqueeze(1)]
         tokens += [enc(images[:, c]) + self.camera_id[c] + self.kind.weight[IMAGE] for c, enc in enumerate(self.cameras)]
         tokens.append((self.readout + self.kind.weight[READOUT]).expand(b, -1, -1))
