@@ -3,6 +3,10 @@
 Written into a temporary sibling and renamed into place, so a directory that exists is
 complete. Loading checks the config against the code and the weights against the
 recorded sha256 before a policy is built.
+
+`read_record` and `load_policy` also take a LeRobot π0/π0.5 checkpoint: a spec
+`lerobot:/path/to/checkpoint[?device=cuda&dtype=bfloat16...]` or a directory holding a LeRobot
+policy's config.json and no checkpoint.json (actvla.policy.lerobot_vla, docs/lerobot_vla.md).
 """
 from __future__ import annotations
 
@@ -51,7 +55,18 @@ def write_checkpoint(directory: Path, policy: PrefixPolicy, record: CheckpointRe
     return record
 
 
+def _lerobot_spec(directory):
+    from actvla.policy.lerobot_vla.spec import parse_spec
+
+    return parse_spec(directory)
+
+
 def read_record(directory: Path) -> CheckpointRecord:
+    spec = _lerobot_spec(directory)
+    if spec is not None:
+        from actvla.policy.lerobot_vla.spec import lerobot_record
+
+        return lerobot_record(spec)
     path = Path(directory) / RECORD_FILE
     if not path.exists():
         raise FileNotFoundError(f"{path} not found: {directory} is not a complete actvla checkpoint")
@@ -67,6 +82,13 @@ def build_policy(config: PolicyConfig) -> PrefixPolicy:
 
 def load_policy(directory: Path, expect: ModelConfig | CameraModelConfig | None = None) -> PrefixPolicy:
     """Rebuild the policy of a checkpoint; refuses a mismatching config or altered weights."""
+    spec = _lerobot_spec(directory)
+    if spec is not None:
+        if expect is not None:
+            raise ValueError(f"{directory} is a LeRobot checkpoint; it has no actvla model config to compare")
+        from actvla.policy.lerobot_vla.spec import load_lerobot_policy
+
+        return load_lerobot_policy(spec)
     directory = Path(directory)
     config = load_config(directory, expect)
     record = read_record(directory)

@@ -1,0 +1,15 @@
+"""LeRobot's π0 and π0.5 as the policy in the loop (issue 44): `lerobot:/path/to/checkpoint` specs.
+
+- spec.py: the spec resolver and the checkpoint's provenance record (content hash);
+- observations.py: our frames -> the observation LeRobot's LIBERO env gives, and the feature check;
+- policy.py: LeRobotVlaPolicy, the `Policy` protocol with text-latent hooks on PaliGemma's Gemma;
+- tiny.py: tiny randomly initialised checkpoints of the real classes, for offline tests.
+
+Nothing here imports lerobot until a LeRobot checkpoint is loaded. See docs/lerobot_vla.md.
+"""
+from actvla.policy.lerobot_vla.spec import (
+    LeRobotSpec, checkpoint_sha256, is_lerobot_checkpoint, lerobot_record, load_lerobot_policy, parse_spec,
+)
+
+__all__ = ["LeRobotSpec", "checkpoint_sha256", "is_lerobot_checkpoint", "lerobot_record", "load_lerobot_policy",
+           "parse_spec"]

@@ -1,0 +1,269 @@
+"""The `Policy` protocol around LeRobot's π0 / π0.5 (`PreTrainedPolicy.from_pretrained(local dir)`).
+
+Acting. A frame batch (ours: actvla.policy.controller / lockstep / the latents' cached frames)
+becomes the observation LeRobot's LIBERO env would give (actvla.policy.lerobot_vla.observations),
+then goes through the checkpoint's own saved preprocessor (rename, normalise, π0.5's state
+discretisation into the prompt, PaliGemma tokenisation, device) and
+`policy.predict_action_chunk`; the saved postprocessor unnormalises. `chunk_len` is the
+config's `chunk_size`, `n_execute` its `n_action_steps` (what `select_action` plays of each
+chunk). A batch of B frames (several lockstep envs) is one forward.
+
+Where the hooks sit. π0 and π0.5 run the prefix [SigLIP tokens of every camera (empty-camera
+slots included), language tokens] through PaliGemma's Gemma decoder once per query, with
+`use_cache=True`; the denoising steps then run only the action expert over the cached keys
+and values. Capture and steering are `forward_pre_hook`s on the decoder layers
+`policy.model.paligemma_with_expert.paligemma.model.language_model.layers[l]`, whose first
+positional argument is the residual stream entering layer l. Those layers are called as
+modules only in that prefix pass (training's joint pass calls their parts directly and is
+never hooked here), so a steered query computes its text states — and the K/V cache every
+denoising step attends to — from the steered residual stream.
+
+Which positions are the instruction. The language tokens are the last `tokenizer_max_length`
+positions of the prefix (right-padded by the tokenizer, so slot k is the k-th token: <bos>,
+then the prompt). π0's prompt is the instruction plus a newline; π0.5's is
+"Task: <instruction>, State: <8 discretised numbers>;\\nAction: ". The text slots are the
+first `text_len` of those positions (default: all of them, padding included, combined slot by
+slot as actvla.latents describes); `?text_len=N` restricts capture and steering to the first N
+(for π0.5, e.g. to stay before the state tokens). Latents are float32 on the CPU, shape
+(B, n_layers, text_len, d) with d the Gemma width; steering deltas are cast to the model's
+dtype.
+"""
+from __future__ import annotations
+
+from contextlib import contextmanager, nullcontext
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator, Literal, Mapping
+
+import numpy as np
+import torch
+
+from actvla.policy.lerobot_vla.compat import ensure_pi_gemma_compat
+from actvla.policy.lerobot_vla.observations import ENV_KEYS, OBS_STATE, check_features, env_observation
+from actvla.policy.lerobot_vla.tiny import TOKENIZER_DIR, read_tiny, tiny_architecture
+from schemas.policy import CameraModelConfig
+
+SUPPORTED = ("pi05", "pi0")
+DTYPES = ("float32", "bfloat16")
+
+
+class _CaptureDone(Exception):
+    """Raised by the last layer's capture hook: the rest of the forward is not needed."""
+
+
+@dataclass(frozen=True)
+class LeRobotVlaConfig:
+    """What the stages read of a policy's config: `model` is the camera-only observation contract
+    (the env renders both cameras at `image_size`; frames carry no object poses; privileged strategies
+    are refused), with the Gemma's sizes; `lerobot` is the checkpoint's own PreTrainedConfig."""
+
+    model: CameraModelConfig
+    lerobot: object
+
+
+class PromptCheck:
+    """`check(instruction)` raises when the checkpoint's prompt for it would be truncated by the tokenizer."""
+
+    def __init__(self, tokenizer, max_length: int, policy_type: str):
+        self.tokenizer, self.max_length, self.policy_type = tokenizer, max_length, policy_type
+
+    def prompt(self, instruction: str) -> str:
+        if self.policy_type == "pi05":  # the longest state string: eight 3-digit bins
+            cleaned = instruction.strip().replace("_", " ").replace("\n", " ")
+            return f"Task: {cleaned}, State: {' '.join(['255'] * 8)};\nAction: "
+        return instruction if instruction.endswith("\n") else f"{instruction}\n"
+
+    def check(self, instruction: str) -> None:
+        n = len(self.tokenizer(self.prompt(instruction))["input_ids"])
+        if n > self.max_length:
+            raise ValueError(f"the {self.policy_type} prompt of {instruction!r} is {n} tokens, longer than the "
+                             f"checkpoint's tokenizer_max_length={self.max_length}: it would be truncated")
+
+
+class LeRobotVlaPolicy:
+    """π0 / π0.5 from a local LeRobot checkpoint directory, as our `Policy` (actvla.policy.protocol)."""
+
+    def __init__(self, directory: Path, *, device: str = "cpu", dtype: str | None = None,
+                 rename_map: Mapping[str, str] | None = None, tokenizer: str | None = None,
+                 text_len: int | None = None):
+        from lerobot.configs import PreTrainedConfig
+        from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+        from lerobot.processor import RenameObservationsProcessorStep, TokenizerProcessorStep
+
+        ensure_pi_gemma_compat()
+        self.directory = Path(directory)
+        for name in ("config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json"):
+            if not (self.directory / name).exists():
+                raise FileNotFoundError(
+                    f"{self.directory / name} not found: a LeRobot checkpoint directory (…/pretrained_model, as "
+                    "lerobot-train saves it) holds config.json, model.safetensors and the saved pre/post-processors")
+        cfg = PreTrainedConfig.from_pretrained(str(self.directory), local_files_only=True)
+        if cfg.type not in SUPPORTED:
+            hint = (" (SmolVLA's decoder layers are not called as modules, so layer hooks cannot steer it; "
+                    "see docs/lerobot_vla.md)") if cfg.type == "smolvla" else ""
+            raise ValueError(f"{self.directory} is a LeRobot {cfg.type!r} checkpoint; the adapter runs "
+                             f"{', '.join(SUPPORTED)}{hint}")
+        if dtype is not None and dtype not in DTYPES:
+            raise ValueError(f"dtype must be one of {DTYPES}, not {dtype!r}")
+        cfg.device = device
+        if dtype is not None:
+            cfg.dtype = dtype
+        cfg.pretrained_path = str(self.directory)
+        self.policy_type = cfg.type
+
+        overrides: dict = {"device_processor": {"device": device}}
+        if rename_map:
+            overrides["rename_observations_processor"] = {"rename_map": dict(rename_map)}
+        local_tokenizer = self.directory / TOKENIZER_DIR
+        if tokenizer is not None or local_tokenizer.is_dir():
+            overrides["tokenizer_processor"] = {"tokenizer_name": str(tokenizer or local_tokenizer)}
+        self.preprocessor, self.postprocessor = make_pre_post_processors(
+            cfg, pretrained_path=str(self.directory), preprocessor_overrides=overrides)
+        renames = [s for s in self.preprocessor.steps if isinstance(s, RenameObservationsProcessorStep)]
+        self.rename_map = dict(renames[0].rename_map) if renames else {}
+        self.image_size = check_features(cfg.input_features, self.rename_map, cfg.type)
+        tokenizers = [s for s in self.preprocessor.steps if isinstance(s, TokenizerProcessorStep)]
+        if not tokenizers:
+            raise ValueError(f"{self.directory}: the saved preprocessor has no tokenizer step")
+
+        tiny = read_tiny(self.directory)
+        with tiny_architecture(cfg.type, tiny) if tiny is not None else nullcontext():
+            self.lerobot = get_policy_class(cfg.type).from_pretrained(str(self.directory), config=cfg,
+                                                                       local_files_only=True)
+        self._check_weights()
+        self.lerobot.eval()
+
+        self.layers = self.lerobot.model.paligemma_with_expert.paligemma.model.language_model.layers
+        text_cfg = self.lerobot.model.paligemma_with_expert.paligemma.config.text_config
+        self.language_len = int(cfg.tokenizer_max_length)
+        self._text_len = self.language_len if text_len is None else int(text_len)
+        if not 1 <= self._text_len <= self.language_len:
+            raise ValueError(f"text_len={self._text_len} must be in 1..tokenizer_max_length={self.language_len}")
+        self.d_model = int(text_cfg.hidden_size)
+        heads = int(text_cfg.num_attention_heads)
+        self.config = LeRobotVlaConfig(
+            model=CameraModelConfig(
+                d_model=self.d_model, n_layers=len(self.layers), n_heads=heads if self.d_model % heads == 0 else 1,
+                max_text_len=self._text_len, image_size=self.image_size, chunk_len=int(cfg.chunk_size),
+                n_execute=int(cfg.n_action_steps), action_dim=int(cfg.output_features["action"].shape[0]),
+                state_dim=8,
+            ),
+            lerobot=cfg,
+        )
+        from types import SimpleNamespace
+
+        self.featurizer = SimpleNamespace(text=PromptCheck(tokenizers[0].input_tokenizer, self.language_len, cfg.type))
+
+    def _check_weights(self) -> None:
+        """LeRobot's pi0/pi05 `from_pretrained` prints and carries on with random weights when the file does not
+        match the config; load the file once more, strictly, so a mismatch is an error here."""
+        from safetensors.torch import load_file
+
+        state = self.lerobot._fix_pytorch_state_dict_keys(load_file(str(self.directory / "model.safetensors")),
+                                                          self.lerobot.config)
+        state = {k if k.startswith("model.") else f"model.{k}": v for k, v in state.items()}
+        try:
+            self.lerobot.load_state_dict(state, strict=True)
+        except RuntimeError as exc:
+            raise ValueError(f"{self.directory / 'model.safetensors'} does not match its config.json: {exc}") from exc
+
+    # -- the Policy protocol ----------------------------------------------------------
+    @property
+    def n_layers(self) -> int:
+        return len(self.layers)
+
+    @property
+    def text_len(self) -> int:
+        return self._text_len
+
+    @property
+    def chunk_len(self) -> int:
+        return int(self.lerobot.config.chunk_size)
+
+    @property
+    def n_execute(self) -> int:
+        return int(self.lerobot.config.n_action_steps)
+
+    def policy_inputs(self, batch: Mapping) -> dict:
+        """What `predict_action_chunk` is handed for a frame batch: the checkpoint's preprocessor applied to the
+        observation LeRobot's LIBERO env would give (exactly lerobot-eval's input, tests/test_lerobot_vla.py)."""
+        return self.preprocessor(env_observation(batch))
+
+    @torch.no_grad()
+    def predict_chunk(self, batch: Mapping) -> np.ndarray:
+        """Unnormalised (B, chunk_len, 7) actions for a frame batch, one forward for the whole batch."""
+        actions = self.lerobot.predict_action_chunk(self.policy_inputs(batch))
+        return self.postprocessor(actions).float().numpy()
+
+    def _slots(self, x: torch.Tensor) -> slice:
+        start = x.shape[1] - self.language_len
+        if start < 0:
+            raise RuntimeError(f"a decoder layer saw {x.shape[1]} positions, fewer than the {self.language_len} "
+                               "language tokens: not the prefix pass")
+        return slice(start, start + self._text_len)
+
+    @torch.no_grad()
+    def capture_text_latents(self, batch: Mapping) -> torch.Tensor:
+        """(B, n_layers, text_len, d) float32: the residual stream entering each decoder layer at the text slots,
+        from the prefix pass (the forward stops after the last layer's input is taken)."""
+        captured: list[torch.Tensor] = []
+        n = self.n_layers
+
+        def grab(_module, args):
+            x = args[0]
+            captured.append(x[:, self._slots(x)].detach().float().cpu().clone())
+            if len(captured) == n:
+                raise _CaptureDone
+
+        inputs = self.policy_inputs(batch)
+        handles = [layer.register_forward_pre_hook(grab) for layer in self.layers]
+        try:
+            self.lerobot.predict_action_chunk(inputs)
+        except _CaptureDone:
+            pass
+        finally:
+            for h in handles:
+                h.remove()
+        if len(captured) != n:
+            raise RuntimeError(f"captured {len(captured)} of {n} decoder layers: the prefix pass did not run them")
+        return torch.stack(captured, 1)
+
+    @contextmanager
+    def steer(self, deltas_per_layer: Mapping[int, torch.Tensor],
+              mode: Literal["add", "replace"] = "add") -> Iterator[None]:
+        """Within the block, the prefix pass gets h_l[text] += delta_l ('add') or := delta_l ('replace') at the
+        input of decoder layer l; keys 0..n_layers-1, values broadcast to (B, text_len, d), e.g. (text_len, d)."""
+        if mode not in ("add", "replace"):
+            raise ValueError(f"steering mode must be 'add' or 'replace', not {mode!r}")
+        bad = [k for k in deltas_per_layer if not 0 <= int(k) < self.n_layers]
+        if bad:
+            raise ValueError(f"steering layers {bad} out of range: the model has layers 0..{self.n_layers - 1}")
+
+        def hook_for(delta: torch.Tensor):
+            delta = torch.as_tensor(delta, dtype=torch.float32)
+            if delta.shape[-2:] != (self._text_len, self.d_model):
+                raise ValueError(f"steering delta has shape {tuple(delta.shape)}; expected "
+                                 f"(..., {self._text_len}, {self.d_model})")
+            cast: dict = {}
+
+            def hook(_module, args):
+                x = args[0].clone()
+                key = (x.device, x.dtype)
+                if key not in cast:
+                    cast[key] = delta.to(device=x.device, dtype=x.dtype)
+                d, slots = cast[key], self._slots(x)
+                x[:, slots] = x[:, slots] + d if mode == "add" else d.expand_as(x[:, slots])
+                return (x, *args[1:])
+
+            return hook
+
+        hooks = [(self.layers[int(k)], hook_for(v)) for k, v in deltas_per_layer.items()]
+        handles = [layer.register_forward_pre_hook(h) for layer, h in hooks]
+        try:
+            yield
+        finally:
+            for h in handles:
+                h.remove()
+
+
+__all__ = ["LeRobotVlaPolicy", "LeRobotVlaConfig", "SUPPORTED", "ENV_KEYS", "OBS_STATE"]
