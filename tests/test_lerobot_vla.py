@@ -248,3 +248,43 @@ def test_the_adapter_hands_the_policy_exactly_what_lerobots_libero_env_would(che
         assert image.shape == (1, 3, size, size) and not torch.equal(image, image.flip(2, 3))  # the flip is seen
     finally:
         env.close()
+
+
+def test_a_lerobot_spec_runs_the_latents_and_a_steered_synthesis_on_a_composed_task(checkpoints, tmp_path):
+    """Real LIBERO: camera originals at the checkpoint's image size, the π0.5 checkpoint's latents of both base
+    tasks through `extract_latents`, tli-steered attempts of the composed task through `synthesize` (2 lockstep
+    envs, one batched forward per query); privileged strategies are refused for it."""
+    from actvla.latents import extract_latents
+    from actvla.manifest.db import open_manifest
+    from actvla.originals import run_originals
+    from actvla.synthesis import synthesize
+    from schemas.compose import TaskRef
+    from schemas.config import OriginalsConfig
+    from schemas.recording import RecordingConfig
+    from schemas.steering import RelabelParams, TliParams
+    from schemas.synthesis import LatentConfig, SynthesisConfig
+    from test_synthesis import add_composition
+
+    ws = tmp_path / "ws"
+    os.environ.setdefault("HF_DATASETS_CACHE", str(tmp_path / ".hf-cache"))
+    spec = f"lerobot:{checkpoints['pi05']}?text_len=16"
+    cameras = RecordingConfig(image_size=64)
+    run_originals(OriginalsConfig(workspace=ws, suite="libero_goal", tasks=(TASK_A, TASK_B), episodes=1,
+                                  recording=cameras), progress=False)
+    refs = [TaskRef(suite="libero_goal", instruction=t) for t in (TASK_A, TASK_B)]
+    latents = extract_latents(ws, Path(spec), refs, LatentConfig(frames_per_episode=4))
+    record = read_record(spec)
+    assert [(x.n_layers, x.text_len, x.d_model, x.checkpoint_sha256) for x in latents] == [(3, 16, 64, record.sha256)] * 2
+    add_composition(ws, "lerobot_ood", lam=4)
+    cfg = SynthesisConfig(strategies=(TliParams(lam=4),), max_attempts=2, step_budget=6, target_per_composition=1,
+                          workers=1, envs_per_worker=2, recording=cameras)
+    report = synthesize(ws, Path(spec), ["lerobot_ood"], cfg, progress=False)
+    (outcome,) = report.compositions
+    assert report.checkpoint_sha256 == record.sha256 and outcome.attempts == 2
+    with open_manifest(ws, read_only=True) as manifest:
+        rows = manifest.fetchall("""SELECT s.steering, e.verdict FROM synthetic_episodes s JOIN episodes e
+                                    USING (episode_uid)""")
+    assert rows == [("policy:add:scale=1:layers=1..", "over_budget")] * 2
+    with pytest.raises(ValueError, match="relabel rewrites object poses or identities"):
+        synthesize(ws, Path(spec), ["lerobot_ood"], cfg.model_copy(update={"strategies": (RelabelParams(),)}),
+                   progress=False)
