@@ -4,6 +4,7 @@
                                                 -> inference-steered (b), (b') on the OOD suites
                                                 -> [latents -> synthesize -> retrain] x iterations -> evaluate (c)
                                                 -> the same chain with text-latent steering only -> evaluate (c-tli)
+                                                -> [teach -> train on originals + camera replays] -> evaluate (c')
               -> results.json, headline.md, headline.png (`<workspace>/headline/`) and Prefect artifacts
 
 Arms are scored on held-out scenes only (actvla.evaluation.scenes refuses anything else). Every stage is
@@ -28,6 +29,7 @@ from schemas.headline import PRESETS, HeadlineConfig
 from schemas.pipeline import ComposeConfig
 from tasks.headline import (
     arm_evaluation, inference_steerings, original_checkpoint, results_files, subsets, synthetic_chain,
+    teacher_checkpoint,
 )
 
 
@@ -58,6 +60,11 @@ def act_headline(config: HeadlineConfig = HeadlineConfig(), command: str = "") -
             c = final_checkpoint(chains[seed][arm])
             if c is not None:
                 arms[seed][arm] = [arm_evaluation(cfg, c, in_dist, cfg.evaluation), arm_evaluation(cfg, c, ood, cfg.evaluation)]
+            results_files(cfg, arms, chains, command)
+        teacher = teacher_checkpoint(cfg, seed, ood)
+        if teacher is not None:
+            arms[seed]["synthetic_teacher"] = [arm_evaluation(cfg, teacher, in_dist, cfg.evaluation),
+                                               arm_evaluation(cfg, teacher, ood, cfg.evaluation)]
             results_files(cfg, arms, chains, command)
     results = results_files(cfg, arms, chains, command)
     create_markdown_artifact(key="act-headline", markdown=headline_markdown(results), description=f"preset {cfg.preset}")

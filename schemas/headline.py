@@ -17,7 +17,7 @@ from schemas.config import OriginalsConfig
 from schemas.evaluation import EvalPreset
 from schemas.pipeline import DEMO_COMPOSITION, DEMO_TASKS, NO_CAMERAS, layered
 from schemas.policy import PRESETS as TRAIN_PRESETS
-from schemas.policy import TrainPreset, with_overrides
+from schemas.policy import CameraModelConfig, TrainPreset, with_overrides
 from schemas.synthesis import SynthesisConfig
 
 HeadlinePresetName = Literal["smoke", "paper", "camera"]
@@ -130,6 +130,11 @@ class HeadlineConfig(BaseModel):
     iterations: int = Field(1, ge=1, description="synthesis passes of each chain (actvla iterate)")
     evaluation: EvalPreset = Field(description="arms (a), (c), (c-tli): seeds × episodes per task")
     inference_evaluation: EvalPreset = Field(description="arms (b), (b'): steered at inference, on the OOD suites")
+    teacher_from: Path | None = Field(
+        None, description="arm (c'): a workspace whose state-reading policy accepted synthetic episodes of the OOD "
+        "suites (e.g. a `paper` headline run's); they are replayed with both cameras (actvla teach) and the camera "
+        "recipe retrained on the originals + those replays, at most parity per composed task. A teacher, not the "
+        "method's self-steering: reported as its own arm, synthetic_teacher. None = no arm (c')")
     workers: int = Field(2, ge=1, description="evaluation processes")
     threads: int = Field(1, ge=1, description="torch threads of every training")
 
@@ -140,7 +145,10 @@ class HeadlineConfig(BaseModel):
 
     @model_validator(mode="after")
     def _checked(self) -> "HeadlineConfig":
-        self.train_preset  # a bad recipe or override fails here, before anything runs
+        recipe = self.train_preset  # a bad recipe or override fails here, before anything runs
+        if self.teacher_from is not None and not isinstance(recipe.model, CameraModelConfig):
+            raise ValueError(f"teacher_from trains a camera-only policy on camera replays; the recipe {self.recipe!r} "
+                             "is the state-reading model: use a camera recipe (recipe: camera) or drop teacher_from")
         other = [s.name for s in self.tli_synthesis.strategies if not s.uses_latents] if self.tli_synthesis else []
         if other:
             raise ValueError(f"tli_synthesis steers text latents only (strategies tli, replace), not {', '.join(other)}")

@@ -39,6 +39,11 @@ def synthetic_chain(cfg: HeadlineConfig, start: CheckpointRecord, synthesis: Syn
     return run.synthetic_chain(cfg, start, synthesis, ood)
 
 
+@task(name="teacher-checkpoint")
+def teacher_checkpoint(cfg: HeadlineConfig, seed: int, ood: dict[str, list[str]]) -> CheckpointRecord | None:
+    return run.teacher_arm(cfg, seed, ood)
+
+
 @task(name="headline-results")
 def results_files(cfg: HeadlineConfig, arms: dict, chains: dict, command: str) -> dict:
     """results.json, headline.md, headline.png under `<workspace>/headline/`, with the manifest's scene overlap."""

@@ -197,3 +197,24 @@ def test_the_held_out_check_covers_teacher_episodes(source, target, tmp_path):
         assert check_held_out(m, ws, record, [(clean, list(clean.tasks))], get_eval_preset("smoke")) == 0
     (row,) = [o for o in audit(ws).scene_overlap if o.suite == "heldout_ood"]
     assert (row.overlapping_episodes, row.by_origin) == (1, {"teacher": 1})
+
+
+def test_the_headline_teacher_arm_trains_the_camera_recipe_on_originals_plus_replays_within_parity(source, target,
+                                                                                                    tmp_path):
+    """Arm (c') of act-headline: teach (a no-op here: every source episode was met) -> train the camera recipe on the
+    base originals + the teacher's replays of the evaluated composed task, at most parity of them per task."""
+    from actvla.headline.run import teacher_arm, teacher_within_parity
+    from schemas.headline import HeadlineConfig
+
+    ws = Path(shutil.copytree(target["ws"], tmp_path / "ws"))
+    ood = {OOD: [OOD_TASK]}
+    assert teacher_within_parity(ws, ood) == {ws / "datasets" / OOD / "teacher": [0]}
+    assert teacher_within_parity(ws, {OOD: ["put the wine bottle on the stove"]}) == {}  # no replay of it
+    cfg = HeadlineConfig(preset="camera", workspace=ws, recipe="camera-smoke", teacher_from=source["ws"],
+                         base_suites=("libero_goal",), ood_suites=(OOD,), ood_tasks=(OOD_TASK,), training_seeds=(0,))
+    record = teacher_arm(cfg, 0, ood)
+    assert [(Path(d.root).relative_to(ws).as_posix(), d.episodes) for d in record.datasets] == [
+        ("datasets/libero_goal/scripted", (0, 1)), (f"datasets/{OOD}/teacher", (0,))]
+    assert teacher_arm(cfg.model_copy(update={"teacher_from": None}), 0, ood) is None
+    with pytest.raises(ValueError, match="teacher_from trains a camera-only policy"):
+        HeadlineConfig(preset="paper", teacher_from=source["ws"])

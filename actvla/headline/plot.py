@@ -25,6 +25,7 @@ ARM_LABELS = {
     "inference_relabel": "(b') + relabel steering at inference",
     "synthetic": "(c) original + synthetic",
     "synthetic_tli": "(c-tli) original + text-latent-steered synthetic",
+    "synthetic_teacher": "(c') original + teacher demos (state policy's, replayed with cameras)",
 }
 
 

@@ -16,6 +16,7 @@ from actvla.headline.plot import plot
 from actvla.steering import strategy_of
 from schemas.evaluation import EvaluationReport
 from schemas.headline import HeadlineConfig
+from schemas.policy import CameraModelConfig
 from schemas.steering import TliParams
 from schemas.synthesis import IterationsReport
 
@@ -23,6 +24,10 @@ INFERENCE_ARMS = ("inference_tli", "inference_strategy")
 # what each arm's policy reads (this policy reads object poses and identities, observation.objects); a
 # strategy's own line is `reads` of its class (actvla.steering)
 POLICY_READS = "reads every object's simulator pose and identity (observation.objects): privileged state"
+CAMERA_POLICY_READS = ("reads the two cameras, observation.state and the instruction only "
+                       "(actvla.policy.camera_vla OBSERVATION_KEYS): no privileged state")
+TEACHER_READS = ("a teacher, not self-steering: the state-reading policy's accepted rollouts (privileged inputs, any "
+                 "strategy) replayed with both cameras; the trained policy reads none of that state")
 
 
 def suite_scores(*reports: EvaluationReport) -> dict[str, float]:
@@ -101,8 +106,9 @@ def headline_results(
         "spread": spread,
         "episodes_per_task": {a: p.seeds * p.episodes for a, p in episodes.items()},
         "scene_overlap": scene_overlap,
-        "privileged": {"policy": POLICY_READS, "synthetic": strategy, "synthetic_tli": tli, "inference_tli": tli,
-                       "inference_strategy": strategy},
+        "privileged": {"policy": CAMERA_POLICY_READS if isinstance(cfg.train_preset.model, CameraModelConfig)
+                       else POLICY_READS, "synthetic": strategy, "synthetic_tli": tli, "inference_tli": tli,
+                       "inference_strategy": strategy, "synthetic_teacher": TEACHER_READS},
         "per_task": {a: per_task(*(r for by_arm in arms.values() for r in by_arm.get(a, []))) for a in names},
         "chains": {str(seed): {arm: chain_summary(c) for arm, c in by_arm.items()} for seed, by_arm in chains.items()},
         # the first seed's arm (c) chain, as the plot reads it

@@ -5,19 +5,24 @@ checkpoint, latent, synthetic episode and evaluation the manifest already holds.
 """
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 from actvla.evaluation import evaluate
 from actvla.latents import composition_base_tasks, extract_latents, latents_dir
 from actvla.policy.checkpoint import read_record
-from actvla.policy.train import train
+from actvla.manifest.db import open_manifest
+from actvla.policy.train import PARITY_LIMIT, train
 from actvla.sim.suites import load_suite, write_subset
 from actvla.synthesis.iterate import synthesize_iterations
+from actvla.synthesis.plan import base_suite_of
+from actvla.teacher import teach
 from actvla.workspace import dataset_root
 from schemas.config import OriginalsConfig
 from schemas.evaluation import EvalPreset, EvaluationReport, SteeringSpec
 from schemas.headline import HeadlineConfig
 from schemas.policy import CheckpointRecord
+from schemas.recording import RecordingConfig
 from schemas.steering import TliParams
 from schemas.synthesis import IterationsReport, SynthesisConfig
 
@@ -106,3 +111,43 @@ def final_checkpoint(chain: IterationsReport) -> CheckpointRecord | None:
     if chain.iterations[0].retrained is None:
         return None
     return read_record(Path(chain.final_checkpoint))
+
+
+def teacher_arm(cfg: HeadlineConfig, seed: int, ood: dict[str, list[str]]) -> CheckpointRecord | None:
+    """Arm (c'): the recipe on the originals + the camera replays of `cfg.teacher_from`'s accepted synthetic
+    episodes of the evaluated composed tasks (actvla.teacher), at most parity per composed task; None without
+    a teacher or without a replay."""
+    if cfg.teacher_from is None:
+        return None
+    recording = RecordingConfig(image_size=cfg.train_preset.model.image_size)
+    teach(cfg.workspace, cfg.teacher_from, list(ood), recording, progress=False)  # a rerun replays nothing twice
+    episodes = teacher_within_parity(cfg.workspace, ood)
+    if not episodes:
+        return None
+    return train(cfg.workspace, [*training_roots(cfg), *episodes], cfg.train_preset, seed, progress=False,
+                 num_threads=cfg.threads, episodes=episodes)
+
+
+def teacher_within_parity(workspace: Path, ood: dict[str, list[str]]) -> dict[Path, list[int]]:
+    """{teacher dataset: its first episodes of each evaluated composed task, at most PARITY_LIMIT × the base
+    suite's originals per task}: what the parity guard admits, taken in recording order."""
+    out = {}
+    with open_manifest(workspace, read_only=True) as manifest:
+        for suite, tasks in ood.items():
+            base = base_suite_of(manifest, suite)
+            found = manifest.fetchone(
+                "SELECT count(*), count(DISTINCT task) FROM episodes WHERE verdict = 'accepted' AND suite = ? "
+                "AND origin IN ('scripted', 'ingested')", [base])
+            if not base or not found[0]:
+                continue
+            cap = math.floor(PARITY_LIMIT * found[0] / found[1])
+            rows = manifest.fetchall(
+                """SELECT task, dataset_episode_index FROM episodes WHERE origin = 'teacher' AND verdict = 'accepted'
+                   AND suite = ? AND list_contains(?, task) ORDER BY task, dataset_episode_index""", [suite, tasks])
+            taken: dict[str, list[int]] = {}
+            for task, index in rows:
+                if len(taken.setdefault(task, [])) < cap:
+                    taken[task].append(int(index))
+            if taken:
+                out[dataset_root(workspace, suite, "teacher")] = sorted(i for t in taken.values() for i in t)
+    return out
