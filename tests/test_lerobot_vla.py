@@ -288,3 +288,12 @@ def test_a_lerobot_spec_runs_the_latents_and_a_steered_synthesis_on_a_composed_t
     with pytest.raises(ValueError, match="relabel rewrites object poses or identities"):
         synthesize(ws, Path(spec), ["lerobot_ood"], cfg.model_copy(update={"strategies": (RelabelParams(),)}),
                    progress=False)
+
+
+def test_rollouts_of_a_lerobot_checkpoint_render_both_cameras_at_its_size_with_the_stock_renderer(policies):
+    """It was trained on LIBERO's own renders; the fast profile's look differs (docs/benchmarks.md)."""
+    from actvla.policy.controller import env_options
+
+    for policy in policies.values():
+        assert env_options(policy) == {"render": True, "image_size": policy.config.model.image_size,
+                                       "render_profile": "stock"}

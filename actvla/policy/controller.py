@@ -24,10 +24,13 @@ def model_config_of(policy):
 
 
 def env_options(policy) -> dict:
-    """LiberoEnv keywords the policy needs: both cameras rendered at its image size when it reads images
-    (rollouts of a state-reading policy run blind)."""
+    """LiberoEnv keywords the policy needs: both cameras rendered at its image size, in its render profile
+    (`render_profile`: 'fast' unless it says otherwise), when it reads images; rollouts of a state-reading
+    policy run blind."""
     m = model_config_of(policy)
-    return {"render": True, "image_size": m.image_size} if m is not None and m.observation == "image" else {}
+    if m is None or m.observation != "image":
+        return {}
+    return {"render": True, "image_size": m.image_size, "render_profile": getattr(policy, "render_profile", "fast")}
 
 
 def reads_previous_state(policy) -> bool:

@@ -83,6 +83,8 @@ class PromptCheck:
 class LeRobotVlaPolicy:
     """π0 / π0.5 from a local LeRobot checkpoint directory, as our `Policy` (actvla.policy.protocol)."""
 
+    render_profile = "stock"  # trained on LIBERO's own renders: the fast profile's look differs (MAE 4.8/255)
+
     def __init__(self, directory: Path, *, device: str = "cpu", dtype: str | None = None,
                  rename_map: Mapping[str, str] | None = None, tokenizer: str | None = None,
                  text_len: int | None = None):
