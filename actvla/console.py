@@ -62,11 +62,14 @@ class ConsoleFilter(logging.Filter):
         super().__init__()
         self.verbose = verbose
         self.diverted = 0
+        self._last: logging.LogRecord | None = None
 
     def filter(self, record: logging.LogRecord) -> bool:
         if self.verbose or _shown(record):
             return True
-        self.diverted += 1
+        if record is not self._last:  # several console handlers see one record in turn: count it once
+            self.diverted += 1
+            self._last = record
         return False
 
 
@@ -119,11 +122,16 @@ class LogFile(logging.FileHandler):
         return stream
 
 
-def _console_handlers(root: logging.Logger) -> list[logging.Handler]:
-    """The root's handlers that write to the terminal (Prefect's console handler, a basicConfig one)."""
+def _stream_handlers(root: logging.Logger) -> tuple[list[logging.Handler], bool]:
+    """(the root's console handlers, whether one of them writes to this process's terminal now). A console
+    handler writes to the terminal (a basicConfig one), or is Prefect's: that one may have been made before
+    sys.stderr was redirected and hold the earlier stream, and is the console all the same (matched by name:
+    this library does not import Prefect)."""
     terminals = {id(s) for s in (sys.stderr, sys.stdout, sys.__stderr__, sys.__stdout__)}
-    return [h for h in root.handlers if isinstance(h, logging.StreamHandler) and not isinstance(h, logging.FileHandler)
-            and id(getattr(h, "stream", None)) in terminals]
+    on = [h for h in root.handlers if isinstance(h, logging.StreamHandler) and not isinstance(h, logging.FileHandler)
+          and id(getattr(h, "stream", None)) in terminals]
+    prefect = [h for h in root.handlers if type(h).__name__ == "PrefectConsoleHandler" and h not in on]
+    return [*on, *prefect], bool(on)
 
 
 @contextmanager
@@ -137,11 +145,11 @@ def console(workspace: Path, command: str, verbose: bool = False) -> Iterator[Co
     header = f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join([Path(sys.argv[0]).name, *sys.argv[1:]])}"
     file_handler = LogFile(path, header)
     keep = ConsoleFilter(verbose)
-    terminals = _console_handlers(root)
+    terminals, on_terminal = _stream_handlers(root)
     own = None
-    if not terminals:
+    if not on_terminal:
         own = _Console()
-        terminals = [own]
+        terminals = [*terminals, own]
         root.addHandler(own)
     for h in terminals:
         h.addFilter(keep)
@@ -189,10 +197,10 @@ def from_environment() -> None:
     _state["worker"] = path
     keep = ConsoleFilter(os.environ.get(VERBOSE_ENV) == "1")
     root = logging.getLogger()
-    terminals = _console_handlers(root)  # Prefect's, in a task runner's process
-    if not terminals:
-        terminals = [_Console()]
-        root.addHandler(terminals[0])
+    terminals, on_terminal = _stream_handlers(root)  # Prefect's, in a task runner's process
+    if not on_terminal:
+        terminals.append(_Console())
+        root.addHandler(terminals[-1])
     for h in terminals:
         h.addFilter(keep)
     root.addHandler(LogFile(Path(path), ""))

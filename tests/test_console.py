@@ -136,3 +136,25 @@ def test_a_failed_command_on_a_new_workspace_leaves_no_workspace(tmp_path, monke
     ws = tmp_path / "new"
     assert cli.main(["--workspace", str(ws), "audit"]) == 2
     assert not ws.exists()
+
+
+def test_prefects_console_handler_made_before_stderr_was_redirected_gets_the_consoles_view(tmp_path, capfd):
+    """Prefect's console handler holds the stream sys.stderr was when Prefect set up its logging (in a test run: an
+    earlier test's capture); it is the console all the same, and the summary still reaches this stderr."""
+    import io
+
+    from prefect.logging.handlers import PrefectConsoleHandler
+
+    earlier = io.StringIO()
+    handler = PrefectConsoleHandler(stream=earlier)
+    root = logging.getLogger()
+    root.addHandler(handler)
+    try:
+        with con.console(tmp_path, "stage"):
+            _noisy_module().announce()
+            logging.getLogger("prefect.task_runs").info("compose: %d valid", 3)
+    finally:
+        root.removeHandler(handler)
+    _, err = capfd.readouterr()
+    assert "Applying task order" not in earlier.getvalue() + err
+    assert "compose: 3 valid" in err and LIBERO_INFO in _log(tmp_path, "stage")

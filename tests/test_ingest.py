@@ -230,8 +230,9 @@ def test_ingest_says_which_policies_can_train_on_the_dataset(tmp_path, capsys):
     src = write_public_style_dataset(tmp_path / "download", dtype="image", lengths=(2,))
     assert main(["--workspace", str(tmp_path / "ws"), "ingest", "--from", str(src), "--repo-id", "someone/demos",
                  "--suite", "libero_goal"]) == 0
-    out = capsys.readouterr().out
-    assert "no policy of actvla can train on this dataset yet" in out and "observation.objects" in out
+    out = capsys.readouterr().out  # cameras + state, no object poses: the camera-only model trains on it, no other
+    assert "trainable with the training presets camera, camera-smoke" in out
+    assert "not: smoke, default, paper need observation.objects" in out
 
     with_objects = write_public_style_dataset(tmp_path / "objects", dtype="image", lengths=(2,), objects=True)
     result = ingest_lerobot_dataset(with_objects, "someone/with-objects", tmp_path / "ws2", "libero_goal")

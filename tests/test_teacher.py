@@ -212,8 +212,8 @@ def test_the_headline_teacher_arm_trains_the_camera_recipe_on_originals_plus_rep
     assert teacher_within_parity(ws, {OOD: ["put the wine bottle on the stove"]}) == {}  # no replay of it
     cfg = HeadlineConfig(preset="camera", workspace=ws, recipe="camera-smoke", teacher_from=source["ws"],
                          base_suites=("libero_goal",), ood_suites=(OOD,), ood_tasks=(OOD_TASK,), training_seeds=(0,))
-    record = teacher_arm(cfg, 0, ood)
-    assert [(Path(d.root).relative_to(ws).as_posix(), d.episodes) for d in record.datasets] == [
+    record = teacher_arm(cfg, 0, ood)  # may be the copied workspace's checkpoint of the same data, by its id
+    assert [("/".join(Path(d.root).parts[-3:]), d.episodes) for d in record.datasets] == [
         ("datasets/libero_goal/scripted", (0, 1)), (f"datasets/{OOD}/teacher", (0,))]
     assert teacher_arm(cfg.model_copy(update={"teacher_from": None}), 0, ood) is None
     with pytest.raises(ValueError, match="teacher_from trains a camera-only policy"):
