@@ -123,15 +123,13 @@ class LogFile(logging.FileHandler):
 
 
 def _stream_handlers(root: logging.Logger) -> tuple[list[logging.Handler], bool]:
-    """(the root's console handlers, whether one of them writes to this process's terminal now). A console
-    handler writes to the terminal (a basicConfig one), or is Prefect's: that one may have been made before
-    sys.stderr was redirected and hold the earlier stream, and is the console all the same (matched by name:
-    this library does not import Prefect)."""
+    """(the root's handlers that write to a stream rather than a file — Prefect's console handler, a basicConfig
+    one —, whether one of them writes to this process's terminal now). All of them get the console's view: a
+    handler made before sys.stderr was redirected (Prefect sets its logging up once, at import) holds the
+    earlier stream and is a console all the same."""
     terminals = {id(s) for s in (sys.stderr, sys.stdout, sys.__stderr__, sys.__stdout__)}
-    on = [h for h in root.handlers if isinstance(h, logging.StreamHandler) and not isinstance(h, logging.FileHandler)
-          and id(getattr(h, "stream", None)) in terminals]
-    prefect = [h for h in root.handlers if type(h).__name__ == "PrefectConsoleHandler" and h not in on]
-    return [*on, *prefect], bool(on)
+    streams = [h for h in root.handlers if isinstance(h, logging.StreamHandler) and not isinstance(h, logging.FileHandler)]
+    return streams, any(id(getattr(h, "stream", None)) in terminals for h in streams)
 
 
 @contextmanager

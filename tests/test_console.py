@@ -54,7 +54,7 @@ def test_library_noise_goes_to_the_log_file_and_real_warnings_to_the_console(tmp
     for line in (LIBERO_INFO, "No artists with labels", "Finished in state Completed()", "compose: 3 valid",
                  "rolling back unfinished episodes"):
         assert line in log
-    assert kept.diverted == 3
+    assert kept.diverted >= 3  # the three noise records (a process where Prefect set up its logging adds its own)
     assert "library log lines in" in err  # where to look
     assert not con.progress_bars() and con.LOG_FILE_ENV not in os.environ  # undone
 
