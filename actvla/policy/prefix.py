@@ -9,11 +9,13 @@ batch -> model inputs, and actions back) and `model` (with `.blocks`, `packs_tex
 """
 from __future__ import annotations
 
-from contextlib import contextmanager
-from typing import Iterator, Literal, Mapping
+from contextlib import AbstractContextManager
+from typing import Literal, Mapping
 
 import numpy as np
 import torch
+
+from actvla.policy.hooks import pre_hooks, steering_hooks
 
 
 class PrefixPolicy:
@@ -51,49 +53,18 @@ class PrefixPolicy:
             captured.append(args[0][:, :t].detach().clone())
 
         inputs = self.featurizer(batch)
-        handles = [blk.register_forward_pre_hook(grab) for blk in self.model.blocks]
-        try:
+        with pre_hooks((blk, grab) for blk in self.model.blocks):
             self.model(inputs)
-        finally:
-            for h in handles:
-                h.remove()
         latents = torch.stack(captured, 1)  # packed text: one row per distinct instruction
         return latents[self.model.text_rows(inputs)[1]] if self.model.packs_text else latents
 
-    @contextmanager
     def steer(
         self, deltas_per_layer: Mapping[int, torch.Tensor], mode: Literal["add", "replace"] = "add"
-    ) -> Iterator[None]:
+    ) -> AbstractContextManager[None]:
         """Within the block, forward passes get h_l[text] += delta_l ('add') or := delta_l ('replace').
 
         Keys are block indices 0..n_layers-1; values broadcast to (B, text_len, d), e.g. (text_len, d).
         """
-        if mode not in ("add", "replace"):
-            raise ValueError(f"steering mode must be 'add' or 'replace', not {mode!r}")
-        bad = [k for k in deltas_per_layer if not 0 <= int(k) < self.n_layers]
-        if bad:
-            raise ValueError(f"steering layers {bad} out of range: the model has blocks 0..{self.n_layers - 1}")
         t = self.text_len
-
-        def hook_for(delta: torch.Tensor):
-            delta = torch.as_tensor(delta, dtype=torch.float32)
-            if delta.shape[-2:] != (t, self.config.model.d_model):
-                raise ValueError(
-                    f"steering delta has shape {tuple(delta.shape)}; expected (..., {t}, {self.config.model.d_model})"
-                )
-
-            def hook(_module, args):
-                x = args[0].clone()
-                x[:, :t] = x[:, :t] + delta if mode == "add" else delta.expand_as(x[:, :t])
-                return (x, *args[1:])
-
-            return hook
-
-        hooks = [(self.model.blocks[int(k)], hook_for(v)) for k, v in deltas_per_layer.items()]
-        handles = [blk.register_forward_pre_hook(h) for blk, h in hooks]
-        try:
-            yield
-        finally:
-            for h in handles:
-                h.remove()
-
+        return pre_hooks(steering_hooks(self.model.blocks, deltas_per_layer, mode, slots=lambda _x: slice(0, t),
+                                        text_len=t, width=self.config.model.d_model))

@@ -30,14 +30,15 @@ dtype.
 """
 from __future__ import annotations
 
-from contextlib import contextmanager, nullcontext
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Literal, Mapping
+from typing import Literal, Mapping
 
 import numpy as np
 import torch
 
+from actvla.policy.hooks import pre_hooks, steering_hooks
 from actvla.policy.lerobot_vla.compat import ensure_pi_gemma_compat
 from actvla.policy.lerobot_vla.observations import ENV_KEYS, OBS_STATE, check_features, env_observation
 from actvla.policy.lerobot_vla.tiny import TOKENIZER_DIR, read_tiny, tiny_architecture
@@ -218,54 +219,21 @@ class LeRobotVlaPolicy:
                 raise _CaptureDone
 
         inputs = self.policy_inputs(batch)
-        handles = [layer.register_forward_pre_hook(grab) for layer in self.layers]
-        try:
-            self.lerobot.predict_action_chunk(inputs)
-        except _CaptureDone:
-            pass
-        finally:
-            for h in handles:
-                h.remove()
+        with pre_hooks((layer, grab) for layer in self.layers):
+            try:
+                self.lerobot.predict_action_chunk(inputs)
+            except _CaptureDone:
+                pass
         if len(captured) != n:
             raise RuntimeError(f"captured {len(captured)} of {n} decoder layers: the prefix pass did not run them")
         return torch.stack(captured, 1)
 
-    @contextmanager
     def steer(self, deltas_per_layer: Mapping[int, torch.Tensor],
-              mode: Literal["add", "replace"] = "add") -> Iterator[None]:
+              mode: Literal["add", "replace"] = "add") -> AbstractContextManager[None]:
         """Within the block, the prefix pass gets h_l[text] += delta_l ('add') or := delta_l ('replace') at the
         input of decoder layer l; keys 0..n_layers-1, values broadcast to (B, text_len, d), e.g. (text_len, d)."""
-        if mode not in ("add", "replace"):
-            raise ValueError(f"steering mode must be 'add' or 'replace', not {mode!r}")
-        bad = [k for k in deltas_per_layer if not 0 <= int(k) < self.n_layers]
-        if bad:
-            raise ValueError(f"steering layers {bad} out of range: the model has layers 0..{self.n_layers - 1}")
-
-        def hook_for(delta: torch.Tensor):
-            delta = torch.as_tensor(delta, dtype=torch.float32)
-            if delta.shape[-2:] != (self._text_len, self.d_model):
-                raise ValueError(f"steering delta has shape {tuple(delta.shape)}; expected "
-                                 f"(..., {self._text_len}, {self.d_model})")
-            cast: dict = {}
-
-            def hook(_module, args):
-                x = args[0].clone()
-                key = (x.device, x.dtype)
-                if key not in cast:
-                    cast[key] = delta.to(device=x.device, dtype=x.dtype)
-                d, slots = cast[key], self._slots(x)
-                x[:, slots] = x[:, slots] + d if mode == "add" else d.expand_as(x[:, slots])
-                return (x, *args[1:])
-
-            return hook
-
-        hooks = [(self.layers[int(k)], hook_for(v)) for k, v in deltas_per_layer.items()]
-        handles = [layer.register_forward_pre_hook(h) for layer, h in hooks]
-        try:
-            yield
-        finally:
-            for h in handles:
-                h.remove()
+        return pre_hooks(steering_hooks(self.layers, deltas_per_layer, mode, slots=self._slots,
+                                        text_len=self._text_len, width=self.d_model))
 
 
 __all__ = ["LeRobotVlaPolicy", "LeRobotVlaConfig", "SUPPORTED", "ENV_KEYS", "OBS_STATE"]
