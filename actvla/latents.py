@@ -34,7 +34,6 @@ from actvla.policy.data import CameraFrames, DatasetFrames, load_camera_frames, 
 from actvla.policy.steering import mean_text_latents
 from actvla.workspace import dataset_root, frames_cache_dir
 from schemas.compose import TaskRef
-from schemas.policy import CameraModelConfig
 from schemas.synthesis import LatentConfig, LatentRecord
 
 TENSOR = "latents"
@@ -54,8 +53,7 @@ def extract_latents(
         raise ValueError("no base tasks to extract latents for: name at least one (suite, instruction)")
     record = read_record(checkpoint_dir)
     policy = load_policy(checkpoint_dir)
-    camera = isinstance(policy.config.model, CameraModelConfig)
-    if not camera and policy.config.model.observation != "state":
+    if policy.inputs.privileged and policy.inputs.image_size is not None:
         raise ValueError("the state-reading model's latents read state features only (observation='state')")
     frames_by_root: dict[Path, DatasetFrames | CameraFrames] = {}
     out: list[LatentRecord] = []
@@ -63,7 +61,7 @@ def extract_latents(
     torch.set_num_threads(1)
     try:
         for ref in dict.fromkeys(tasks):
-            frames, episodes = _demonstrations(workspace, ref, cfg, policy.config.model, frames_by_root)
+            frames, episodes = _demonstrations(workspace, ref, cfg, policy, frames_by_root)
             latent_id = _latent_id(record.sha256, ref, frames.fingerprint, episodes, cfg.frames_per_episode)
             with open_manifest(workspace) as manifest:
                 known = get_latent(manifest, latent_id)
@@ -107,8 +105,9 @@ def select_compositions(comps: list, tasks: Sequence[str]) -> list:
     return [c for c in comps if c.instruction in wanted]
 
 
-def _demonstrations(workspace, ref: TaskRef, cfg: LatentConfig, model, cache) -> tuple[DatasetFrames | CameraFrames, tuple[int, ...]]:
-    """The first dataset (in `cfg.origins` order) holding episodes of the task, and its first N episodes."""
+def _demonstrations(workspace, ref: TaskRef, cfg: LatentConfig, policy, cache) -> tuple[DatasetFrames | CameraFrames, tuple[int, ...]]:
+    """The first dataset (in `cfg.origins` order) holding episodes of the task, and its first N episodes, in the
+    frame format the policy reads (its config's `model` says the sizes)."""
     looked = []
     for origin in cfg.origins:
         root = dataset_root(workspace, ref.suite, origin).resolve()
@@ -116,8 +115,9 @@ def _demonstrations(workspace, ref: TaskRef, cfg: LatentConfig, model, cache) ->
         if not (root / "meta" / "info.json").exists():
             continue
         if root not in cache:
-            cache[root] = (load_camera_frames(root, model, frames_cache_dir(workspace))
-                           if isinstance(model, CameraModelConfig) else load_frames(root, model))
+            model = policy.config.model
+            cache[root] = (load_frames(root, model) if policy.inputs.privileged
+                           else load_camera_frames(root, model, frames_cache_dir(workspace)))
         frames = cache[root]
         mask = np.asarray([t == ref.instruction for t in frames.tasks])
         if mask.any():

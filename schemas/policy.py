@@ -238,6 +238,24 @@ def with_overrides(preset: TrainPreset, overrides: Sequence[str]) -> TrainPreset
     return TrainPreset.model_validate(data)
 
 
+class PolicyInputs(BaseModel):
+    """What a policy reads from a rollout frame. The stages render, record and steer by it (cameras at
+    `image_size`, the renderer it was trained on, no rewritten observation for a camera-only policy), and
+    results state from it whether the policy reads privileged simulator state."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    keys: tuple[str, ...] = Field(min_length=1, description="the frame features the policy reads")
+    privileged: bool = Field(
+        description="reads simulator state a camera-only policy is not given (object poses, identities)"
+    )
+    image_size: int | None = Field(None, gt=0, description="both cameras at image_size²; None: it reads no camera")
+    render_profile: Literal["fast", "stock"] = Field(
+        "fast", description="the renderer its images come from: our fast profile or robosuite's stock renderer"
+    )
+    previous_state: bool = Field(False, description="also reads the state of the step before each query")
+
+
 class DatasetSlice(BaseModel):
     """Which episodes of which dataset a checkpoint saw (by root and content fingerprint)."""
 

@@ -10,8 +10,9 @@ import torch
 
 from actvla.policy.camera_vla.configuration_camera_vla import CAMERA_KEYS, OBSERVATION_KEYS
 from actvla.policy.camera_vla.modeling_camera_vla import CameraVlaPolicy, random_shift
+from actvla.policy.controller import env_options
 from actvla.policy.tokenizer import WordTokenizer
-from schemas.policy import CameraModelConfig, FeatureStats, PolicyConfig, get_preset
+from schemas.policy import CameraModelConfig, FeatureStats, PolicyConfig, PolicyInputs, get_preset
 
 TASKS = ("reach the red square", "reach the blue square")
 SIZE = 32
@@ -39,6 +40,9 @@ def test_the_policy_reads_the_cameras_state_and_instruction_only():
     assert OBSERVATION_KEYS == ("observation.images.image", "observation.images.wrist_image", "observation.state",
                                 "task")
     policy = untrained()
+    # the contract the stages render, record and choose strategies by
+    assert policy.inputs == PolicyInputs(keys=OBSERVATION_KEYS, privileged=False, image_size=SIZE)
+    assert env_options(policy) == {"render": True, "image_size": SIZE, "render_profile": "fast"}
     batch = frame_batch()
     plain = policy.predict_chunk(batch)
     # simulator state a frame may carry is never read: poses, joints, instance names change nothing
@@ -47,7 +51,7 @@ def test_the_policy_reads_the_cameras_state_and_instruction_only():
     np.testing.assert_array_equal(policy.predict_chunk(privileged), plain)
     assert set(policy.featurizer(privileged)) == {"images", "proprio", "text", "text_mask"}
     # ... while every key it does read moves the actions
-    for key in OBSERVATION_KEYS:
+    for key in policy.inputs.keys:
         moved = dict(batch)
         moved[key] = TASKS[1] if key == "task" else np.asarray(batch[key]) * 0.5 + 0.25
         assert not np.allclose(policy.predict_chunk(moved), plain), key

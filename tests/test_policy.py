@@ -131,6 +131,7 @@ def test_finger_motion_is_the_fingers_change_since_the_previous_step_and_a_batch
     np.testing.assert_array_equal(proprio[0, :-2], proprio_array(batch, ModelConfig())[0])
     policy = untrained("text", finger_motion=True)
     assert policy.predict_chunk(batch).shape == (1, 4, 7)
+    assert policy.inputs.previous_state and PREVIOUS_STATE in policy.inputs.keys
     del batch[PREVIOUS_STATE]
     with pytest.raises(ValueError, match=r"lacks \['previous.observation.state'\]"):
         policy.predict_chunk(batch)
@@ -376,6 +377,7 @@ def test_presets_are_known_and_unknown_ones_are_refused():
 
 
 def test_learned_identity_and_image_options_run_and_a_bad_batch_is_named():
+    from actvla.policy.controller import env_options
     from schemas.policy import PolicyConfig
 
     base = untrained("text").config
@@ -392,6 +394,13 @@ def test_learned_identity_and_image_options_run_and_a_bad_batch_is_named():
     assert images.capture_text_latents({**batch, **cams}).shape == (1, 3, 6, 32)
     with pytest.raises(ValueError, match="lacks.*observation.objects"):
         learned.predict_chunk({k: v for k, v in batch.items() if k != "observation.objects"})
+    # the declared inputs are what it needs: privileged object poses and names, cameras only when it has them
+    assert learned.inputs.privileged and learned.inputs.image_size is None
+    assert images.inputs.image_size == 32 and env_options(images)["image_size"] == 32 and env_options(learned) == {}
+    full = {**batch, **cams}
+    for key in images.inputs.keys:
+        with pytest.raises((ValueError, KeyError)):
+            images.predict_chunk({k: v for k, v in full.items() if k != key})
 
 
 def test_fourier_position_features_resolve_centimetres_and_are_zero_for_absent_objects():

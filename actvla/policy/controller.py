@@ -18,24 +18,13 @@ from schemas.recording import STATE_ONLY, RecordingConfig
 _NO_ACTION = np.zeros(7, dtype=np.float32)
 
 
-def model_config_of(policy):
-    """Our policy's ModelConfig; None for a plug-in policy, which builds its own inputs from the frame."""
-    return getattr(getattr(policy, "config", None), "model", None)
-
-
 def env_options(policy) -> dict:
-    """LiberoEnv keywords the policy needs: both cameras rendered at its image size, in its render profile
-    (`render_profile`: 'fast' unless it says otherwise), when it reads images; rollouts of a state-reading
-    policy run blind."""
-    m = model_config_of(policy)
-    if m is None or m.observation != "image":
+    """LiberoEnv keywords the policy's inputs need: both cameras at its image size in its render profile;
+    rollouts of a policy that reads no camera run blind."""
+    inputs = policy.inputs
+    if inputs.image_size is None:
         return {}
-    return {"render": True, "image_size": m.image_size, "render_profile": getattr(policy, "render_profile", "fast")}
-
-
-def reads_previous_state(policy) -> bool:
-    """Whether the policy's frames need PREVIOUS_STATE (our policy with finger_motion)."""
-    return bool(getattr(model_config_of(policy), "finger_motion", False))
+    return {"render": True, "image_size": inputs.image_size, "render_profile": inputs.render_profile}
 
 
 def checked_n_execute(policy, n_execute: int | None, steering: TextSteering | None) -> int:
@@ -73,14 +62,10 @@ class PolicyController:
         self._env = None
         self._plan: list[np.ndarray] = []
         self.queries = 0
-        self.reads_previous = reads_previous_state(policy)
+        inputs = policy.inputs
+        self.reads_previous = inputs.previous_state
         self._previous: np.ndarray | None = None
-        image_model = model_config_of(policy)
-        self._recording = (
-            RecordingConfig(image_size=image_model.image_size)
-            if image_model is not None and image_model.observation == "image"
-            else STATE_ONLY
-        )
+        self._recording = STATE_ONLY if inputs.image_size is None else RecordingConfig(image_size=inputs.image_size)
 
     def reset(self, env, obs: dict) -> None:
         self._env = env

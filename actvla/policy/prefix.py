@@ -30,6 +30,10 @@ class PrefixPolicy:
         return self.config.model.max_text_len
 
     @property
+    def d_model(self) -> int:
+        return self.config.model.d_model
+
+    @property
     def chunk_len(self) -> int:
         return self.config.model.chunk_len
 
@@ -67,4 +71,4 @@ class PrefixPolicy:
         """
         t = self.text_len
         return pre_hooks(steering_hooks(self.model.blocks, deltas_per_layer, mode, slots=lambda _x: slice(0, t),
-                                        text_len=t, width=self.config.model.d_model))
+                                        text_len=t, width=self.d_model))

@@ -1,6 +1,7 @@
 """The `Policy` protocol: what rollouts, latent capture and synthesis depend on.
 
-Any VLA can join the pipeline by offering these members. How a LeRobot VLA (π0, π0.5,
+Any VLA can join the pipeline by offering these members; `inputs` (schemas.policy.PolicyInputs)
+declares which frame features it reads and whether any is privileged simulator state. How a LeRobot VLA (π0, π0.5,
 SmolVLA) would do it, without copying its forward code:
 
 - `predict_chunk`: build the policy's batch from the frame dict (its preprocessor does the
@@ -24,13 +25,17 @@ from typing import Literal, Mapping, Protocol, runtime_checkable
 import numpy as np
 import torch
 
+from schemas.policy import PolicyInputs
+
 
 @runtime_checkable
 class Policy(Protocol):
     n_layers: int
     text_len: int
+    d_model: int  # width of the steered residual stream
     chunk_len: int
     n_execute: int
+    inputs: PolicyInputs  # what it reads from a frame: the stages render, record and choose strategies by it
 
     def predict_chunk(self, batch: Mapping) -> np.ndarray:
         """Unnormalised actions (B, chunk_len, action_dim) for a batch of frame dicts."""

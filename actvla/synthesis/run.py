@@ -44,7 +44,6 @@ from actvla.synthesis.plan import base_suite_of, plan_compositions
 from actvla.synthesis.worker import ORIGIN, ShardResult, close_worker, run_shard, staging_root
 from actvla.trajectories import load_trajectory, staged
 from actvla.workspace import compositions_dir
-from schemas.policy import CameraModelConfig
 from schemas.recording import RecordingConfig
 from schemas.synthesis import (
     CompositionOutcome, CompositionPlan, LambdaProbe, ShardJob, SynthesisConfig, SynthesisReport, SyntheticAttempt,
@@ -110,15 +109,15 @@ def _choice(plan: CompositionPlan, cfg: SynthesisConfig, searched: tuple | None)
 
 
 def _shape(policy) -> tuple[int, int, int]:
-    return policy.n_layers, policy.text_len, policy.config.model.d_model
+    return policy.n_layers, policy.text_len, policy.d_model
 
 
 def _check_policy_fits(policy, plans: list[CompositionPlan], cfg: SynthesisConfig) -> None:
-    if cfg.driver == "policy" and isinstance(policy.config.model, CameraModelConfig):
+    if cfg.driver == "policy" and not policy.inputs.privileged:
         privileged = [s.name for s in cfg.strategies if strategy_of(s).privileged]
         if privileged:
             raise ValueError(
-                f"strategy {', '.join(privileged)} rewrites object poses or identities, which the camera-only policy "
+                f"strategy {', '.join(privileged)} rewrites object poses or identities, which a camera-only policy "
                 "does not read: steer it with tli, replace, prompt-switch or none (docs/strategies.md)"
             )
     bad = [l for s in cfg.strategies for l in getattr(s, "layers", None) or () if not 0 <= l < policy.n_layers]

@@ -26,11 +26,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from actvla.policy.featurize import Featurizer, object_feature_count, proprio_feature_count
+from actvla.policy.featurize import CAMERA_KEYS, PREVIOUS_STATE, Featurizer, object_feature_count, proprio_feature_count
 from actvla.policy.prefix import PrefixPolicy
 from actvla.policy.text import MINILM_DIM
 from actvla.policy.tokenizer import PAD_ID
-from schemas.policy import ModelConfig, PolicyConfig
+from schemas.policy import ModelConfig, PolicyConfig, PolicyInputs
 
 TEXT, PROPRIO, OBJECT, IMAGE, READOUT = range(5)
 
@@ -229,3 +229,13 @@ class ActVlaPolicy(PrefixPolicy):
         self.featurizer = Featurizer(config)
         self.model = model or ActVlaModel(config.model, len(config.vocab), len(config.instances))
         self.model.eval()
+
+    @property
+    def inputs(self) -> PolicyInputs:
+        """Every object's simulator pose and instance name: privileged state."""
+        m = self.config.model
+        keys = ["observation.state", "observation.objects", "instances", "task"]
+        keys += ["observation.joint_pos"] * m.use_joint_pos + list(CAMERA_KEYS) * (m.observation == "image")
+        keys += [PREVIOUS_STATE] * m.finger_motion
+        return PolicyInputs(keys=tuple(keys), privileged=True, previous_state=m.finger_motion,
+                            image_size=m.image_size if m.observation == "image" else None)

@@ -18,10 +18,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from actvla.policy.actvla_vla.modeling_actvla_vla import Block, TextInputs
-from actvla.policy.camera_vla.configuration_camera_vla import CAMERA_KEYS
+from actvla.policy.camera_vla.configuration_camera_vla import CAMERA_KEYS, OBSERVATION_KEYS
 from actvla.policy.camera_vla.processing_camera_vla import CameraFeaturizer
 from actvla.policy.prefix import PrefixPolicy
-from schemas.policy import CameraModelConfig, PolicyConfig
+from schemas.policy import CameraModelConfig, PolicyConfig, PolicyInputs
 
 TEXT, STATE, IMAGE, READOUT = range(4)
 
@@ -128,3 +128,7 @@ class CameraVlaPolicy(PrefixPolicy):
         self.featurizer = CameraFeaturizer(config)
         self.model = model or CameraVlaModel(config.model, len(config.vocab))
         self.model.eval()
+
+    @property
+    def inputs(self) -> PolicyInputs:
+        return PolicyInputs(keys=OBSERVATION_KEYS, privileged=False, image_size=self.config.model.image_size)

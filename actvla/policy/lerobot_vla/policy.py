@@ -42,7 +42,7 @@ from actvla.policy.hooks import pre_hooks, steering_hooks
 from actvla.policy.lerobot_vla.compat import ensure_pi_gemma_compat
 from actvla.policy.lerobot_vla.observations import ENV_KEYS, OBS_STATE, check_features, env_observation
 from actvla.policy.lerobot_vla.tiny import TOKENIZER_DIR, read_tiny, tiny_architecture
-from schemas.policy import CameraModelConfig
+from schemas.policy import CameraModelConfig, PolicyInputs
 
 SUPPORTED = ("pi05", "pi0")
 DTYPES = ("float32", "bfloat16")
@@ -83,8 +83,6 @@ class PromptCheck:
 
 class LeRobotVlaPolicy:
     """π0 / π0.5 from a local LeRobot checkpoint directory, as our `Policy` (actvla.policy.protocol)."""
-
-    render_profile = "stock"  # trained on LIBERO's own renders: the fast profile's look differs (MAE 4.8/255)
 
     def __init__(self, directory: Path, *, device: str = "cpu", dtype: str | None = None,
                  rename_map: Mapping[str, str] | None = None, tokenizer: str | None = None,
@@ -191,6 +189,13 @@ class LeRobotVlaPolicy:
         """What `predict_action_chunk` is handed for a frame batch: the checkpoint's preprocessor applied to the
         observation LeRobot's LIBERO env would give (exactly lerobot-eval's input, tests/test_lerobot_vla.py)."""
         return self.preprocessor(env_observation(batch))
+
+    @property
+    def inputs(self) -> PolicyInputs:
+        """Both cameras at the checkpoint's size, the 8-d state, the instruction. Stock renderer: the checkpoint
+        learnt from LIBERO's own renders, which the fast profile does not match (MAE 4.8/255)."""
+        return PolicyInputs(keys=(*ENV_KEYS, OBS_STATE, "task"), privileged=False, image_size=self.image_size,
+                            render_profile="stock")
 
     @torch.no_grad()
     def predict_chunk(self, batch: Mapping) -> np.ndarray:
