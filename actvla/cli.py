@@ -106,6 +106,9 @@ def _parser() -> argparse.ArgumentParser:
     it.add_argument("--threads", type=int, default=1, help=THREADS_HELP.format(what="of each retraining"))
     it.add_argument("--allow-imbalance", action="store_true",
                     help="retrain even when the chain's synthetic episodes exceed parity with the base suite's originals")
+    it.add_argument("--lerobot-train", action="append", default=[], metavar="KEY=VALUE",
+                    help="a LeRobot checkpoint's retraining (lerobot-train with its own train_config.json): depart "
+                    "from that recipe in one field (repeatable), e.g. steps=2000, batch_size=4, policy.optimizer_lr=1e-5")
 
     tc = sub.add_parser("teach", help="teacher data: another workspace's accepted policy rollouts of composed tasks, "
                         "replayed with both cameras (origin teacher, never counted as synthetic)")
@@ -158,6 +161,13 @@ def _strategies(args: argparse.Namespace, default: str) -> tuple:
     if getattr(args, "probe", None):
         return probe_list(args.probe, settings)
     return (strategy_named(args.strategy or default, settings),)
+
+
+def _key_value(text: str, option: str) -> tuple[str, str]:
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise ValueError(f"{option} {text!r}: give KEY=VALUE, e.g. {option} steps=2000")
+    return key.strip(), value.strip()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -292,19 +302,23 @@ def _dispatch(args: argparse.Namespace) -> int:
         from actvla.synthesis import synthesize
         from actvla.synthesis.iterate import synthesize_iterations
         from actvla.workspace import composed_suite_name
-        from schemas.recording import STATE_ONLY, RecordingConfig
+        from schemas.lerobot import LeRobotRetrainConfig
+        from schemas.recording import STATE_ONLY
         from schemas.synthesis import SynthesisConfig
 
-        recording = STATE_ONLY if args.no_cameras else RecordingConfig()
+        # no --no-cameras: the recording is left unset, so a LeRobot checkpoint's is derived from it
+        recording = {"recording": STATE_ONLY} if args.no_cameras else {}
         cfg = SynthesisConfig(strategies=_strategies(args, "tli"), max_attempts=args.max_attempts, seed=args.seed,
-                              workers=args.workers, recording=recording)
+                              workers=args.workers, **recording)
         suites = [composed_suite_name(args.workspace, s) for s in args.ood_suite]
         checkpoint = args.checkpoint or newest_checkpoint(args.workspace)
         if args.command == "synthesize":
             report = synthesize(args.workspace, checkpoint, suites, cfg, tasks=args.task)
         else:
+            lerobot = LeRobotRetrainConfig(overrides=tuple(_key_value(s, "--lerobot-train") for s in args.lerobot_train))
             report = synthesize_iterations(args.workspace, checkpoint, suites, cfg, args.iterations, tasks=args.task,
-                                           train_threads=args.threads, allow_imbalance=args.allow_imbalance)
+                                           train_threads=args.threads, allow_imbalance=args.allow_imbalance,
+                                           lerobot=lerobot)
         print(report.as_table())
         return 0
     if args.command == "teach":

@@ -3,10 +3,12 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 CAMERA_NAMES = ("agentview", "robot0_eye_in_hand")
 FPS = 20  # LIBERO's control rate
+# each camera's dataset feature, as the public LeRobot LIBERO datasets name them
+IMAGE_KEYS = {"agentview": "observation.images.image", "robot0_eye_in_hand": "observation.images.wrist_image"}
 
 
 class RecordingConfig(BaseModel):
@@ -33,6 +35,11 @@ class RecordingConfig(BaseModel):
         description="fast = simplified render copy of the scene (~25x faster on a CPU, see docs/benchmarks.md); "
         "stock = robosuite's own renderer",
     )
+    camera_keys: tuple[str, ...] = Field(
+        default=(), description="the dataset feature name of each of `cameras`, in order; () = IMAGE_KEYS. A policy "
+        "trained on data that names them otherwise (a LeRobot checkpoint's) records its names")
+    fps: int = Field(default=FPS, gt=0, description="the dataset's fps label (LIBERO steps at 20 Hz); a LeRobot "
+                     "checkpoint's synthetic episodes carry the label of the dataset it was trained on")
 
     @field_validator("cameras")
     @classmethod
@@ -40,6 +47,17 @@ class RecordingConfig(BaseModel):
         if len(set(cameras)) != len(cameras):
             raise ValueError(f"cameras lists a camera twice: {cameras}")
         return cameras
+
+    @model_validator(mode="after")
+    def _one_key_per_camera(self) -> "RecordingConfig":
+        if self.camera_keys and (len(self.camera_keys) != len(self.cameras) or len(set(self.camera_keys)) != len(self.cameras)):
+            raise ValueError(f"camera_keys {self.camera_keys} must name each of the cameras {self.cameras} once, "
+                             "in order (or be empty for the default names)")
+        return self
+
+    def image_key(self, camera: str) -> str:
+        """The dataset feature that holds `camera`'s images."""
+        return self.camera_keys[self.cameras.index(camera)] if self.camera_keys else IMAGE_KEYS[camera]
 
 
 STATE_ONLY = RecordingConfig(cameras=())  # what state-reading policies see and blind rollouts record

@@ -2,6 +2,7 @@
 and from_pretrained on tiny randomly initialised checkpoints written here (tiny.py), with a local tokenizer."""
 from __future__ import annotations
 
+import json
 import os
 import shutil
 from pathlib import Path
@@ -250,44 +251,233 @@ def test_the_adapter_hands_the_policy_exactly_what_lerobots_libero_env_would(che
         env.close()
 
 
-def test_a_lerobot_spec_runs_the_latents_and_a_steered_synthesis_on_a_composed_task(checkpoints, tmp_path):
-    """Real LIBERO: camera originals at the checkpoint's image size, the π0.5 checkpoint's latents of both base
-    tasks through `extract_latents`, tli-steered attempts of the composed task through `synthesize` (2 lockstep
-    envs, one batched forward per query); privileged strategies are refused for it."""
-    from actvla.latents import extract_latents
+def write_train_config(checkpoint: Path, dataset_root: Path, **fields) -> Path:
+    """What lerobot-train saves beside a checkpoint it trained (its TrainPipelineConfig, by LeRobot's own writer),
+    as if `checkpoint` had been trained on `dataset_root` with `fields` (steps, batch_size, rename_map, ...)."""
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.configs.default import DatasetConfig
+    from lerobot.configs.train import TrainPipelineConfig
+
+    policy = PreTrainedConfig.from_pretrained(str(checkpoint))
+    TrainPipelineConfig(dataset=DatasetConfig(repo_id="someone/libero_goal", root=str(dataset_root)), policy=policy,
+                        **fields)._save_pretrained(Path(checkpoint))
+    return Path(checkpoint) / "train_config.json"
+
+
+def test_the_recording_of_a_lerobot_checkpoint_is_the_format_of_its_training_data(checkpoints, policies, tmp_path):
+    """Cameras it reads under its training data's names (input names, mapped back through the train config's
+    rename_map), its input image size, that dataset's fps label, the stock renderer; an explicit other recording
+    is refused."""
+    from lerobot.datasets import LeRobotDataset
+
+    from actvla.policy.lerobot_vla.recording import lerobot_recording, recording_for
+    from actvla.recording.features import dataset_features
+    from schemas.recording import RecordingConfig
+    from schemas.synthesis import SynthesisConfig
+
+    plain = lerobot_recording(policies["pi05"])  # no train config: the checkpoint's own input names
+    assert plain == RecordingConfig(image_size=64, render_profile="stock", storage="video", fps=20,
+                                    camera_keys=("observation.images.image", "observation.images.image2"))
+    assert [k for k, v in dataset_features((), plain).items() if v["dtype"] == "video"] == [
+        "observation.images.image", "observation.images.image2"]
+
+    data = LeRobotDataset.create("someone/front", fps=10, root=tmp_path / "front", robot_type="panda", features={
+        "observation.state": {"dtype": "float32", "shape": (8,), "names": None},
+        "action": {"dtype": "float32", "shape": (7,), "names": None}}, use_videos=False)
+    for _ in range(2):
+        data.add_frame({"observation.state": np.zeros(8, np.float32), "action": np.zeros(7, np.float32), "task": TASK_A})
+    data.save_episode()
+    data.finalize()
+    front = write_tiny_checkpoint(tmp_path / "front-ck", "pi05", texts=TEXTS, image_size=96,
+                                  cameras=("observation.images.image",))
+    write_train_config(front, tmp_path / "front", rename_map={"observation.images.front": "observation.images.image"})
+    derived = lerobot_recording(load_policy(f"lerobot:{front}"))
+    assert (derived.cameras, derived.camera_keys, derived.image_size, derived.fps) == (
+        ("agentview",), ("observation.images.front",), 96, 10)
+
+    policy = policies["pi05"]
+    assert recording_for(policy, SynthesisConfig()).recording == plain  # unset: derived
+    assert recording_for(policy, SynthesisConfig(recording=plain)).recording == plain  # set to the same: kept
+    with pytest.raises(ValueError, match=r"render_profile='fast' \(needs 'stock'\).*camera_keys=\(\) \(needs .*image2.*"
+                                         r"Leave SynthesisConfig.recording unset"):
+        recording_for(policy, SynthesisConfig(recording=RecordingConfig(image_size=64)))
+
+
+def test_a_dataset_reopens_only_at_its_fps_and_retraining_overrides_are_checked_on_the_command_line(tmp_path, capsys):
+    from actvla.cli import main
     from actvla.manifest.db import open_manifest
+    from actvla.recording.writer import DatasetMismatch, EpisodeWriter
+    from schemas.episode import EpisodeAttempt
+    from schemas.recording import STATE_ONLY
+
+    frame = {"observation.state": np.zeros(8, np.float32), "observation.joint_pos": np.zeros(7, np.float32),
+             "observation.objects": np.zeros(7, np.float32), "action": np.zeros(7, np.float32), "task": TASK_A}
+    attempt = EpisodeAttempt(episode_uid="e0", suite="libero_goal", task=TASK_A, origin="scripted", seed=0,
+                             init_state_id=0, success=True, steps=2, step_budget=10, verdict="accepted", reason="",
+                             code_version="test", run_id="r")
+    with open_manifest(tmp_path) as m:
+        with EpisodeWriter(tmp_path, "libero_goal", "scripted", ("plate_1",), m, STATE_ONLY) as writer:
+            writer.write_episode(attempt, [frame, frame])
+        with pytest.raises(DatasetMismatch, match="recorded at 20 fps, this writer records 10"):
+            EpisodeWriter(tmp_path, "libero_goal", "scripted", ("plate_1",), m, STATE_ONLY.model_copy(update={"fps": 10}))
+    for setting, message in (("steps", "give KEY=VALUE"), ("output_dir=/x", "set by the retraining itself")):
+        assert main(["--workspace", str(tmp_path), "iterate", "--ood-suite", "libero_goal_ood", "--checkpoint",
+                     str(tmp_path), "--lerobot-train", setting]) == 2
+        assert message in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def factory(tmp_path_factory):
+    """A workspace around a tiny π0.5 checkpoint 'trained' (its train_config.json) on the workspace's camera originals
+    (64², stock, the checkpoint's format; its wrist camera renamed observation.images.wrist_image ->
+    observation.images.image2 by the train config), its latents of both base tasks and a composition of them."""
+    from actvla.latents import extract_latents
     from actvla.originals import run_originals
-    from actvla.synthesis import synthesize
     from schemas.compose import TaskRef
     from schemas.config import OriginalsConfig
     from schemas.recording import RecordingConfig
-    from schemas.steering import RelabelParams, TliParams
-    from schemas.synthesis import LatentConfig, SynthesisConfig
+    from schemas.synthesis import LatentConfig
     from test_synthesis import add_composition
 
-    ws = tmp_path / "ws"
-    os.environ.setdefault("HF_DATASETS_CACHE", str(tmp_path / ".hf-cache"))
-    spec = f"lerobot:{checkpoints['pi05']}?text_len=16"
-    cameras = RecordingConfig(image_size=64)
+    root = tmp_path_factory.mktemp("lerobot-factory")
+    os.environ.setdefault("HF_DATASETS_CACHE", str(root / ".hf-cache"))
+    ws = root / "ws"
     run_originals(OriginalsConfig(workspace=ws, suite="libero_goal", tasks=(TASK_A, TASK_B), episodes=1,
-                                  recording=cameras), progress=False)
+                                  recording=RecordingConfig(image_size=64, render_profile="stock")), progress=False)
+    checkpoint = write_tiny_checkpoint(root / "pi05", "pi05", texts=TEXTS)
+    write_train_config(checkpoint, ws / "datasets" / "libero_goal" / "scripted", steps=30_000, batch_size=32, seed=7,
+                       num_workers=4, rename_map={"observation.images.wrist_image": "observation.images.image2"})
+    spec = f"lerobot:{checkpoint}?text_len=16"
     refs = [TaskRef(suite="libero_goal", instruction=t) for t in (TASK_A, TASK_B)]
     latents = extract_latents(ws, Path(spec), refs, LatentConfig(frames_per_episode=4))
-    record = read_record(spec)
-    assert [(x.n_layers, x.text_len, x.d_model, x.checkpoint_sha256) for x in latents] == [(3, 16, 64, record.sha256)] * 2
+    assert [(x.n_layers, x.text_len, x.d_model) for x in latents] == [(3, 16, 64)] * 2
     add_composition(ws, "lerobot_ood", lam=4)
+    return ws, spec
+
+
+def test_a_lerobot_spec_steers_a_synthesis_on_a_composed_task_and_refuses_a_recording_it_was_not_trained_on(factory):
+    """tli-steered attempts of the composed task through `synthesize` (2 lockstep envs, one batched forward per
+    query); privileged strategies and a recording other than its training data's are refused before any rollout."""
+    from actvla.manifest.db import open_manifest
+    from actvla.synthesis import synthesize
+    from schemas.recording import RecordingConfig
+    from schemas.steering import RelabelParams, TliParams
+    from schemas.synthesis import SynthesisConfig
+
+    ws, spec = factory
     cfg = SynthesisConfig(strategies=(TliParams(lam=4),), max_attempts=2, step_budget=6, target_per_composition=1,
-                          workers=1, envs_per_worker=2, recording=cameras)
-    report = synthesize(ws, Path(spec), ["lerobot_ood"], cfg, progress=False)
-    (outcome,) = report.compositions
-    assert report.checkpoint_sha256 == record.sha256 and outcome.attempts == 2
-    with open_manifest(ws, read_only=True) as manifest:
-        rows = manifest.fetchall("""SELECT s.steering, e.verdict FROM synthetic_episodes s JOIN episodes e
-                                    USING (episode_uid)""")
-    assert rows == [("policy:add:scale=1:layers=1..", "over_budget")] * 2
+                          workers=1, envs_per_worker=2)
+    with pytest.raises(ValueError, match=r"sets another recording: image_size=128 \(needs 64\), render_profile='fast'"):
+        synthesize(ws, Path(spec), ["lerobot_ood"], cfg.model_copy(update={"recording": RecordingConfig()}),
+                   progress=False)
     with pytest.raises(ValueError, match="relabel rewrites object poses or identities"):
         synthesize(ws, Path(spec), ["lerobot_ood"], cfg.model_copy(update={"strategies": (RelabelParams(),)}),
                    progress=False)
+    report = synthesize(ws, Path(spec), ["lerobot_ood"], cfg, progress=False)
+    (outcome,) = report.compositions
+    assert report.checkpoint_sha256 == read_record(spec).sha256 and outcome.attempts == 2
+    with open_manifest(ws, read_only=True) as manifest:
+        rows = manifest.fetchall("""SELECT s.steering, e.verdict FROM synthetic_episodes s JOIN episodes e
+                                    USING (episode_uid) WHERE s.steering LIKE 'policy:%'""")
+    assert rows == [("policy:add:scale=1:layers=1..", "over_budget")] * 2
+
+
+def test_iterate_records_in_the_checkpoints_format_and_retrains_it_with_lerobot_train_on_its_data_and_the_rollouts(
+        factory, checkpoints, tmp_path):
+    """One pass of `synthesize_iterations` from the π0.5 spec. A random tiny policy composes nothing, so the accept
+    path is the scripted demonstrator through the same workers (driver='scripted'); its accepted rollout is recorded
+    as the checkpoint's training data is (names, shapes, fps; stock renders), then lerobot-train (its own process)
+    runs the checkpoint's train_config.json, 2 steps instead of its 30 000, from its weights, on one merged dataset of
+    its training data and that rollout; the result loads as a `lerobot:` spec with the start's options and acts."""
+    from lerobot.datasets import LeRobotDataset
+    from safetensors.torch import load_file
+
+    from actvla.manifest.db import open_manifest
+    from actvla.policy.lerobot_vla.training import Source, merge_datasets, recipe_of
+    from actvla.sim.env import LiberoEnv
+    from actvla.sim.suites import load_suite
+    from actvla.synthesis.iterate import synthesize_iterations
+    from schemas.lerobot import LeRobotRetrainConfig
+    from schemas.steering import TliParams
+    from schemas.synthesis import SynthesisConfig
+
+    ws, spec = factory
+    start = parse_spec(spec)
+    cfg = SynthesisConfig(driver="scripted", strategies=(TliParams(lam=4),), target_per_composition=1, max_attempts=1,
+                          workers=1, envs_per_worker=1)
+    short = LeRobotRetrainConfig(overrides=(("steps", "2"), ("batch_size", "2"), ("num_workers", "0"), ("log_freq", "1")))
+    with pytest.raises(ValueError, match="the train config has no field 'stepz'"):
+        synthesize_iterations(ws, Path(spec), ["lerobot_ood"], cfg, 1, progress=False,
+                              lerobot=LeRobotRetrainConfig(overrides=(("stepz", "2"),)))
+    with pytest.raises(ValueError, match="has no train_config.json, so the recipe it was trained with is unknown"):
+        synthesize_iterations(tmp_path / "none", Path(f"lerobot:{checkpoints['pi05']}"), ["lerobot_ood"], cfg, 1,
+                              progress=False)
+    report = synthesize_iterations(ws, Path(spec), ["lerobot_ood"], cfg, 1, progress=False, lerobot=short)
+    (iteration,) = report.iterations
+    assert iteration.synthesis.compositions[0].accepted == 1 and report.stopped == "parity"
+
+    # the rollout is recorded as the checkpoint's training data: its camera names (which its train config renames
+    # to the policy's inputs), its input size, its fps label
+    originals, synthetic = ws / "datasets" / "libero_goal" / "scripted", ws / "datasets" / "lerobot_ood" / "synthetic"
+    info, trained_on = (json.loads((r / "meta" / "info.json").read_text()) for r in (synthetic, originals))
+    cameras = {k: v["shape"] for k, v in info["features"].items() if v["dtype"] == "video"}
+    assert cameras == {"observation.images.image": [64, 64, 3], "observation.images.wrist_image": [64, 64, 3]}
+    assert cameras == {k: v["shape"] for k, v in trained_on["features"].items() if v["dtype"] == "video"}
+    rename = recipe_of(start.directory)["rename_map"]
+    inputs = load_policy(spec).lerobot.config.input_features
+    assert {rename.get(k, k): [s[2], s[0], s[1]] for k, s in cameras.items()} == {
+        k: list(f.shape) for k, f in inputs.items() if f.type.name == "VISUAL"}
+    assert info["fps"] == trained_on["fps"] == 20
+    # rendered by robosuite's stock renderer: its first frame is that of a stock render of the start, not a fast one
+    frame = LeRobotDataset("x/synthetic", root=synthetic)[0]["observation.images.image"].permute(1, 2, 0).numpy() * 255
+    with open_manifest(ws, read_only=True) as manifest:
+        (seed,) = manifest.fetchone("SELECT seed FROM episodes WHERE dataset_root = 'datasets/lerobot_ood/synthetic'")
+    task = load_suite(str(ws / "compositions" / "lerobot_ood")).task(OOD_TASK)
+    errors = {}
+    for profile in ("stock", "fast"):
+        env = LiberoEnv(task, render=True, image_size=64, render_profile=profile)
+        try:
+            obs, _ = env.reset(seed)
+            errors[profile] = np.abs(obs["agentview_image"][::-1, ::-1].astype(np.float32) - frame).mean()
+        finally:
+            env.close()
+    assert errors["stock"] < errors["fast"], errors
+
+    # retrained by lerobot-train: from the checkpoint's weights, its recipe but the overrides, on one merged dataset
+    retrained = report.final_checkpoint
+    assert retrained.startswith("lerobot:") and retrained.endswith("/pretrained_model?text_len=16")
+    after = parse_spec(retrained).directory
+    recipe = json.loads((after / "train_config.json").read_text())
+    assert (recipe["steps"], recipe["batch_size"], recipe["seed"], recipe["rename_map"]) == (
+        2, 2, 7, {"observation.images.wrist_image": "observation.images.image2"})
+    merged = Path(recipe["dataset"]["root"])
+    merged_info = json.loads((merged / "meta" / "info.json").read_text())
+    assert merged_info["total_episodes"] == 2 + 1  # both originals and the chain's accepted rollout
+    assert sorted(merged_info["features"]) == sorted(["observation.images.image", "observation.images.wrist_image",
+                                                      "observation.state", "action", "timestamp", "frame_index",
+                                                      "episode_index", "index", "task_index"])
+    assert "step:2 " in (merged.parent / "lerobot_train.log").read_text()
+    before_weights, after_weights = (load_file(str(d / "model.safetensors")) for d in (start.directory, after))
+    assert before_weights.keys() == after_weights.keys()
+    assert any(not torch.equal(before_weights[k], after_weights[k]) for k in before_weights)  # it trained
+    record = read_record(retrained)
+    assert record.sha256 != read_record(spec).sha256 and (record.steps, record.seed) == (2, 7)
+    policy = load_policy(retrained)
+    assert policy.text_len == 16 and policy.predict_chunk(frames(1)).shape == (1, 4, 7)
+
+    # a rerun replays the pass: no rollout, no training, the same checkpoint
+    trained_at = (after / "model.safetensors").stat().st_mtime_ns
+    again = synthesize_iterations(ws, Path(spec), ["lerobot_ood"], cfg, 1, progress=False, lerobot=short)
+    assert again.final_checkpoint == retrained and again.iterations[0].synthesis.compositions[0].new_attempts == 0
+    assert (after / "model.safetensors").stat().st_mtime_ns == trained_at
+
+    # the merge is whole or absent: a killed merge's leftovers are cleared, the dataset appears by one rename
+    dest = tmp_path / "merged"
+    (tmp_path / ".merged.tmp" / "part-0").mkdir(parents=True)
+    (tmp_path / ".merged.tmp" / "part-0" / "torn.parquet").write_bytes(b"PAR1")
+    keep = list(merged_info["features"])
+    merge_datasets([Source(originals), Source(synthetic, (0,))], keep, dest, "x/merged")
+    assert not (tmp_path / ".merged.tmp").exists() and LeRobotDataset("x/merged", root=dest).num_episodes == 3
 
 
 def test_rollouts_of_a_lerobot_checkpoint_render_both_cameras_at_its_size_with_the_stock_renderer(policies):

@@ -2,7 +2,8 @@
 
 Names follow the public LeRobot LIBERO datasets (``observation.images.image``,
 ``observation.images.wrist_image``, ``observation.state`` (8), ``action`` (7)), plus the
-joint positions and the pose of every object and fixture for state-reading policies.
+joint positions and the pose of every object and fixture for state-reading policies; a
+recording config may name the cameras otherwise (a LeRobot checkpoint's training data).
 
 One dataset holds one suite, so its object list is fixed: the sorted union of the scene
 instances over the suite's tasks (OOD suites mix scenes). An instance absent from an
@@ -14,10 +15,9 @@ from __future__ import annotations
 import numpy as np
 
 from actvla.sim.naming import canonical_names
-from schemas.recording import RecordingConfig
+from schemas.recording import IMAGE_KEYS, RecordingConfig
 from schemas.suite import SuiteSpec, TaskSpec
 
-IMAGE_KEYS = {"agentview": "observation.images.image", "robot0_eye_in_hand": "observation.images.wrist_image"}
 STATE_NAMES = ["eef_x", "eef_y", "eef_z", "eef_ax", "eef_ay", "eef_az", "gripper_left", "gripper_right"]
 ACTION_NAMES = ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"]
 JOINT_NAMES = [f"joint_{i}" for i in range(7)]
@@ -51,7 +51,7 @@ def dataset_features(object_names: tuple[str, ...] | list[str], config: Recordin
     size = config.image_size
     features: dict[str, dict] = {}
     for camera in config.cameras:
-        features[IMAGE_KEYS[camera]] = {
+        features[config.image_key(camera)] = {
             "dtype": config.storage,
             "shape": (size, size, 3),
             "names": ["height", "width", "channel"],
@@ -95,7 +95,7 @@ def frame_from_obs(
                 f"camera {camera!r} gives {image.shape} images but the dataset expects "
                 f"{config.image_size}x{config.image_size}x3; build LiberoEnv with image_size={config.image_size}"
             )
-        frame[IMAGE_KEYS[camera]] = np.ascontiguousarray(image[::-1, ::-1])  # upright, as the public datasets
+        frame[config.image_key(camera)] = np.ascontiguousarray(image[::-1, ::-1])  # upright, as the public datasets
     frame["observation.state"] = state_from_obs(obs)
     frame["observation.joint_pos"] = np.asarray(obs["robot0_joint_pos"], dtype=np.float32)
     frame["observation.objects"] = object_poses(env, object_names)

@@ -39,7 +39,7 @@ from actvla.recording import journal, publish
 from actvla.recording.features import dataset_features
 from actvla.workspace import dataset_root
 from schemas.episode import EpisodeAttempt, Origin, Verdict
-from schemas.recording import FPS, RecordingConfig
+from schemas.recording import RecordingConfig
 
 log = logging.getLogger(__name__)
 ROBOT_TYPE = "panda"
@@ -114,8 +114,12 @@ class EpisodeWriter:
             return
         from lerobot.datasets.io_utils import load_info
 
-        on_disk = {k: v for k, v in load_info(self.root).features.items() if k in self.features}
-        extra = set(load_info(self.root).features) - set(self.features) - _LEROBOT_DEFAULTS
+        info = load_info(self.root)
+        if info.fps != self.config.fps:
+            raise DatasetMismatch(f"{self.root} was recorded at {info.fps} fps, this writer records {self.config.fps}: "
+                                  "record with the dataset's recording config, or into another workspace")
+        on_disk = {k: v for k, v in info.features.items() if k in self.features}
+        extra = set(info.features) - set(self.features) - _LEROBOT_DEFAULTS
         for key, spec in self.features.items():
             have = on_disk.get(key)
             if have is None or _norm(have) != _norm(spec):
@@ -194,7 +198,7 @@ class EpisodeWriter:
             publish.prepare(self.root)  # absent: lerobot creates it
             return LeRobotDataset.create(
                 self.repo_id,
-                fps=FPS,
+                fps=self.config.fps,
                 features=self.features,
                 root=self.work,
                 robot_type=ROBOT_TYPE,

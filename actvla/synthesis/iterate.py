@@ -14,6 +14,11 @@ out unsteered (self-training through the filter alone: the ablation of steering)
 checkpoint replays the chain: each iteration finds its attempts recorded and its retraining
 trained (matched by the episodes it took, since later iterations have grown the synthetic
 dataset), so it repeats no rollout and no training, and goes on where the chain stopped.
+
+A LeRobot checkpoint (a `lerobot:` spec, actvla.policy.lerobot_vla) is retrained with LeRobot's own
+trainer instead: lerobot-train with its train_config.json, from its weights, on the dataset it was
+trained on plus the chain's accepted rollouts (actvla.policy.lerobot_vla.training); the next pass
+steers the result under the start spec's options.
 """
 from __future__ import annotations
 
@@ -25,11 +30,14 @@ from actvla.manifest.checkpoints import list_checkpoints
 from actvla.manifest.db import open_manifest
 from actvla.manifest.synthesis import accepted_rollouts_of
 from actvla.policy.checkpoint import read_record
+from actvla.policy.lerobot_vla import parse_spec
+from actvla.policy.lerobot_vla.training import recipe_of as lerobot_recipe_of, retrain as lerobot_retrain, spec_like
 from actvla.policy.train import train
 from actvla.synthesis.lam import steerings
 from actvla.synthesis.run import synthesize
 from actvla.synthesis.worker import ORIGIN
 from actvla.workspace import dataset_root
+from schemas.lerobot import LeRobotRetrainConfig
 from schemas.policy import CheckpointRecord, TrainPreset
 from schemas.synthesis import (
     ChainRetraining, IterationsReport, LatentConfig, SynthesisConfig, SynthesisIteration, SynthesisReport, TargetScope,
@@ -39,17 +47,23 @@ from schemas.synthesis import (
 def synthesize_iterations(
     workspace: Path, checkpoint_dir: Path, ood_suites: Sequence[str], cfg: SynthesisConfig, iterations: int,
     *, tasks: Sequence[str] | None = None, latents: LatentConfig = LatentConfig(), progress: bool = True,
-    train_threads: int = 1, allow_imbalance: bool = False,
+    train_threads: int = 1, allow_imbalance: bool = False, lerobot: LeRobotRetrainConfig = LeRobotRetrainConfig(),
 ) -> IterationsReport:
-    """Up to `iterations` passes of synthesize -> retrain, starting from the checkpoint at `checkpoint_dir`.
+    """Up to `iterations` passes of synthesize -> retrain, starting from the checkpoint at `checkpoint_dir` (a
+    directory, or a `lerobot:` spec).
 
     `train_threads`: torch threads of each retraining (`actvla.policy.train.train`'s num_threads);
-    `allow_imbalance`: retrain above parity (`actvla.policy.train.check_parity`), which is refused otherwise."""
+    `allow_imbalance`: retrain above parity (`actvla.policy.train.check_parity`), which is refused otherwise;
+    `lerobot`: a LeRobot checkpoint's departures from its own recipe (none by default)."""
     if iterations < 1:
         raise ValueError(f"iterations is {iterations}: ask for at least 1 (one synthesis, one retraining)")
     workspace = Path(workspace)
     start = read_record(checkpoint_dir)
-    recipe_of(start)  # refuse a start that cannot be retrained before any rollout
+    spec = parse_spec(checkpoint_dir)
+    if spec is None:
+        recipe_of(start)  # refuse a start that cannot be retrained before any rollout
+    else:
+        lerobot_recipe_of(spec.directory, lerobot)  # its train_config.json and training dataset, the overrides
     current, done, steered = Path(checkpoint_dir), [], []
     for i in range(1, iterations + 1):
         record = read_record(current)
@@ -68,12 +82,13 @@ def synthesize_iterations(
             done.append(SynthesisIteration(iteration=i, checkpoint_id=record.checkpoint_id, synthesis=report, retrained=None))
             return IterationsReport(iterations=tuple(done), stopped="no_yield", final_checkpoint=str(current))
         retraining = retrain_chain(workspace, start, ood_suites, steered, report, progress=progress,
-                                   num_threads=train_threads, allow_imbalance=allow_imbalance, steerings=steerings(cfg))
+                                   num_threads=train_threads, allow_imbalance=allow_imbalance, steerings=steerings(cfg),
+                                   start_spec=checkpoint_dir, lerobot=lerobot)
         if retraining.recorded and progress:
             print(f"iteration {i}: its retraining is recorded, {retraining.checkpoint.checkpoint_id}", flush=True)
         done.append(SynthesisIteration(iteration=i, checkpoint_id=record.checkpoint_id, synthesis=report,
                                        retrained=retraining.checkpoint.checkpoint_id))
-        current = Path(retraining.checkpoint.path)
+        current = Path(retraining.checkpoint.path if spec is None else spec_like(retraining.checkpoint.path, spec))
         if retraining.at_target:
             return IterationsReport(iterations=tuple(done), stopped="parity", final_checkpoint=str(current))
     return IterationsReport(iterations=tuple(done), stopped="iterations", final_checkpoint=str(current))
@@ -112,7 +127,8 @@ def chain_scope(
 def retrain_chain(
     workspace: Path, start: CheckpointRecord, ood_suites: Sequence[str], steered: Sequence[str],
     synthesis: SynthesisReport, *, progress: bool = True, num_threads: int = 1, allow_imbalance: bool = False,
-    steerings: Sequence[str] = (),
+    steerings: Sequence[str] = (), start_spec: Path | str | None = None,
+    lerobot: LeRobotRetrainConfig = LeRobotRetrainConfig(),
 ) -> ChainRetraining:
     """`start`'s recipe and seed on its datasets plus the OOD suites' rollouts accepted from the `steered`
     checkpoints under the chain's `steerings` (sha256s and keys: this chain's, nobody else's; () = any
@@ -120,10 +136,22 @@ def retrain_chain(
 
     `synthesis`: the pass just run, with the chain's scope (`iteration_config`), so its `at_target`
     says whether the chain is at parity; the retraining takes at most each composition's target of the
-    chain's rollouts (`within_targets`)."""
+    chain's rollouts (`within_targets`).
+
+    A LeRobot `start` (`start_spec`: its spec, whose options the retraining keeps; default its directory)
+    is retrained by lerobot-train with its own train_config.json and `lerobot`'s overrides, from its
+    weights, on its training dataset plus those rollouts (actvla.policy.lerobot_vla.training); the
+    parity guard of our trainer does not apply, the rollouts are still capped at the targets."""
     with open_manifest(workspace) as m:
         chain = within_targets(accepted_rollouts_of(m, ood_suites, steered, steerings),
                                {o.composition_id: o.target for o in synthesis.compositions})
+    spec = parse_spec(start_spec if start_spec is not None else start.path)
+    if spec is not None:
+        synthetic: dict[Path, list[int]] = {}
+        for _, root, index in chain:
+            synthetic.setdefault((Path(workspace) / root).resolve(), []).append(index)
+        result = lerobot_retrain(workspace, spec, synthetic, lerobot, progress=progress, num_threads=num_threads)
+        return ChainRetraining(checkpoint=result.record, recorded=result.recorded, at_target=synthesis.at_target)
     data, episodes = iteration_data(workspace, start, chain)
     found = recorded_retraining(workspace, start, ood_suites, episodes)
     checkpoint = found or train(workspace, data, recipe_of(start), start.seed, progress=progress,

@@ -19,7 +19,7 @@ from actvla.latents import latents_for, select_compositions
 from actvla.manifest.compositions import read_compositions
 from actvla.manifest.db import Manifest, open_manifest
 from actvla.manifest.episodes import ORIGINAL_ORIGINS, default_base_suite
-from actvla.recording.features import IMAGE_KEYS, dataset_features
+from actvla.recording.features import dataset_features
 from actvla.sim.suites import load_suite
 from actvla.synthesis.grasp_map import base_grasps
 from actvla.synthesis.relabel import relabel_names
@@ -114,20 +114,25 @@ def _plan(c: Composition, target: int, latents: dict | None, relabel: RelabelNam
 
 
 def check_same_recording(workspace: Path, suite: str, recording: RecordingConfig) -> None:
-    """Synthetic episodes must have the originals' features: the same cameras, size and storage."""
+    """Synthetic episodes must have the originals' camera features: the same cameras, size and storage (the
+    names may differ: a LeRobot checkpoint's synthetic episodes carry its training data's names)."""
     for origin in _ORIGINALS:
         info = dataset_root(workspace, suite, origin) / "meta" / "info.json"
         if not info.exists():
             continue
-        have = {k: v for k, v in json.loads(info.read_text())["features"].items() if k in IMAGE_KEYS.values()}
-        want = {k: v for k, v in dataset_features((), recording).items() if k in IMAGE_KEYS.values()}
-        if _cameras(have) != _cameras(want):
+        have = _images(json.loads(info.read_text())["features"])
+        want = _images(dataset_features((), recording))
+        if sorted(_cameras(have).values()) != sorted(_cameras(want).values()):
             raise ValueError(
                 f"the originals at {info.parent.parent} have camera features {sorted(have) or 'none'} "
                 f"({_describe(have)}) but this synthesis would record {sorted(want) or 'none'} ({_describe(want)}): "
                 "pass SynthesisConfig(recording=...) equal to the originals' recording config "
                 "(`actvla synthesize --no-cameras` for state-only originals)"
             )
+
+
+def _images(features: dict) -> dict:
+    return {k: v for k, v in features.items() if v["dtype"] in ("video", "image")}
 
 
 def _cameras(features: dict) -> dict:

@@ -32,6 +32,7 @@ from actvla.manifest.synthesis import (
     rejected_reasons, synthetic_share,
 )
 from actvla.policy.checkpoint import load_policy, read_record
+from actvla.policy.lerobot_vla.recording import recording_for
 from actvla.process_pool import spawn_pool
 from actvla.recording.staged import record_staged
 from actvla.sim.outcome import failure_mode_of
@@ -70,6 +71,7 @@ def synthesize(
     checkpoint_dir = Path(checkpoint_dir).resolve()
     record = read_record(checkpoint_dir)
     policy = load_policy(checkpoint_dir)  # refuses altered weights or a config the code does not know
+    cfg = recording_for(policy, cfg)  # a LeRobot checkpoint's episodes record in its training data's format
     plans = plan_compositions(workspace, record.sha256, ood_suites, cfg, _shape(policy), tasks)
     _check_policy_fits(policy, plans, cfg)
     candidates = {p.composition_id: probe_candidates(p, cfg) for p in plans}

@@ -3,7 +3,9 @@
 - spec.py: the spec resolver and the checkpoint's provenance record (content hash);
 - observations.py: our frames -> the observation LeRobot's LIBERO env gives, and the feature check;
 - policy.py: LeRobotVlaPolicy, the `Policy` protocol with text-latent hooks on PaliGemma's Gemma;
-- tiny.py: tiny randomly initialised checkpoints of the real classes, for offline tests.
+- tiny.py: tiny randomly initialised checkpoints of the real classes, for offline tests;
+- recording.py: the recording of its synthetic episodes, the format of the data it was trained on;
+- training.py, train_main.py: its retraining by lerobot-train with its own train_config.json.
 
 Nothing here imports lerobot until a LeRobot checkpoint is loaded. See docs/lerobot_vla.md.
 """
