@@ -330,3 +330,11 @@ def test_staged_work_carries_its_configuration_from_staging_and_another_configur
     (again,) = stage_demonstrations(state_only, task, [], progress=False)
     assert again == path and staged_for(path, STATE_ONLY) and not staged_for(path, RecordingConfig())
     assert load_trajectory(path)[1].verdict.value == "accepted"
+    # a stamp written before a recording field existed is that field's default, not another configuration
+    owner = path.with_name(path.stem + ".owner.json")
+    stamped = json.loads(owner.read_text())
+    del stamped["recording"]["fps"], stamped["recording"]["camera_keys"]
+    owner.write_text(json.dumps(stamped))
+    assert staged_for(path, STATE_ONLY) and not staged_for(path, STATE_ONLY.model_copy(update={"fps": 10}))
+    owner.write_text(json.dumps({**stamped, "recording": {"cameras": "not a list"}}))
+    assert not staged_for(path, STATE_ONLY)

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Iterable, Iterator
 
 import numpy as np
+from pydantic import ValidationError
 from tqdm import tqdm
 
 from actvla.manifest import open_manifest
@@ -120,7 +121,12 @@ def stamp(path: Path, recording: RecordingConfig, run_id: str) -> None:
 def staged_for(path: Path, recording: RecordingConfig) -> bool:
     """Whether a staged file may be recorded under `recording`: unstamped, or stamped with the same configuration."""
     owner = _owner(path)
-    return owner is None or owner["recording"] == recording.model_dump(mode="json")
+    if owner is None:
+        return True
+    try:  # compared as configurations: a stamp written before a field existed holds that field's default
+        return RecordingConfig.model_validate(owner["recording"]) == recording
+    except ValidationError:
+        return False
 
 
 def _owner(path: Path) -> dict | None:
