@@ -382,6 +382,22 @@ def test_a_lerobot_spec_steers_a_synthesis_on_a_composed_task_and_refuses_a_reco
     assert rows == [("policy:add:scale=1:layers=1..", "over_budget")] * 2
 
 
+def test_the_synthesis_flow_derives_a_lerobot_checkpoints_recording_before_it_plans(factory, prefect_harness):
+    """The flow's stage leaves `recording` unset: its planning (the originals check, the progress) and the shards
+    both take the checkpoint's format, as `synthesize` does, instead of refusing originals of another size."""
+    from flows.synthesize import synthesize_flow
+    from schemas.runner import RunnerConfig
+    from schemas.steering import TliParams
+    from schemas.synthesis import SynthesisConfig, SynthesizeStage
+
+    ws, spec = factory
+    stage = SynthesizeStage(ood_suites=("lerobot_ood",), config=SynthesisConfig(
+        strategies=(TliParams(lam=4),), max_attempts=1, step_budget=4, target_per_composition=1, workers=1,
+        envs_per_worker=1))
+    (outcome,) = synthesize_flow(ws, stage, Path(spec), RunnerConfig(kind="threads")).compositions
+    assert outcome.attempts >= 1
+
+
 def test_iterate_records_in_the_checkpoints_format_and_retrains_it_with_lerobot_train_on_its_data_and_the_rollouts(
         factory, checkpoints, tmp_path):
     """One pass of `synthesize_iterations` from the π0.5 spec. A random tiny policy composes nothing, so the accept
