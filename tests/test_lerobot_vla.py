@@ -1,8 +1,10 @@
-"""LeRobot's π0 / π0.5 as our Policy (actvla.policy.lerobot_vla), offline: the real LeRobot classes, processors
-and from_pretrained on tiny randomly initialised checkpoints written here (tiny.py), with a local tokenizer."""
+"""LeRobot's π0 / π0.5 / SmolVLA as our Policy (actvla.policy.lerobot_vla), offline: the real LeRobot classes,
+processors and from_pretrained on tiny randomly initialised checkpoints written here (tiny.py), with a local tokenizer
+(π0/π0.5) or a local SmolVLM directory (SmolVLA)."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 from pathlib import Path
@@ -12,6 +14,7 @@ import pytest
 import torch
 
 from actvla.policy.checkpoint import load_policy, read_record
+from actvla.policy.hooks import pre_hooks
 from actvla.policy.lerobot_vla import checkpoint_sha256, parse_spec
 from actvla.policy.lerobot_vla.tiny import write_tiny_checkpoint
 from actvla.policy.steering import TextSteering, mean_text_latents
@@ -21,12 +24,13 @@ TASK_A = "put the cream cheese in the bowl"
 TASK_B = "put the bowl on the plate"
 OOD_TASK = "put the cream cheese on the plate"
 TEXTS = (TASK_A, TASK_B, OOD_TASK)
+KINDS = ("pi05", "pi0", "smolvla")
 
 
 @pytest.fixture(scope="module")
 def checkpoints(tmp_path_factory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("lerobot-ckpts")
-    return {kind: write_tiny_checkpoint(root / kind, kind, texts=TEXTS) for kind in ("pi05", "pi0")}
+    return {kind: write_tiny_checkpoint(root / kind, kind, texts=TEXTS) for kind in KINDS}
 
 
 @pytest.fixture(scope="module")
@@ -44,12 +48,22 @@ def frames(b: int = 3, seed: int = 0, task=TASK_A, size: int = 64, channel_first
 
 
 def language_slots(policy, batch) -> tuple[torch.Tensor, slice]:
-    """By hand: the prefix embeddings LeRobot's model builds, and where its language tokens sit in it."""
+    """By hand: the prefix embeddings LeRobot's model builds, and where its language tokens sit in it (π0/π0.5: last;
+    SmolVLA: after the image tokens of every camera, before the one state token)."""
     inputs = policy.policy_inputs(batch)
-    images, masks = policy.lerobot._preprocess_images(inputs)
-    embs, _, _ = policy.lerobot.model.embed_prefix(images, masks, inputs["observation.language.tokens"],
-                                                   inputs["observation.language.attention_mask"])
-    start = embs.shape[1] - policy.lerobot.config.tokenizer_max_length
+    tokens, mask = inputs["observation.language.tokens"], inputs["observation.language.attention_mask"]
+    model = policy.lerobot.model
+    if policy.policy_type == "smolvla":
+        images, masks = policy.lerobot.prepare_images(inputs)
+        embs, _, _ = model.embed_prefix(images, masks, tokens, mask, state=policy.lerobot.prepare_state(inputs))
+        start = sum(model.vlm_with_expert.embed_image(image).shape[1] for image in images)
+        language = model.vlm_with_expert.embed_language_tokens(tokens) * math.sqrt(embs.shape[-1])
+        assert torch.equal(embs[:, start:start + tokens.shape[1]], language)
+        assert embs.shape[1] == start + tokens.shape[1] + 1  # then the state token
+    else:
+        images, masks = policy.lerobot._preprocess_images(inputs)
+        embs, _, _ = model.embed_prefix(images, masks, tokens, mask)
+        start = embs.shape[1] - policy.lerobot.config.tokenizer_max_length
     return embs, slice(start, start + policy.text_len)
 
 
@@ -68,7 +82,7 @@ def test_a_lerobot_spec_loads_through_load_policy_and_its_record_hashes_its_file
     assert checkpoint_sha256(other) != record.sha256
 
 
-@pytest.mark.parametrize("kind", ["pi05", "pi0"])
+@pytest.mark.parametrize("kind", KINDS)
 def test_predict_chunk_returns_a_chunk_of_seven_d_actions_per_frame_in_one_forward(policies, kind):
     policy = policies[kind]
     cfg = policy.lerobot.config
@@ -80,10 +94,10 @@ def test_predict_chunk_returns_a_chunk_of_seven_d_actions_per_frame_in_one_forwa
     assert np.array_equal(policy.predict_chunk(frames(3, channel_first=True)), actions)
     batch = policy.policy_inputs(frames(2, task=[TASK_A, TASK_B]))
     assert batch["observation.language.tokens"].shape == (2, cfg.tokenizer_max_length)
-    assert TASK_B in batch["task"][1] and (kind == "pi0") == batch["task"][0].endswith("\n")
+    assert TASK_B in batch["task"][1] and (kind != "pi05") == batch["task"][0].endswith("\n")
 
 
-@pytest.mark.parametrize("kind", ["pi05", "pi0"])
+@pytest.mark.parametrize("kind", KINDS)
 def test_capture_returns_the_residual_stream_per_layer_at_the_language_token_positions(policies, kind):
     policy = policies[kind]
     batch = frames(2, task=[TASK_A, TASK_B])
@@ -92,20 +106,20 @@ def test_capture_returns_the_residual_stream_per_layer_at_the_language_token_pos
     embs, slots = language_slots(policy, batch)
     assert torch.equal(latents[:, 0], embs[:, slots].float())  # layer 0's input there: the token embeddings
     seen = []
-    handle = policy.layers[2].register_forward_pre_hook(lambda _m, args: seen.append(args[0].clone()))
+    handle = policy.blocks[2].register_forward_pre_hook(lambda _m, args: seen.append(args[0].clone()))
     try:
         torch.manual_seed(0)
         policy.predict_chunk(batch)
     finally:
         handle.remove()
-    assert len(seen) == 1  # the layers run once per query: the prefix pass (denoising runs the expert only)
+    assert len(seen) == 1  # the hooked blocks run once per query: the prefix pass (denoising runs the expert only)
     assert torch.equal(latents[:, 2], seen[0][:, slots])
     mean = mean_text_latents(policy, [frames(2, seed=1), frames(3, seed=2)])  # a base task's latent
     both = torch.cat([policy.capture_text_latents(frames(2, seed=1)), policy.capture_text_latents(frames(3, seed=2))])
     assert torch.allclose(mean, both.mean(0), atol=1e-6)
 
 
-@pytest.mark.parametrize("kind", ["pi05", "pi0"])
+@pytest.mark.parametrize("kind", KINDS)
 def test_steering_changes_the_hidden_states_exactly_by_the_schedule(policies, kind):
     policy = policies[kind]
     batch = frames(2)
@@ -119,14 +133,14 @@ def test_steering_changes_the_hidden_states_exactly_by_the_schedule(policies, ki
     def keep(l, into=inputs):
         return lambda _m, args: into.__setitem__(l, args[0].clone())
 
-    handle = policy.layers[1].register_forward_pre_hook(keep(1, unsteered_inputs))
+    handle = policy.blocks[1].register_forward_pre_hook(keep(1, unsteered_inputs))
     try:
         plain = policy.capture_text_latents(batch)
     finally:
         handle.remove()
 
     with policy.steer(deltas):
-        handles = [policy.layers[l].register_forward_pre_hook(keep(l)) for l in range(policy.n_layers)]
+        handles = [policy.blocks[l].register_forward_pre_hook(keep(l)) for l in range(policy.n_layers)]
         try:
             steered = policy.capture_text_latents(batch)
         finally:
@@ -143,6 +157,9 @@ def test_steering_changes_the_hidden_states_exactly_by_the_schedule(policies, ki
 
     def by_hand(delta):  # the formula, hooked by hand at the language positions
         def hook(_m, args):
+            if kind == "smolvla":  # into the norm's input itself: the layer adds that tensor back as its residual
+                args[0][:, slots] += delta
+                return None
             x = args[0].clone()
             x[:, slots] = x[:, slots] + delta
             return (x, *args[1:])
@@ -150,7 +167,7 @@ def test_steering_changes_the_hidden_states_exactly_by_the_schedule(policies, ki
 
     torch.manual_seed(0)
     unsteered = policy.predict_chunk(batch)
-    handles = [policy.layers[l].register_forward_pre_hook(by_hand(d)) for l, d in deltas.items()]
+    handles = [policy.blocks[l].register_forward_pre_hook(by_hand(d)) for l, d in deltas.items()]
     try:
         torch.manual_seed(0)
         expected = policy.predict_chunk(batch)
@@ -166,6 +183,101 @@ def test_steering_changes_the_hidden_states_exactly_by_the_schedule(policies, ki
     with pytest.raises(ValueError, match="out of range"):
         with policy.steer({3: t_a[0]}):
             pass
+
+
+def test_smolvla_steering_reaches_the_residual_its_decoder_layer_adds_back(policies):
+    """SmolVLM's decoder layers are never called as modules (SmolVLMWithExpertModel.forward calls their parts), so the
+    hook sits on each layer's input_layernorm and steers in place. Layer 1's output (layer 2's input) is then what
+    layer 1 computes from h + δ through the norm (Q, K, V) *and* the residual: here lerobot's attention half
+    (forward_attn_layer) and the residual and MLP half by hand, on the steered input. A hook that hands the norm a
+    steered copy instead (the residual kept unsteered) gives another output: the in-place write is what reaches the
+    residual."""
+    from lerobot.policies.common.vla_utils import make_att_2d_masks
+
+    policy = policies["smolvla"]
+    assert policy.lerobot.config.attention_mode == "cross_attn"  # denoising: layers 0, 2 self-, layer 1 cross-attention
+    batch = frames(2)
+    delta = torch.randn(policy.text_len, policy.d_model, generator=torch.Generator().manual_seed(1))
+    seen: dict = {}
+
+    def keep(name):
+        return lambda _m, args: seen.__setitem__(name, args[0].clone())
+
+    with pre_hooks([(policy.blocks[1], keep("plain")), (policy.blocks[2], keep("plain next"))]):
+        plain = policy.capture_text_latents(batch)
+    with policy.steer({1: delta}), pre_hooks([(policy.blocks[1], keep("in")), (policy.blocks[2], keep("next"))]):
+        policy.capture_text_latents(batch)
+    _, slots = language_slots(policy, batch)
+    assert torch.equal(seen["in"][:, slots], plain[:, 1] + delta)
+
+    inputs = policy.policy_inputs(batch)
+    model, vlm = policy.lerobot.model, policy.lerobot.model.vlm_with_expert
+    images, masks = policy.lerobot.prepare_images(inputs)
+    _, pad, att = model.embed_prefix(images, masks, inputs["observation.language.tokens"],
+                                     inputs["observation.language.attention_mask"],
+                                     state=policy.lerobot.prepare_state(inputs))
+    layers = vlm.get_vlm_model().text_model.layers
+    x = seen["in"]
+    (attention,), _ = vlm.forward_attn_layer([layers, [None] * len(layers)], [x, None], 1, torch.cumsum(pad, 1) - 1,
+                                             make_att_2d_masks(pad, att), 2, vlm.config.text_config.head_dim,
+                                             use_cache=False)
+    residual = layers[1].self_attn.o_proj(attention) + x
+    assert torch.equal(layers[1].mlp(layers[1].post_attention_layernorm(residual)) + residual, seen["next"])
+    assert not torch.allclose(seen["next"], seen["plain next"])
+
+    def norm_only(_m, args):
+        x = args[0].clone()
+        x[:, slots] += delta
+        return (x,)
+
+    with pre_hooks([(policy.blocks[1], norm_only), (policy.blocks[2], keep("norm only next"))]):
+        policy.capture_text_latents(batch)
+    assert not torch.allclose(seen["norm only next"], seen["next"])
+
+
+def test_smolvla_with_load_vlm_weights_is_built_as_lerobot_builds_it_without_the_vlms_weights(tmp_path):
+    """A checkpoint fine-tuned from smolvla_base says load_vlm_weights=true: LeRobot loads the VLM's pretrained weights
+    (here: saved in the tiny VLM directory) in bfloat16, then model.safetensors overwrites them. The adapter builds the
+    VLM from its config alone and gets the same model: every parameter and buffer of the same dtype and value, the same
+    actions; steering casts the float32 delta to the bfloat16 residual."""
+    from lerobot.policies.factory import get_policy_class
+
+    directory = write_tiny_checkpoint(tmp_path / "svla", "smolvla", texts=TEXTS, vlm_weights=True)
+    assert json.loads((directory / "config.json").read_text())["load_vlm_weights"] is True
+    ours = load_policy(f"lerobot:{directory}")
+    theirs = get_policy_class("smolvla").from_pretrained(str(directory), local_files_only=True)
+    mine, lerobots = ours.lerobot.state_dict(keep_vars=True), theirs.state_dict(keep_vars=True)
+    mine |= dict(ours.lerobot.named_buffers())
+    lerobots |= dict(theirs.named_buffers())
+    assert mine.keys() == lerobots.keys()
+    assert all(mine[k].dtype == lerobots[k].dtype and torch.equal(mine[k], lerobots[k]) for k in mine)
+    assert ours.blocks[1].weight.dtype == torch.bfloat16
+    inputs = ours.policy_inputs(frames(2))
+    torch.manual_seed(0)
+    expected = theirs.predict_action_chunk(inputs)
+    torch.manual_seed(0)
+    assert torch.equal(ours.lerobot.predict_action_chunk(inputs), expected)
+    delta = torch.full((ours.text_len, ours.d_model), 0.5)
+    plain = ours.capture_text_latents(frames(2))
+    with ours.steer({1: delta}):
+        steered = ours.capture_text_latents(frames(2))
+    assert torch.equal(steered[:, 1], (plain[:, 1].bfloat16() + delta.bfloat16()).float())
+
+
+def test_the_adapter_refuses_other_lerobot_types_and_options_a_type_has_not(checkpoints, tmp_path):
+    from lerobot.policies.factory import make_policy_config
+
+    act = tmp_path / "act"
+    act.mkdir()
+    make_policy_config("act")._save_pretrained(act)
+    for name in ("model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json"):
+        (act / name).write_text("{}")
+    with pytest.raises(ValueError, match=r"a LeRobot 'act' checkpoint; the adapter runs pi05, pi0, smolvla"):
+        load_policy(f"lerobot:{act}")
+    with pytest.raises(ValueError, match="SmolVLA's config has no dtype"):
+        load_policy(f"lerobot:{checkpoints['smolvla']}?dtype=bfloat16")
+    with pytest.raises(ValueError, match="the vlm option names SmolVLA's VLM directory; a pi05 checkpoint has none"):
+        load_policy(f"lerobot:{checkpoints['pi05']}?vlm=/nowhere")
 
 
 def test_text_len_restricts_the_text_slots_to_the_first_language_tokens(checkpoints, policies):
@@ -190,13 +302,13 @@ def test_a_checkpoint_whose_inputs_the_environment_cannot_give_is_refused_by_nam
         renamed.featurizer.text.check(" ".join([TASK_A] * 8))
 
 
-def test_the_adapter_hands_the_policy_exactly_what_lerobots_libero_env_would(checkpoints, policies):
-    """The silent-0 % guard. One simulator state of a real libero_goal task; LeRobot's path is lerobot-eval's:
-    lerobot.envs.libero.LiberoEnv._format_raw_obs (its camera mapping) -> preprocess_observation (as the vector
-    env batches it) -> LiberoProcessorStep (flip, 8-d state) -> the checkpoint's preprocessor built as
-    lerobot_eval.py builds it. Ours: PolicyController.frame_batch (and the recorder's frame, as latents read
-    it) -> LeRobotVlaPolicy.policy_inputs. LeRobot's env wraps our simulator (its `_env`), so both read one
-    render (our stock profile is the OffScreenRenderEnv's renderer: a ControlEnv with cameras)."""
+def lerobot_eval_and_ours(policy, checkpoint: Path) -> tuple[dict, list[dict]]:
+    """One simulator state of a real libero_goal task as lerobot-eval hands it to `policy`, and as the adapter does.
+    LeRobot's path is lerobot-eval's: lerobot.envs.libero.LiberoEnv._format_raw_obs (its camera mapping) ->
+    preprocess_observation (as the vector env batches it) -> LiberoProcessorStep (flip, 8-d state) -> the checkpoint's
+    preprocessor built as lerobot_eval.py builds it. Ours: PolicyController.frame_batch (and the recorder's frame, as
+    latents read it) -> LeRobotVlaPolicy.policy_inputs. LeRobot's env wraps our simulator (its `_env`), so both read
+    one render (our stock profile is the OffScreenRenderEnv's renderer: a ControlEnv with cameras)."""
     from libero.libero import benchmark
     from lerobot.envs.configs import LiberoEnv as LiberoEnvConfig
     from lerobot.envs.libero import LiberoEnv as LeRobotLiberoEnv
@@ -209,7 +321,6 @@ def test_the_adapter_hands_the_policy_exactly_what_lerobots_libero_env_would(che
     from actvla.sim.suites import load_suite
     from schemas.recording import RecordingConfig
 
-    policy = policies["pi05"]
     size = policy.config.model.image_size
     env = LiberoEnv(load_suite("libero_goal").task(TASK_A), render=True, image_size=size, render_profile="stock")
     try:
@@ -230,7 +341,7 @@ def test_the_adapter_hands_the_policy_exactly_what_lerobots_libero_env_would(che
         observation["task"] = [TASK_A]
         env_preprocessor, _ = LiberoEnvConfig().get_env_processors()
         cfg = policy.lerobot.config
-        preprocessor, _ = make_pre_post_processors(cfg, pretrained_path=str(checkpoints["pi05"]), preprocessor_overrides={
+        preprocessor, _ = make_pre_post_processors(cfg, pretrained_path=str(checkpoint), preprocessor_overrides={
             "device_processor": {"device": str(cfg.device)}, "rename_observations_processor": {"rename_map": {}}})
         theirs = preprocessor(env_preprocessor(observation))
 
@@ -238,17 +349,52 @@ def test_the_adapter_hands_the_policy_exactly_what_lerobots_libero_env_would(che
         controller.reset(env, raw)
         recorded = frame_from_obs(env, raw, np.zeros(7), TASK_A, scene_instances(env.task), RecordingConfig(image_size=size))
         cached = {k: np.asarray(v)[None] for k, v in recorded.items() if k.startswith("observation.")}
-        for ours in (policy.policy_inputs(controller.frame_batch(raw)), policy.policy_inputs({**cached, "task": TASK_A})):
-            keys = [k for k, v in theirs.items() if isinstance(v, torch.Tensor)]
-            assert sorted(keys) == sorted(["observation.images.image", "observation.images.image2", "observation.state",
-                                           "observation.language.tokens", "observation.language.attention_mask"])
-            for key in keys:
-                assert torch.equal(ours[key], theirs[key]), key
-            assert ours["task"] == theirs["task"]
-        image = theirs["observation.images.image"]
-        assert image.shape == (1, 3, size, size) and not torch.equal(image, image.flip(2, 3))  # the flip is seen
+        ours = [policy.policy_inputs(controller.frame_batch(raw)), policy.policy_inputs({**cached, "task": TASK_A})]
     finally:
         env.close()
+    image = theirs["observation.images.image"]
+    assert image.shape == (1, 3, size, size) and not torch.equal(image, image.flip(2, 3))  # the flip is seen
+    keys = [k for k, v in theirs.items() if isinstance(v, torch.Tensor)]
+    assert sorted(keys) == sorted(["observation.images.image", "observation.images.image2", "observation.state",
+                                   "observation.language.tokens", "observation.language.attention_mask"])
+    return theirs, ours
+
+
+def test_the_adapter_hands_the_policy_exactly_what_lerobots_libero_env_would(checkpoints, policies):
+    """The silent-0 % guard (π0.5): images, state, tokens, mask and prompt bitwise lerobot-eval's."""
+    theirs, ours = lerobot_eval_and_ours(policies["pi05"], checkpoints["pi05"])
+    for inputs in ours:
+        for key, value in theirs.items():
+            if isinstance(value, torch.Tensor):
+                assert torch.equal(inputs[key], value), key
+        assert inputs["task"] == theirs["task"]
+
+
+def test_smolvla_gets_lerobots_libero_observation_and_its_prompt_padded_to_the_text_slots(checkpoints, policies):
+    """SmolVLA: images and prompt bitwise lerobot-eval's, the normalised state to float32 rounding (our frames compute
+    the axis-angle in float64, LiberoProcessorStep in float32: 1 ulp apart here; π0.5's quantile normalisation happens
+    to round it away). Its saved preprocessor pads the tokens to the batch's longest prompt; the adapter pads them to
+    tokenizer_max_length (fixed text slots): the same tokens, then padding that no token attends to, so the actions
+    are lerobot-eval's up to float rounding."""
+    policy = policies["smolvla"]
+    theirs, ours = lerobot_eval_and_ours(policy, checkpoints["smolvla"])
+    tokens, mask = theirs["observation.language.tokens"], theirs["observation.language.attention_mask"]
+    n = tokens.shape[1]
+    assert mask.all() and n < policy.language_len  # lerobot-eval's: this prompt's own length
+    for inputs in ours:
+        for key in ("observation.images.image", "observation.images.image2"):
+            assert torch.equal(inputs[key], theirs[key]), key
+        assert torch.allclose(inputs["observation.state"], theirs["observation.state"], atol=1e-7, rtol=0)
+        assert inputs["task"] == theirs["task"] == [f"{TASK_A}\n"]
+        assert inputs["observation.language.tokens"].shape == (1, policy.language_len)
+        assert torch.equal(inputs["observation.language.tokens"][:, :n], tokens)
+        assert torch.equal(inputs["observation.language.attention_mask"][:, :n], mask)
+        assert not inputs["observation.language.attention_mask"][:, n:].any()
+        torch.manual_seed(0)
+        expected = policy.lerobot.predict_action_chunk(theirs)
+        torch.manual_seed(0)
+        actions = policy.lerobot.predict_action_chunk(inputs)
+        assert torch.allclose(actions, expected, atol=1e-5, rtol=0)
 
 
 def write_train_config(checkpoint: Path, dataset_root: Path, **fields) -> Path:
@@ -379,6 +525,37 @@ def test_a_lerobot_spec_steers_a_synthesis_on_a_composed_task_and_refuses_a_reco
     with open_manifest(ws, read_only=True) as manifest:
         rows = manifest.fetchall("""SELECT s.steering, e.verdict FROM synthetic_episodes s JOIN episodes e
                                     USING (episode_uid) WHERE s.steering LIKE 'policy:%'""")
+    assert rows == [("policy:add:scale=1:layers=1..", "over_budget")] * 2
+
+
+def test_a_smolvla_spec_gives_latents_and_steers_a_synthesis_on_a_composed_task(factory):
+    """The factory's camera originals, a tiny SmolVLA: latents of both base tasks (its text width, 3 layers, 16 slots),
+    then tli-steered attempts of their composition through `synthesize` (2 lockstep envs); relabel is refused."""
+    from actvla.latents import extract_latents
+    from actvla.manifest.db import open_manifest
+    from actvla.synthesis import synthesize
+    from schemas.compose import TaskRef
+    from schemas.steering import RelabelParams, TliParams
+    from schemas.synthesis import LatentConfig, SynthesisConfig
+    from test_synthesis import add_composition
+
+    ws, _ = factory
+    spec = f"lerobot:{write_tiny_checkpoint(ws.parent / 'smolvla', 'smolvla', texts=TEXTS)}?text_len=16"
+    refs = [TaskRef(suite="libero_goal", instruction=t) for t in (TASK_A, TASK_B)]
+    latents = extract_latents(ws, Path(spec), refs, LatentConfig(frames_per_episode=4))
+    assert [(x.n_layers, x.text_len, x.d_model) for x in latents] == [(3, 16, 64)] * 2
+    add_composition(ws, "smolvla_ood", lam=4)
+    cfg = SynthesisConfig(strategies=(TliParams(lam=4),), max_attempts=2, step_budget=6, target_per_composition=1,
+                          workers=1, envs_per_worker=2)
+    with pytest.raises(ValueError, match="relabel rewrites object poses or identities"):
+        synthesize(ws, Path(spec), ["smolvla_ood"], cfg.model_copy(update={"strategies": (RelabelParams(),)}),
+                   progress=False)
+    report = synthesize(ws, Path(spec), ["smolvla_ood"], cfg, progress=False)
+    (outcome,) = report.compositions
+    assert report.checkpoint_sha256 == read_record(spec).sha256 and outcome.attempts == 2
+    with open_manifest(ws, read_only=True) as manifest:
+        rows = manifest.fetchall("""SELECT s.steering, e.verdict FROM synthetic_episodes s JOIN episodes e
+                                    USING (episode_uid) WHERE s.ood_suite = 'smolvla_ood'""")
     assert rows == [("policy:add:scale=1:layers=1..", "over_budget")] * 2
 
 

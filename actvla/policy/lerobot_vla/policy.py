@@ -1,36 +1,29 @@
-"""The `Policy` protocol around LeRobot's π0 / π0.5 (`PreTrainedPolicy.from_pretrained(local dir)`).
+"""The `Policy` protocol around LeRobot's π0 / π0.5 / SmolVLA (`PreTrainedPolicy.from_pretrained(local dir)`).
 
 Acting. A frame batch (ours: actvla.policy.controller / lockstep / the latents' cached frames)
 becomes the observation LeRobot's LIBERO env would give (actvla.policy.lerobot_vla.observations),
 then goes through the checkpoint's own saved preprocessor (rename, normalise, π0.5's state
-discretisation into the prompt, PaliGemma tokenisation, device) and
-`policy.predict_action_chunk`; the saved postprocessor unnormalises. `chunk_len` is the
-config's `chunk_size`, `n_execute` its `n_action_steps` (what `select_action` plays of each
-chunk). A batch of B frames (several lockstep envs) is one forward.
+discretisation into the prompt, tokenisation, device) and `policy.predict_action_chunk`; the
+saved postprocessor unnormalises. `chunk_len` is the config's `chunk_size`, `n_execute` its
+`n_action_steps` (what `select_action` plays of each chunk). A batch of B frames (several
+lockstep envs) is one forward.
 
-Where the hooks sit. π0 and π0.5 run the prefix [SigLIP tokens of every camera (empty-camera
-slots included), language tokens] through PaliGemma's Gemma decoder once per query, with
-`use_cache=True`; the denoising steps then run only the action expert over the cached keys
-and values. Capture and steering are `forward_pre_hook`s on the decoder layers
-`policy.model.paligemma_with_expert.paligemma.model.language_model.layers[l]`, whose first
-positional argument is the residual stream entering layer l. Those layers are called as
-modules only in that prefix pass (training's joint pass calls their parts directly and is
-never hooked here), so a steered query computes its text states — and the K/V cache every
-denoising step attends to — from the steered residual stream.
-
-Which positions are the instruction. The language tokens are the last `tokenizer_max_length`
-positions of the prefix (right-padded by the tokenizer, so slot k is the k-th token: <bos>,
-then the prompt). π0's prompt is the instruction plus a newline; π0.5's is
-"Task: <instruction>, State: <8 discretised numbers>;\\nAction: ". The text slots are the
-first `text_len` of those positions (default: all of them, padding included, combined slot by
-slot as actvla.latents describes); `?text_len=N` restricts capture and steering to the first N
-(for π0.5, e.g. to stay before the state tokens). Latents are float32 on the CPU, shape
-(B, n_layers, text_len, d) with d the Gemma width; steering deltas are cast to the model's
-dtype.
+Where the hooks sit and which positions are the instruction's: per LeRobot type, in
+actvla.policy.lerobot_vla.backbones (π0/π0.5: pre-hooks on PaliGemma's Gemma decoder layers, the
+language tokens last in the prefix; SmolVLA: in-place pre-hooks on each SmolVLM decoder layer's
+`input_layernorm`, the language tokens after the image tokens, before the state token). The
+hooks act in the prefix pass, once per query, whose K/V cache every denoising step reads, so
+steering there steers the whole chunk. Language slot k is the k-th token the tokenizer gives
+(right-padded to `tokenizer_max_length`; PaliGemma's begins with <bos>): π0's prompt is the instruction and a newline, π0.5's
+"Task: <instruction>, State: <8 discretised numbers>;\\nAction: ", SmolVLA's the instruction and a
+newline. The text slots are the first `text_len` of them (default: all, padding included, combined
+slot by slot as actvla.latents describes); `?text_len=N` restricts capture and steering to the first
+N (for π0.5, e.g. to stay before the state tokens). Latents are float32 on the CPU, shape
+(B, n_layers, text_len, d) with d the VLM's text width; steering deltas are cast to the model's dtype.
 """
 from __future__ import annotations
 
-from contextlib import AbstractContextManager, nullcontext
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Mapping
@@ -39,12 +32,11 @@ import numpy as np
 import torch
 
 from actvla.policy.hooks import pre_hooks, steering_hooks
-from actvla.policy.lerobot_vla.compat import ensure_pi_gemma_compat
+from actvla.policy.lerobot_vla.backbones import FAMILIES
 from actvla.policy.lerobot_vla.observations import ENV_KEYS, OBS_STATE, check_features, env_observation
-from actvla.policy.lerobot_vla.tiny import TOKENIZER_DIR, read_tiny, tiny_architecture
 from schemas.policy import CameraModelConfig, PolicyInputs
 
-SUPPORTED = ("pi05", "pi0")
+SUPPORTED = tuple(FAMILIES)
 DTYPES = ("float32", "bfloat16")
 
 
@@ -82,16 +74,15 @@ class PromptCheck:
 
 
 class LeRobotVlaPolicy:
-    """π0 / π0.5 from a local LeRobot checkpoint directory, as our `Policy` (actvla.policy.protocol)."""
+    """π0 / π0.5 / SmolVLA from a local LeRobot checkpoint directory, as our `Policy` (actvla.policy.protocol)."""
 
     def __init__(self, directory: Path, *, device: str = "cpu", dtype: str | None = None,
                  rename_map: Mapping[str, str] | None = None, tokenizer: str | None = None,
-                 text_len: int | None = None):
+                 text_len: int | None = None, vlm: str | None = None):
         from lerobot.configs import PreTrainedConfig
         from lerobot.policies.factory import get_policy_class, make_pre_post_processors
         from lerobot.processor import RenameObservationsProcessorStep, TokenizerProcessorStep
 
-        ensure_pi_gemma_compat()
         self.directory = Path(directory)
         for name in ("config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json"):
             if not (self.directory / name).exists():
@@ -100,24 +91,25 @@ class LeRobotVlaPolicy:
                     "lerobot-train saves it) holds config.json, model.safetensors and the saved pre/post-processors")
         cfg = PreTrainedConfig.from_pretrained(str(self.directory), local_files_only=True)
         if cfg.type not in SUPPORTED:
-            hint = (" (SmolVLA's decoder layers are not called as modules, so layer hooks cannot steer it; "
-                    "see docs/lerobot_vla.md)") if cfg.type == "smolvla" else ""
             raise ValueError(f"{self.directory} is a LeRobot {cfg.type!r} checkpoint; the adapter runs "
-                             f"{', '.join(SUPPORTED)}{hint}")
+                             f"{', '.join(SUPPORTED)}")
+        family = FAMILIES[cfg.type]
+        family.compat()
         if dtype is not None and dtype not in DTYPES:
             raise ValueError(f"dtype must be one of {DTYPES}, not {dtype!r}")
+        own_tokenizer = family.configure(cfg, self.directory, dtype=dtype, vlm=vlm)
         cfg.device = device
-        if dtype is not None:
-            cfg.dtype = dtype
         cfg.pretrained_path = str(self.directory)
         self.policy_type = cfg.type
 
+        tokenizer_step = family.tokenizer_step()
+        if tokenizer is not None or own_tokenizer is not None:
+            tokenizer_step["tokenizer_name"] = str(tokenizer or own_tokenizer)
         overrides: dict = {"device_processor": {"device": device}}
+        if tokenizer_step:
+            overrides["tokenizer_processor"] = tokenizer_step
         if rename_map:
             overrides["rename_observations_processor"] = {"rename_map": dict(rename_map)}
-        local_tokenizer = self.directory / TOKENIZER_DIR
-        if tokenizer is not None or local_tokenizer.is_dir():
-            overrides["tokenizer_processor"] = {"tokenizer_name": str(tokenizer or local_tokenizer)}
         self.preprocessor, self.postprocessor = make_pre_post_processors(
             cfg, pretrained_path=str(self.directory), preprocessor_overrides=overrides)
         renames = [s for s in self.preprocessor.steps if isinstance(s, RenameObservationsProcessorStep)]
@@ -127,24 +119,23 @@ class LeRobotVlaPolicy:
         if not tokenizers:
             raise ValueError(f"{self.directory}: the saved preprocessor has no tokenizer step")
 
-        tiny = read_tiny(self.directory)
-        with tiny_architecture(cfg.type, tiny) if tiny is not None else nullcontext():
+        with family.building(cfg, self.directory):
             self.lerobot = get_policy_class(cfg.type).from_pretrained(str(self.directory), config=cfg,
                                                                        local_files_only=True)
         self._check_weights()
         self.lerobot.eval()
 
-        self.layers = self.lerobot.model.paligemma_with_expert.paligemma.model.language_model.layers
-        text_cfg = self.lerobot.model.paligemma_with_expert.paligemma.config.text_config
         self.language_len = int(cfg.tokenizer_max_length)
         self._text_len = self.language_len if text_len is None else int(text_len)
         if not 1 <= self._text_len <= self.language_len:
             raise ValueError(f"text_len={self._text_len} must be in 1..tokenizer_max_length={self.language_len}")
-        self.d_model = int(text_cfg.hidden_size)
-        heads = int(text_cfg.num_attention_heads)
+        self.backbone = family.backbone(self.lerobot, self.language_len, self.image_size)
+        self.blocks = self.backbone.blocks
+        self.d_model = self.backbone.d_model
+        heads = self.backbone.n_heads
         self.config = LeRobotVlaConfig(
             model=CameraModelConfig(
-                d_model=self.d_model, n_layers=len(self.layers), n_heads=heads if self.d_model % heads == 0 else 1,
+                d_model=self.d_model, n_layers=len(self.blocks), n_heads=heads if self.d_model % heads == 0 else 1,
                 max_text_len=self._text_len, image_size=self.image_size, chunk_len=int(cfg.chunk_size),
                 n_execute=int(cfg.n_action_steps), action_dim=int(cfg.output_features["action"].shape[0]),
                 state_dim=8,
@@ -156,12 +147,14 @@ class LeRobotVlaPolicy:
         self.featurizer = SimpleNamespace(text=PromptCheck(tokenizers[0].input_tokenizer, self.language_len, cfg.type))
 
     def _check_weights(self) -> None:
-        """LeRobot's pi0/pi05 `from_pretrained` prints and carries on with random weights when the file does not
-        match the config; load the file once more, strictly, so a mismatch is an error here."""
+        """LeRobot's `from_pretrained` prints and carries on with random weights when the file does not match the
+        config; load the file once more, strictly, so a mismatch (or a weight the file lacks) is an error here."""
         from safetensors.torch import load_file
 
-        state = self.lerobot._fix_pytorch_state_dict_keys(load_file(str(self.directory / "model.safetensors")),
-                                                          self.lerobot.config)
+        state = load_file(str(self.directory / "model.safetensors"))
+        fix = getattr(self.lerobot, "_fix_pytorch_state_dict_keys", None)  # π0/π0.5's renames of older key names
+        if fix is not None:
+            state = fix(state, self.lerobot.config)
         state = {k if k.startswith("model.") else f"model.{k}": v for k, v in state.items()}
         try:
             self.lerobot.load_state_dict(state, strict=True)
@@ -171,7 +164,7 @@ class LeRobotVlaPolicy:
     # -- the Policy protocol ----------------------------------------------------------
     @property
     def n_layers(self) -> int:
-        return len(self.layers)
+        return len(self.blocks)
 
     @property
     def text_len(self) -> int:
@@ -204,10 +197,7 @@ class LeRobotVlaPolicy:
         return self.postprocessor(actions).float().numpy()
 
     def _slots(self, x: torch.Tensor) -> slice:
-        start = x.shape[1] - self.language_len
-        if start < 0:
-            raise RuntimeError(f"a decoder layer saw {x.shape[1]} positions, fewer than the {self.language_len} "
-                               "language tokens: not the prefix pass")
+        start = self.backbone.language_start(x.shape[1])
         return slice(start, start + self._text_len)
 
     @torch.no_grad()
@@ -224,7 +214,7 @@ class LeRobotVlaPolicy:
                 raise _CaptureDone
 
         inputs = self.policy_inputs(batch)
-        with pre_hooks((layer, grab) for layer in self.layers):
+        with pre_hooks((block, grab) for block in self.blocks):
             try:
                 self.lerobot.predict_action_chunk(inputs)
             except _CaptureDone:
@@ -237,8 +227,8 @@ class LeRobotVlaPolicy:
               mode: Literal["add", "replace"] = "add") -> AbstractContextManager[None]:
         """Within the block, the prefix pass gets h_l[text] += delta_l ('add') or := delta_l ('replace') at the
         input of decoder layer l; keys 0..n_layers-1, values broadcast to (B, text_len, d), e.g. (text_len, d)."""
-        return pre_hooks(steering_hooks(self.layers, deltas_per_layer, mode, slots=self._slots,
-                                        text_len=self._text_len, width=self.d_model))
+        return pre_hooks(steering_hooks(self.blocks, deltas_per_layer, mode, slots=self._slots,
+                                        text_len=self._text_len, width=self.d_model, in_place=self.backbone.in_place))
 
 
 __all__ = ["LeRobotVlaPolicy", "LeRobotVlaConfig", "SUPPORTED", "ENV_KEYS", "OBS_STATE"]

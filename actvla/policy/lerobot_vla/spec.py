@@ -10,13 +10,16 @@ no actvla checkpoint.json) to this package. Options, as a URL query:
   `--rename_map` (the env gives observation.images.image, observation.images.image2, observation.state);
 - `tokenizer=/dir`: a local tokenizer directory instead of the one the saved preprocessor names
   (a checkpoint's own `tokenizer/` subdirectory is used when present);
-- `text_len=N`: only the first N language slots are text slots (actvla.policy.lerobot_vla.policy).
+- `text_len=N`: only the first N language slots are text slots (actvla.policy.lerobot_vla.policy);
+- `vlm=/dir` (SmolVLA): a local directory of its VLM's config and processor files instead of
+  `vlm_model_name` (a checkpoint's own `vlm/` subdirectory is used when present).
 
 The spec survives the stages' `Path(...).resolve()` (which prefixes the working directory):
 everything after the last `lerobot:` is the spec. A LeRobot checkpoint has no checkpoint.json,
 so its record is built from its files: `sha256` hashes the sha256 of each file that decides its
 behaviour (model.safetensors, config.json, the saved pre/post-processors and their statistics,
-and the tiny-architecture file of a test checkpoint); the training fields actvla would have
+the tiny-architecture file of a test checkpoint and the files of its own `vlm/` directory, whose config
+builds a SmolVLA's VLM); the training fields actvla would have
 recorded are zeros, and `checkpoint_id` is `lerobot-<type>-<sha256[:12]>`.
 """
 from __future__ import annotations
@@ -33,7 +36,7 @@ from schemas.policy import CheckpointRecord
 PREFIX = "lerobot:"
 ACTVLA_RECORD = "checkpoint.json"
 LEROBOT_TYPES = ("pi05", "pi0", "smolvla", "pi0_fast")
-OPTIONS = ("device", "dtype", "rename", "tokenizer", "text_len")
+OPTIONS = ("device", "dtype", "rename", "tokenizer", "text_len", "vlm")
 
 
 @dataclass(frozen=True)
@@ -44,6 +47,7 @@ class LeRobotSpec:
     rename_map: tuple[tuple[str, str], ...] = ()
     tokenizer: str | None = None
     text_len: int | None = None
+    vlm: str | None = None
     options: dict = field(default_factory=dict, compare=False)
 
 
@@ -66,7 +70,8 @@ def parse_spec(spec: str | Path) -> LeRobotSpec | None:
         return LeRobotSpec(
             directory=Path(path).expanduser().resolve(), device=options.get("device", "cpu"),
             dtype=options.get("dtype") or None, rename_map=tuple(renames), tokenizer=options.get("tokenizer") or None,
-            text_len=int(options["text_len"]) if options.get("text_len") else None, options=options,
+            text_len=int(options["text_len"]) if options.get("text_len") else None, vlm=options.get("vlm") or None,
+            options=options,
         )
     directory = Path(spec)
     if is_lerobot_checkpoint(directory):
@@ -88,7 +93,7 @@ def is_lerobot_checkpoint(directory: Path) -> bool:
 
 def behaviour_files(directory: Path) -> list[Path]:
     """The files whose content decides what the checkpoint does, in a fixed order."""
-    from actvla.policy.lerobot_vla.tiny import TINY_FILE
+    from actvla.policy.lerobot_vla.tiny import TINY_FILE, VLM_DIR
 
     directory = Path(directory)
     required = [directory / "model.safetensors", directory / "config.json"]
@@ -98,20 +103,22 @@ def behaviour_files(directory: Path) -> list[Path]:
                                     "(…/pretrained_model with config.json and model.safetensors)")
     processors = sorted(p for p in directory.glob("policy_*processor*") if p.is_file())
     tiny = [directory / TINY_FILE] if (directory / TINY_FILE).is_file() else []
-    return required + processors + tiny
+    vlm = sorted(p for p in (directory / VLM_DIR).rglob("*") if p.is_file())
+    return required + processors + tiny + vlm
 
 
 @lru_cache(maxsize=64)
-def _digest(listing: tuple[tuple[str, int, int], ...]) -> str:
+def _digest(listing: tuple[tuple[str, str, int, int], ...]) -> str:
     from actvla.policy.checkpoint import sha256_file
 
-    lines = [f"{Path(p).name} {sha256_file(Path(p))}" for p, _, _ in listing]
+    lines = [f"{name} {sha256_file(Path(p))}" for name, p, _, _ in listing]
     return hashlib.sha256("\n".join(lines).encode()).hexdigest()
 
 
 def checkpoint_sha256(directory: Path) -> str:
     """sha256 over the sha256 of each behaviour file (cached per process while sizes and mtimes stay)."""
-    listing = tuple((str(p), p.stat().st_size, p.stat().st_mtime_ns) for p in behaviour_files(directory))
+    listing = tuple((p.relative_to(directory).as_posix(), str(p), p.stat().st_size, p.stat().st_mtime_ns)
+                    for p in behaviour_files(directory))
     return _digest(listing)
 
 
@@ -136,4 +143,4 @@ def load_lerobot_policy(spec: LeRobotSpec):
     from actvla.policy.lerobot_vla.policy import LeRobotVlaPolicy
 
     return LeRobotVlaPolicy(spec.directory, device=spec.device, dtype=spec.dtype, rename_map=dict(spec.rename_map),
-                            tokenizer=spec.tokenizer, text_len=spec.text_len)
+                            tokenizer=spec.tokenizer, text_len=spec.text_len, vlm=spec.vlm)

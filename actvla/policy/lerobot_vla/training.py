@@ -42,7 +42,7 @@ from schemas.policy import CheckpointRecord
 
 TRAIN_CONFIG = "train_config.json"
 RUNS_DIR = "lerobot_train"  # <workspace>/lerobot_train/<run>/{dataset,train,lerobot_train.log}
-CARRIED = ("actvla_tiny.json", "tokenizer")  # files the adapter reads beside LeRobot's, kept with the weights
+CARRIED = ("actvla_tiny.json", "tokenizer", "vlm")  # files the adapter reads beside LeRobot's, kept with the weights
 LEROBOT_DEFAULTS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 EMPTY_CAMERA = "observation.images.empty_camera_"
 
