@@ -1,21 +1,19 @@
 """The `Policy` protocol: what rollouts, latent capture and synthesis depend on.
 
 Any VLA can join the pipeline by offering these members; `inputs` (schemas.policy.PolicyInputs)
-declares which frame features it reads and whether any is privileged simulator state. How a LeRobot VLA (π0, π0.5,
-SmolVLA) would do it, without copying its forward code:
+declares which frame features it reads and whether any is privileged simulator state. How the
+LeRobot VLAs do it (actvla/policy/lerobot_vla/, without copying their forward code):
 
-- `predict_chunk`: build the policy's batch from the frame dict (its preprocessor does the
-  normalisation and tokenisation) and call `policy.predict_action_chunk(batch)`; return the
-  unnormalised (B, chunk_len, 7) actions.
-- `text_len`: the language-token slots of the prefix (π0/π0.5: the PaliGemma tokenizer's
-  `tokenizer_max_length`; SmolVLA: its language tokens), left-aligned as the tokenizer pads.
-- `capture_text_latents`: register `forward_pre_hook`s on the decoder layers of the VLM
-  backbone (e.g. `paligemma.language_model.layers[l]` for π0, the SmolVLM text model
-  layers for SmolVLA); each hook copies `args[0]` (or `kwargs["hidden_states"]`) at the
-  language-token positions of the prefix; stack to (B, n_layers, text_len, d).
-- `steer`: the same hooks, returning the hidden states with the delta added (or written)
-  at those positions. With KV caching (π0 computes the prefix once per query), the hooks
-  act during the prefix pass, which is exactly where the text positions are computed.
+- `predict_chunk`: the frame dict becomes what lerobot-eval's LIBERO env would give, the
+  checkpoint's own preprocessor normalises and tokenises, `predict_action_chunk` on the whole
+  batch, its postprocessor unnormalises: (B, chunk_len, 7) actions.
+- `text_len`: the language-token slots of the prefix (π0/π0.5: the last `tokenizer_max_length`
+  positions; SmolVLA: after the image tokens, before the state token).
+- `capture_text_latents` and `steer`: forward pre-hooks (actvla/policy/hooks.py) where the
+  residual stream enters each VLM decoder layer, at the language slots, in the prefix pass whose
+  K/V cache every denoising step reads: π0/π0.5 on the Gemma decoder layers; SmolVLA, whose
+  forward calls its layers' parts rather than the layers, on each layer's `input_layernorm`,
+  steering its input in place (the same tensor is the residual the layer adds back).
 """
 from __future__ import annotations
 
