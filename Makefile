@@ -48,9 +48,10 @@ $(VENV)/.installed: pyproject.toml plugins/lerobot_policy_actvla/pyproject.toml 
 	  test -f $$site/robosuite/macros_private.py || cp $$site/robosuite/macros.py $$site/robosuite/macros_private.py
 	@touch $@
 
-## The main job on the embedded default preset: the act-pipeline flow without a server, then the audit.
-## Console: progress bars and one line per stage; library output goes to $(WORKSPACE)/logs/pipeline.log
-## (VERBOSE=1 shows it here too).
+## The main job on the embedded default preset: the act-pipeline flow without a server (the method at small
+## scale, ~10 min on 2 cores: arms (a) and (c) on a held-out composition, table, plot and before/after video in
+## $(WORKSPACE)/pipeline/), then the audit (0 training episodes on an evaluated scene). Console: progress bars,
+## a line per stage and the table; library output goes to $(WORKSPACE)/logs/pipeline.log (VERBOSE=1 shows it too).
 demo: setup
 	@mkdir -p "$$PREFECT_HOME"  # Prefect warns on import when its home is missing
 	$(BIN)/python -m flows.pipeline --preset default --workspace $(WORKSPACE) $(if $(VERBOSE),--verbose)

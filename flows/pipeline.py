@@ -1,12 +1,13 @@
 """Flow `act-pipeline`: the stages of the method in order, each a subflow.
 
     originals -> compose -> train -> evaluate
-                                  -> [latents -> synthesize -> retrain] x iterations -> evaluate (retrained)
+                                  -> [latents -> synthesize -> retrain] x iterations -> evaluate (retrained) -> results
 
 train/evaluate give the original-only arm; latents of that checkpoint steer the synthesis of
 the composed tasks; retrain is the same recipe on originals + synthetic, evaluated with the
-same protocol. With iterations > 1, each further pass steers the previous pass's retrained
-checkpoint (notebook/results.md §14: a policy retrained on a few accepted rollouts composes far
+same protocol; `results` compares the two arms (table, plot, a before/after video of a composed
+task: actvla.pipeline_results) under `<workspace>/pipeline/`. With iterations > 1, each further
+pass steers the previous pass's retrained checkpoint (notebook/results.md §14: a policy retrained on a few accepted rollouts composes far
 more often), until the compositions are at parity or a retraining adds no episode. Each
 retraining takes train's datasets plus the rollouts this run's passes accepted (as `actvla
 iterate` does), so a rerun replays the passes exactly. Every stage is idempotent through the
@@ -19,13 +20,17 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 from prefect import flow
 from prefect.artifacts import create_markdown_artifact
 
 from actvla.console import console
 from actvla.originals import OriginalsReport
+from actvla.pipeline_results import results_markdown, results_summary
 from actvla.synthesis.iterate import chain_scope, iteration_config
 from actvla.synthesis.lam import steerings
 from flows._runtime import ephemeral_settings
@@ -38,6 +43,7 @@ from schemas.evaluation import EvaluationReport
 from schemas.pipeline import PRESETS, PipelineConfig, PipelineReport
 from schemas.policy import CheckpointRecord
 from schemas.synthesis import LatentsStage, SynthesizeStage, TargetScope
+from tasks.pipeline_results import compared_arms
 
 
 @flow(name="act-pipeline")
@@ -45,48 +51,77 @@ def act_pipeline(config: PipelineConfig = PipelineConfig()) -> PipelineReport:
     """Run every stage of the data factory on one workspace."""
     workspace = config.workspace.resolve()
     stages: dict[str, str] = {}
+    seconds: dict[str, float] = {}  # wall time per stage
     for stage in config.originals:
-        recorded = originals(stage.model_copy(update={"workspace": workspace}))
+        with timed(seconds, "originals"):
+            recorded = originals(stage.model_copy(update={"workspace": workspace}))
+        seconds[f"originals {recorded.suite}"] = seconds.pop("originals")  # a BDDL directory's suite is its name
         stages[f"originals {recorded.suite}"] = originals_summary(recorded)
-    stages["compose"] = compose_flow(workspace, config.compose).summary()
+    with timed(seconds, "compose"):
+        stages["compose"] = compose_flow(workspace, config.compose).summary()
     if config.train is None:  # the later stages need a checkpoint (PipelineConfig refuses them without train)
-        return _report(config, workspace, stages)
-    checkpoint = train_flow(workspace, config.train)
+        return _report(config, workspace, stages, seconds)
+    with timed(seconds, "train"):
+        checkpoint = train_flow(workspace, config.train)
     stages["train"] = checkpoint_summary(checkpoint)
+    original = None
     if config.evaluate is not None:
-        stages["evaluate"] = evaluation_summary(evaluate_flow(workspace, config.evaluate, Path(checkpoint.path)))
-    retrained, steered_shas = None, []
+        with timed(seconds, "evaluate"):
+            original = evaluate_flow(workspace, config.evaluate, Path(checkpoint.path))
+        stages["evaluate"] = evaluation_summary(original)
+    retrained, steered_shas, passes = None, [], []
     for i in range(1, config.iterations + 1):
         steered = checkpoint if retrained is None else retrained
         steered_shas.append(steered.sha256)
         suffix = "" if config.iterations == 1 else f" {i}"
         if config.latents is not None:
-            records = latents_flow(workspace, latents_stage(config), Path(steered.path))
+            with timed(seconds, "latents" + suffix):
+                records = latents_flow(workspace, latents_stage(config), Path(steered.path))
             stages["latents" + suffix] = f"{len(records)} base tasks of checkpoint {steered.checkpoint_id}"
         synthesized = None
         if config.synthesize is not None:
             scope = None if config.retrain is None else chain_scope(workspace, checkpoint, config.synthesize.ood_suites,
                                                                     steered_shas, steerings(config.synthesize.config))
-            synthesized = synthesize_flow(workspace, iteration_stage(config.synthesize, i, scope), Path(steered.path),
-                                          config.runner)
+            with timed(seconds, "synthesize" + suffix):
+                synthesized = synthesize_flow(workspace, iteration_stage(config.synthesize, i, scope),
+                                              Path(steered.path), config.runner)
             stages["synthesize" + suffix] = synthesis_summary(synthesized)
+            passes.append(synthesized)
         if config.retrain is None:
             break
-        retraining = retrain_flow(workspace, checkpoint, synthesized, list(config.synthesize.ood_suites), steered_shas,
-                                  config.retrain, list(steerings(config.synthesize.config)))
+        with timed(seconds, "retrain" + suffix):
+            retraining = retrain_flow(workspace, checkpoint, synthesized, list(config.synthesize.ood_suites),
+                                      steered_shas, config.retrain, list(steerings(config.synthesize.config)))
         retrained = retraining.checkpoint
         same = retrained.checkpoint_id == steered.checkpoint_id
         stages["retrain" + suffix] = checkpoint_summary(retrained) + (" (no new synthetic episodes)" if same else "")
         if same or retraining.at_target:
             break
-    if retrained is not None and config.evaluate is not None:
-        evaluated = evaluate_flow(workspace, config.evaluate, Path(retrained.path))
+    if retrained is not None and original is not None:
+        with timed(seconds, "evaluate retrained"):
+            evaluated = evaluate_flow(workspace, config.evaluate, Path(retrained.path))
         stages["evaluate retrained"] = evaluation_summary(evaluated)
-    return _report(config, workspace, stages)
+        with timed(seconds, "results"):
+            results = compared_arms(workspace, config, original, evaluated, passes, dict(seconds))
+        stages["results"] = results_summary(results)
+        return _report(config, workspace, stages, seconds, results_markdown(results))
+    return _report(config, workspace, stages, seconds)
 
 
-def _report(config: PipelineConfig, workspace: Path, stages: dict[str, str]) -> PipelineReport:
-    report = PipelineReport(preset=config.preset, workspace=workspace, stages=stages)
+@contextmanager
+def timed(seconds: dict[str, float], stage: str) -> Iterator[None]:
+    """Enter the wall time of the block in `seconds[stage]`."""
+    start = time.monotonic()
+    try:
+        yield
+    finally:
+        seconds[stage] = time.monotonic() - start
+
+
+def _report(config: PipelineConfig, workspace: Path, stages: dict[str, str], seconds: dict[str, float],
+            comparison: str = "") -> PipelineReport:
+    report = PipelineReport(preset=config.preset, workspace=workspace, stages=stages, seconds=seconds,
+                            comparison=comparison)
     create_markdown_artifact(key="act-pipeline", markdown=report.as_markdown(), description=f"preset {config.preset}")
     return report
 

@@ -4,9 +4,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from schemas.evaluation import EvalPreset
+from schemas.policy import TrainPreset, get_preset, with_overrides
 from schemas.recording import RecordingConfig
 
 
@@ -101,6 +102,10 @@ class TrainConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     preset: str = Field(default="default", description="training preset: smoke | default | paper (schemas.policy)")
+    overrides: tuple[str, ...] = Field(
+        default=(), description="KEY=VALUE fields of the preset, as `actvla train --set` takes them "
+        "(schemas.policy.with_overrides), e.g. steps=1500; a variant's checkpoint id hashes the whole recipe",
+    )
     seed: int = Field(default=0, ge=0)
     origins: tuple[str, ...] = Field(
         default=("scripted", "ingested"),
@@ -110,6 +115,16 @@ class TrainConfig(BaseModel):
         default=False,
         description="train on synthetic data above parity with (or without) its base suite's originals",
     )
+
+    @model_validator(mode="after")
+    def _known_recipe(self) -> TrainConfig:
+        self.recipe  # an unknown preset or a bad override fails here, before anything runs
+        return self
+
+    @property
+    def recipe(self) -> TrainPreset:
+        """The preset with the overrides applied: what `train` fits."""
+        return with_overrides(get_preset(self.preset), self.overrides)
 
 
 class EvaluateConfig(BaseModel):

@@ -44,9 +44,14 @@ class ComposeConfig(BaseModel):
 
 DEMO_TASKS = ["put the cream cheese in the bowl", "put the bowl on the plate"]  # base tasks A and B of the first composition
 DEMO_COMPOSITION = "put the cream cheese on the plate"
+# `make demo`'s composition: A's object (the cream cheese) on B's target (the top of the cabinet). The default
+# preset on DEMO_COMPOSITION (B: the bowl on the plate) accepts 0 of 48 steered rollouts (README, "Set-up")
+SHOWN_TASKS = ["put the cream cheese in the bowl", "put the bowl on top of the cabinet"]
+SHOWN_COMPOSITION = "put the cream cheese on top of the cabinet"
 ORIGINAL_ORIGINS = ["scripted", "ingested"]
 WITH_SYNTHETIC = [*ORIGINAL_ORIGINS, "synthetic"]  # the ACT-VLA arm: the same recipe on originals + synthetic
 NO_CAMERAS = {"cameras": list(STATE_ONLY.cameras)}  # STATE_ONLY as preset data (presets merge as dicts)
+DEMO_RECIPE = ["name=demo", "steps=1500", "warmup_steps=100"]  # the default model, trained 1500 steps
 
 # Values each preset puts under the caller's (compose's field defaults are the `default` preset's).
 # `originals` entries name no workspace: they get the pipeline's.
@@ -74,20 +79,26 @@ PRESETS: dict[str, dict[str, Any]] = {
         "retrain": {"preset": "smoke", "origins": WITH_SYNTHETIC},
         "runner": {"kind": "threads"},
     },
-    # the embedded default behind `make demo`: 2 demonstrations of 2 libero_goal tasks, both cameras;
-    # the policy's steered rollouts of the first composition (its declared λ), 16 attempts at most.
+    # the embedded default behind `make demo`: the method at small scale (~10 min on 2 cores, docs/benchmarks.md).
+    # 20 state-only DART demonstrations of each base task from sampled placements; the default model, 1500 steps;
+    # both arms on 20 scenes per task that no training or synthesis episode starts from; the policy's own
+    # rollouts of the composition, steered by relabel (privileged: it rewrites object names and poses), with and
+    # without its grasp map, and unsteered, 8 probe attempts each, the best rolled out up to parity.
     "default": {
-        "originals": [{"suite": "libero_goal", "tasks": DEMO_TASKS, "episodes": 2}],
-        "train": {"preset": "smoke", "origins": ORIGINAL_ORIGINS},
+        "originals": [{"suite": "libero_goal", "tasks": SHOWN_TASKS, "episodes": 20, "recording": NO_CAMERAS,
+                       "noise": {"translation_std": 0.15, "hold_steps": 5}}],
+        "train": {"preset": "default", "overrides": DEMO_RECIPE, "origins": ORIGINAL_ORIGINS},
         "evaluate": {
             "suites": ["libero_goal", "libero_goal_ood"],
-            "tasks": [*DEMO_TASKS, DEMO_COMPOSITION],
-            "preset": "smoke",
+            "tasks": [*SHOWN_TASKS, SHOWN_COMPOSITION],
+            "preset": {"name": "demo", "seeds": 1, "episodes": 20, "videos_per_suite": 0},
         },
         "latents": {},
-        "synthesize": {"ood_suites": ["libero_goal_ood"], "tasks": [DEMO_COMPOSITION],
-                       "config": {"strategies": [{"name": "tli"}], "max_attempts": 16}},
-        "retrain": {"preset": "smoke", "origins": WITH_SYNTHETIC},
+        "synthesize": {"ood_suites": ["libero_goal_ood"], "tasks": [SHOWN_COMPOSITION],
+                       "config": {"strategies": [{"name": "relabel"}, {"name": "relabel", "grasp_map": "ab"},
+                                                 {"name": "none"}],
+                                  "max_attempts": 48, "recording": NO_CAMERAS}},
+        "retrain": {"preset": "default", "overrides": DEMO_RECIPE, "origins": WITH_SYNTHETIC},
         "runner": {"kind": "processes", "max_workers": 2},
     },
     # the paper's scale and protocol: 50 demonstrations of every supported task of both suites
@@ -199,12 +210,12 @@ class PipelineConfig(BaseModel):
         if self.retrain is None or self.train is None:
             return self
         r, t = self.retrain, self.train
-        if (r.preset, r.seed) != (t.preset, t.seed) or set(r.origins) != {*t.origins, "synthetic"}:
+        if (r.recipe, r.seed) != (t.recipe, t.seed) or set(r.origins) != {*t.origins, "synthetic"}:
             raise ValueError(
-                f"retrain is preset {r.preset!r}, seed {r.seed} on {list(r.origins)}; train is preset {t.preset!r}, "
-                f"seed {t.seed} on {list(t.origins)}: the retraining repeats train's recipe on its data plus the "
-                f"synthetic rollouts, so give retrain preset {t.preset!r}, seed {t.seed} and origins "
-                f"{[*t.origins, 'synthetic']}"
+                f"retrain is preset {r.preset!r} {list(r.overrides)}, seed {r.seed} on {list(r.origins)}; train is "
+                f"preset {t.preset!r} {list(t.overrides)}, seed {t.seed} on {list(t.origins)}: the retraining repeats "
+                f"train's recipe on its data plus the synthetic rollouts, so give retrain preset {t.preset!r}, "
+                f"overrides {list(t.overrides)}, seed {t.seed} and origins {[*t.origins, 'synthetic']}"
             )
         return self
 
@@ -215,12 +226,23 @@ class PipelineReport(BaseModel):
     preset: PresetName
     workspace: Path
     stages: dict[str, str] = Field(description="stage name -> its one-line summary")
+    seconds: dict[str, float] = Field(default_factory=dict, description="stage name -> its wall time")
+    comparison: str = Field("", description="the arms compared (actvla.pipeline_results), when both were evaluated")
 
     def as_markdown(self) -> str:
-        lines = [f"**act-pipeline** preset `{self.preset}`, workspace `{self.workspace}`", "", "| stage | result |"]
-        lines.append("|---|---|")
-        lines += [f"| {stage} | {summary} |" for stage, summary in self.stages.items()]
-        return "\n".join(lines)
+        lines = [f"**act-pipeline** preset `{self.preset}`, workspace `{self.workspace}`", "",
+                 "| stage | result | wall |", "|---|---|---:|"]
+        lines += [f"| {stage} | {summary} | {_wall(self.seconds.get(stage))} |"
+                  for stage, summary in self.stages.items()]
+        if self.seconds:
+            lines.append(f"| all | | {_wall(sum(self.seconds.values()))} |")
+        return "\n".join(lines + (["", self.comparison.rstrip("\n")] if self.comparison else []))
+
+
+def _wall(seconds: float | None) -> str:
+    if seconds is None:
+        return ""
+    return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.1f} min"
 
 
 def layered(data: Any, presets: dict[str, dict[str, Any]], default: str, workspace: Path, what: str = "") -> Any:

@@ -14,9 +14,10 @@ from schemas.policy import CheckpointRecord
 
 @task(name="trained-checkpoint")
 def trained_checkpoint(workspace: Path, cfg: TrainConfig) -> CheckpointRecord:
-    """Train on the workspace's datasets of the configured origins (or find the identical checkpoint)."""
+    """Train the configured recipe on the workspace's datasets of its origins (or find the identical checkpoint)."""
     roots = dataset_roots(workspace, cfg.origins)
-    record = train(workspace, roots, cfg.preset, cfg.seed, progress=progress_bars(), allow_imbalance=cfg.allow_imbalance)
+    record = train(workspace, roots, cfg.recipe, cfg.seed, progress=progress_bars(),
+                   allow_imbalance=cfg.allow_imbalance)
     get_run_logger().info("train: checkpoint %s (loss %.4f, %d episodes)", record.checkpoint_id, record.final_loss,
                           record.episodes)
     return record

@@ -19,20 +19,23 @@ from pydantic import ValidationError
 from actvla.manifest import open_manifest
 from actvla.manifest.compositions import read_compositions
 from flows.pipeline import act_pipeline
-from schemas.pipeline import DEMO_COMPOSITION, DEMO_TASKS, ComposeConfig, PipelineConfig
+from schemas.config import ActionNoise
+from schemas.pipeline import DEMO_COMPOSITION, DEMO_TASKS, SHOWN_COMPOSITION, SHOWN_TASKS, ComposeConfig, PipelineConfig
+from schemas.policy import PRESETS as TRAIN_PRESETS
 from schemas.runner import RunnerConfig
-from schemas.steering import TliParams
+from schemas.steering import NoneParams, RelabelParams, TliParams
 
 CHEESE, BOWL = DEMO_TASKS
 STAGES = ["originals libero_goal", "compose", "train", "evaluate", "latents", "synthesize", "retrain",
-          "evaluate retrained"]
+          "evaluate retrained", "results"]
 
 
 # -- presets (no server) -----------------------------------------------------------------
 def test_presets_fill_what_the_caller_leaves_out():
     assert PipelineConfig() == PipelineConfig(preset="default")
     assert PipelineConfig().compose == ComposeConfig(suites=("libero_goal", "libero_spatial"), from_table="reference")
-    assert [(o.suite, o.episodes, o.workspace) for o in PipelineConfig().originals] == [("libero_goal", 2, Path("workspace"))]
+    assert [(o.suite, o.episodes, o.workspace) for o in PipelineConfig().originals] == [
+        ("libero_goal", 20, Path("workspace"))]
     smoke = PipelineConfig(preset="smoke", workspace="/tmp/ws")
     assert smoke.compose == ComposeConfig(suites=("libero_goal",), from_table=None) and smoke.workspace == Path("/tmp/ws")
     assert [(o.suite, o.tasks, o.episodes, o.recording.cameras) for o in smoke.originals] == [
@@ -64,6 +67,32 @@ def test_presets_fill_what_the_caller_leaves_out():
         assert PipelineConfig.model_validate(config.model_dump(mode="json")) == config
 
 
+def test_the_default_preset_shows_a_composition_of_its_two_base_tasks_on_held_out_scenes():
+    """`make demo`: the policy's own steered rollouts of A's object on B's target, arms (a) and (c) compared on the
+    composed task's held-out scenes and the base tasks' shipped ones (no original starts there: sampled placements)."""
+    import csv
+
+    from actvla.benchmarks import PACKAGED_SUITES
+
+    config = PipelineConfig()
+    (originals,) = config.originals
+    assert (originals.tasks, originals.placements, originals.recording.cameras) == (tuple(SHOWN_TASKS), "auto", ())
+    assert originals.noise == ActionNoise(translation_std=0.15, hold_steps=5)  # DART: the recipe's originals recover
+    table = (Path(PACKAGED_SUITES["libero_goal_ood"]).parent / "pairs.csv").read_text().splitlines()
+    pairs = {r["instruction"]: (r["task_a_instruction"], r["task_b_instruction"]) for r in csv.DictReader(table)}
+    assert pairs[SHOWN_COMPOSITION] == tuple(SHOWN_TASKS)  # A supplies the object, B the target
+    # the default model, trained 1500 steps; retrained with the same recipe and seed
+    recipe = TRAIN_PRESETS["default"].model_copy(update={"name": "demo", "steps": 1500, "warmup_steps": 100})
+    assert config.train.recipe == config.retrain.recipe == recipe and config.train.seed == config.retrain.seed == 0
+    assert config.evaluate.tasks == (*SHOWN_TASKS, SHOWN_COMPOSITION)
+    assert config.evaluate.suites == ("libero_goal", "libero_goal_ood")  # packaged: its held-out init states
+    assert (config.evaluate.preset.seeds, config.evaluate.preset.episodes) == (1, 20)
+    synth = config.synthesize.config
+    assert config.synthesize.tasks == (SHOWN_COMPOSITION,) and synth.driver == "policy"  # never the scripted driver
+    assert synth.strategies == (RelabelParams(), RelabelParams(grasp_map="ab"), NoneParams())
+    assert (synth.probe_attempts, synth.max_attempts, synth.recording.cameras) == (8, 48, ())
+
+
 @pytest.mark.parametrize(
     "data, message",
     [
@@ -80,9 +109,15 @@ def test_presets_fill_what_the_caller_leaves_out():
         ({"preset": "smoke", "iterations": 2, "retrain": None}, "iterations is 2: a pass after the first steers the retrained"),
         ({"preset": "smoke", "iterations": 0}, "iterations\n  Input should be greater than or equal to 1"),
         ({"preset": "smoke", "retrain": {"preset": "default"}},
-         r"retrain is preset 'default', seed 0 .* train is preset 'smoke', seed 0 .* give retrain preset 'smoke'"),
+         r"retrain is preset 'default' \[\], seed 0 .* train is preset 'smoke' \[\], seed 0 .* "
+         "give retrain preset 'smoke'"),
         ({"preset": "smoke", "retrain": {"seed": 3}},
-         "retrain is preset 'smoke', seed 3 .* give retrain preset 'smoke', seed 0"),
+         r"retrain is preset 'smoke' \[\], seed 3 .* give retrain preset 'smoke', overrides \[\], seed 0"),
+        ({"preset": "smoke", "retrain": {"overrides": ["steps=31"]}},  # another recipe under the same preset name
+         r"retrain is preset 'smoke' \['steps=31'\], seed 0 .* give retrain preset 'smoke', overrides \[\], seed 0"),
+        ({"preset": "smoke", "train": {"overrides": ["stepz=3"]}},
+         "override 'stepz=3' is not KEY=VALUE with a known key"),
+        ({"preset": "smoke", "train": {"preset": "tiny"}}, "unknown training preset 'tiny'"),
         ({"preset": "smoke", "retrain": {"origins": ["synthetic"]}},
          r"on \['synthetic'\]; .* origins \['scripted', 'ingested', 'synthetic'\]"),
         ({"preset": "smoke", "runner": {"kind": "threads", "address": "tcp://h:8786"}}, "it needs kind 'dask'"),
@@ -151,8 +186,25 @@ def test_smoke_pipeline_runs_every_stage_and_a_rerun_repeats_no_work(prefect_har
     tasks = {("libero_goal", CHEESE), ("libero_goal", BOWL), ("libero_goal_ood", DEMO_COMPOSITION)}
     assert sorted(evaluated) == sorted((sha, s, t, 1) for sha in (original, retrained) for s, t in tasks)
 
+    # the arms compared: each task with its episodes and seeds, the yield, and who made the synthetic episodes
+    results = json.loads((workspace / "pipeline" / "results.json").read_text())
+    assert results["composed"] == [f"libero_goal_ood: {DEMO_COMPOSITION}"] and results["training_seed"] == 0
+    for arm in ("original", "synthetic"):
+        assert {(s["suite"], s["task"], s["episodes"], tuple(s["seeds"])) for s in results["arms"][arm].values()} == {
+            (suite, task, 1, (0,)) for suite, task in tasks}
+    (pass_1,) = results["synthesis"]
+    assert [(y["composition"], y["accepted"], y["attempts"]) for y in pass_1] == [
+        (DEMO_COMPOSITION, len(accepted), len(synthetic))]
+    assert results["privileged"]["synthesis"].startswith("the scripted demonstrator") and "plumbing only" in \
+        results["privileged"]["synthesis"]
+    assert results["scene_overlap"] == 0 and results["video"] is None  # 10-step episodes solve nothing
+    assert (workspace / "pipeline" / "results.png").stat().st_size > 0
+    assert "Training seed 0; evaluation seed 0, 1 episodes per task, seed and arm" in report.comparison
+    assert report.comparison == (workspace / "pipeline" / "results.md").read_text()
+    assert set(report.seconds) == set(STAGES)
+
     arts = _artifacts("compose", "latents", "evaluation", "evaluation-tasks", "evaluation-progress", "synthesis-yield",
-                      "synthesis-progress", "parity", "act-pipeline")
+                      "synthesis-progress", "parity", "act-pipeline", "pipeline-results")
     assert all(f"| {c.instruction} |" in arts["compose"][0].data for c in compositions if c.verdict.value == "valid")
     assert {r["base task"] for r in json.loads(arts["latents"][0].data)} == {BOWL, CHEESE}
     (yields,) = [json.loads(a.data) for a in arts["synthesis-yield"]]
@@ -169,6 +221,7 @@ def test_smoke_pipeline_runs_every_stage_and_a_rerun_repeats_no_work(prefect_har
         assert Path(plot).is_file() and Path(plot).name == "success.png" and "## Per task" in markdown.data
         assert {(r["suite"], r["task"]) for r in json.loads(table.data)} == tasks
     assert "| synthesize |" in arts["act-pipeline"][0].data
+    assert arts["pipeline-results"][0].data == (workspace / "pipeline" / "results.md").read_text()
 
     counts = _counts(workspace)
     files = {d: _files(workspace / d) for d in ("datasets", "checkpoints", "latents")}
@@ -176,6 +229,7 @@ def test_smoke_pipeline_runs_every_stage_and_a_rerun_repeats_no_work(prefect_har
 
     assert list(again.stages) == STAGES and "0 BDDL files validated" in again.stages["compose"]
     assert again.stages["synthesize"] == report.stages["synthesize"]
+    assert again.stages["results"] == report.stages["results"] and again.comparison == report.comparison
     assert _counts(workspace) == counts  # no episode, attempt, checkpoint, latents or evaluation row added
     assert {d: _files(workspace / d) for d in files} == files  # no dataset, checkpoint or latents file rewritten
     progress = _artifacts("evaluation-progress", "synthesis-progress")

@@ -45,8 +45,9 @@ def test_presets_keep_their_recipes_steering_strings():
     keys = lambda cfg: [cfg.steering_key(s) for s in cfg.strategies]
     assert keys(PipelineConfig(preset="smoke").synthesize.config) == ["scripted:add:scale=1:layers=1.."]
     assert PipelineConfig(preset="smoke").synthesize.config.strategies[0].lam == 24
-    for preset in ("default", "paper"):
-        assert keys(PipelineConfig(preset=preset).synthesize.config) == ["policy:add:scale=1:layers=1.."]
+    assert keys(PipelineConfig(preset="paper").synthesize.config) == ["policy:add:scale=1:layers=1.."]
+    assert keys(PipelineConfig(preset="default").synthesize.config) == [
+        "policy:relabel:lift=0.05", "policy:relabel:lift=0.05:grasp=ab", "policy:none"]
     paper = HeadlineConfig(preset="paper")
     assert keys(paper.synthesis) == ["policy:relabel:lift=0.05", "policy:relabel:lift=0.05:backdrop=b",
                                      "policy:relabel:lift=0.05:grasp=ab:hide=a", "policy:none"]

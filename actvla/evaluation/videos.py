@@ -37,19 +37,24 @@ def pick_for_videos(episodes: list[tuple[TaskSpec, Trajectory]], count: int) -> 
 
 def render_video(task: TaskSpec, traj: Trajectory, path: Path, *, image_size: int = 256) -> tuple[Path, str]:
     """Replay `traj` with cameras and write an MP4; returns (path, '' or why the replay differed)."""
+    frames, problem = replay_frames(task, traj, image_size=image_size)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    return write_mp4(frames, path), problem
+
+
+def replay_frames(task: TaskSpec, traj: Trajectory, *, image_size: int = 256) -> tuple[list[np.ndarray], str]:
+    """The upright agentview frames of `traj` replayed with cameras (its start, then after every action), and ''
+    or why the replay differed from the rollout."""
     frames: list[np.ndarray] = []
     with LiberoEnv(task, render=True, image_size=image_size) as env:
         run = Replay(env, traj)
-        obs = None
         for obs, _action in run:
             frames.append(np.ascontiguousarray(obs[CAMERA_KEY][::-1]))
         final = env.observe()
         frames.append(np.ascontiguousarray(final[CAMERA_KEY][::-1]))
         check = run.check
-    write_mp4(frames, path)
-    return path, "" if check.ok else check.reason
+    return frames, "" if check.ok else check.reason
 
 
 def write_mp4(frames: list[np.ndarray], path: Path, fps: int = FPS) -> Path:
