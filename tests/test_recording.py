@@ -163,7 +163,7 @@ def test_recorded_camera_episode_reads_back_with_lerobot(tmp_path, goal_task):
         assert err_upright < 0.5 * np.abs(decoded - as_simulated).mean()
 
 
-def test_state_only_frames_from_a_real_env_and_reopen_appends(tmp_path, goal_task):
+def test_state_only_frames_from_a_real_env_and_reopen_appends(tmp_path, goal_task, capfd):
     names = suite_instances(load_suite("libero_goal"))
     init = load_init_states(goal_task)
 
@@ -191,6 +191,8 @@ def test_state_only_frames_from_a_real_env_and_reopen_appends(tmp_path, goal_tas
 
                 again = w.write_episode(attempt("e2", 5, task=goal_task.instruction), must_not_run())
                 assert again.dataset_episode_index == 2
+    # no Hugging Face "Map" bar per episode, also after reopening (lerobot's readers turn the bars back on)
+    assert "Map" not in capfd.readouterr().err
     root = tmp_path / "datasets/libero_goal/scripted"
     assert dataset_matches_manifest(tmp_path, root) == 3
     ds = read_dataset(root)

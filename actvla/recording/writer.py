@@ -33,6 +33,7 @@ import logging
 from pathlib import Path
 from typing import Iterable
 
+from actvla.console import quiet_datasets
 from actvla.manifest.db import Manifest
 from actvla.manifest.episodes import CompanionRows, dataset_episode_indices, get_attempt, insert_attempts
 from actvla.recording import journal, publish
@@ -163,6 +164,7 @@ class EpisodeWriter:
                     "record one frame (obs before the action, the action) per step"
                 )
             index = ds.meta.total_episodes
+            quiet_datasets()  # again: lerobot's readers turn the bars back on when they finish (SuppressProgressBars)
             ds.save_episode()
             _make_durable(ds)
             publish.publish(self.work, self.root)
@@ -186,8 +188,6 @@ class EpisodeWriter:
 
     def _open_dataset(self):
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-        from actvla.console import quiet_datasets
 
         quiet_datasets()  # no "Map" bar per episode on the console
         common = {"streaming_encoding": self.config.streaming_encoding}
