@@ -1,6 +1,6 @@
 """Flow `act-pipeline`: the stages of the method in order, each a subflow.
 
-    originals -> compose -> train -> evaluate
+    originals -> compose -> train (or a given policy) -> evaluate
                                   -> [latents -> synthesize -> retrain] x iterations -> evaluate (retrained) -> results
 
 train/evaluate give the original-only arm; latents of that checkpoint steer the synthesis of
@@ -31,6 +31,9 @@ from prefect.artifacts import create_markdown_artifact
 from actvla.console import console
 from actvla.originals import OriginalsReport
 from actvla.pipeline_results import results_markdown, results_summary
+from actvla.policy.checkpoint import read_record
+from actvla.policy.lerobot_vla.spec import parse_spec
+from actvla.policy.lerobot_vla.training import spec_like
 from actvla.synthesis.iterate import chain_scope, iteration_config
 from actvla.synthesis.lam import steerings
 from flows._runtime import ephemeral_settings
@@ -59,15 +62,19 @@ def act_pipeline(config: PipelineConfig = PipelineConfig()) -> PipelineReport:
         stages[f"originals {recorded.suite}"] = originals_summary(recorded)
     with timed(seconds, "compose"):
         stages["compose"] = compose_flow(workspace, config.compose).summary()
-    if config.train is None:  # the later stages need a checkpoint (PipelineConfig refuses them without train)
+    if config.train is None and config.policy is None:  # the later stages need a checkpoint (PipelineConfig checks)
         return _report(config, workspace, stages, seconds)
-    with timed(seconds, "train"):
-        checkpoint = train_flow(workspace, config.train)
-    stages["train"] = checkpoint_summary(checkpoint)
+    if config.policy is not None:
+        checkpoint = read_record(config.policy)
+        stages["policy"] = f"checkpoint {checkpoint.checkpoint_id} ({config.policy})"
+    else:
+        with timed(seconds, "train"):
+            checkpoint = train_flow(workspace, config.train)
+        stages["train"] = checkpoint_summary(checkpoint)
     original = None
     if config.evaluate is not None:
         with timed(seconds, "evaluate"):
-            original = evaluate_flow(workspace, config.evaluate, Path(checkpoint.path))
+            original = evaluate_flow(workspace, config.evaluate, location(checkpoint, config))
         stages["evaluate"] = evaluation_summary(original)
     retrained, steered_shas, passes = None, [], []
     for i in range(1, config.iterations + 1):
@@ -76,7 +83,7 @@ def act_pipeline(config: PipelineConfig = PipelineConfig()) -> PipelineReport:
         suffix = "" if config.iterations == 1 else f" {i}"
         if config.latents is not None:
             with timed(seconds, "latents" + suffix):
-                records = latents_flow(workspace, latents_stage(config), Path(steered.path))
+                records = latents_flow(workspace, latents_stage(config), location(steered, config))
             stages["latents" + suffix] = f"{len(records)} base tasks of checkpoint {steered.checkpoint_id}"
         synthesized = None
         if config.synthesize is not None:
@@ -84,14 +91,15 @@ def act_pipeline(config: PipelineConfig = PipelineConfig()) -> PipelineReport:
                                                                     steered_shas, steerings(config.synthesize.config))
             with timed(seconds, "synthesize" + suffix):
                 synthesized = synthesize_flow(workspace, iteration_stage(config.synthesize, i, scope),
-                                              Path(steered.path), config.runner)
+                                              location(steered, config), config.runner)
             stages["synthesize" + suffix] = synthesis_summary(synthesized)
             passes.append(synthesized)
         if config.retrain is None:
             break
         with timed(seconds, "retrain" + suffix):
             retraining = retrain_flow(workspace, checkpoint, synthesized, list(config.synthesize.ood_suites),
-                                      steered_shas, config.retrain, list(steerings(config.synthesize.config)))
+                                      steered_shas, config.retrain, list(steerings(config.synthesize.config)),
+                                      start_spec=config.policy)
         retrained = retraining.checkpoint
         same = retrained.checkpoint_id == steered.checkpoint_id
         stages["retrain" + suffix] = checkpoint_summary(retrained) + (" (no new synthetic episodes)" if same else "")
@@ -99,7 +107,7 @@ def act_pipeline(config: PipelineConfig = PipelineConfig()) -> PipelineReport:
             break
     if retrained is not None and original is not None:
         with timed(seconds, "evaluate retrained"):
-            evaluated = evaluate_flow(workspace, config.evaluate, Path(retrained.path))
+            evaluated = evaluate_flow(workspace, config.evaluate, location(retrained, config))
         stages["evaluate retrained"] = evaluation_summary(evaluated)
         with timed(seconds, "results"):
             results = compared_arms(workspace, config, original, evaluated, passes, dict(seconds))
@@ -145,6 +153,13 @@ def originals_summary(report: OriginalsReport) -> str:
     return f"{accepted} accepted of {attempts} attempts over {len(report.tasks)} tasks into {report.dataset_root}"
 
 
+def location(record: CheckpointRecord, config: PipelineConfig) -> Path:
+    """Where the stages load `record` from: its directory, as a `lerobot:` spec with the options of the run's
+    `policy` (device, dtype, ...) when the run started from a LeRobot checkpoint."""
+    spec = parse_spec(config.policy) if config.policy is not None else None
+    return Path(record.path if spec is None else spec_like(record.path, spec))
+
+
 def checkpoint_summary(record: CheckpointRecord) -> str:
     origins = sorted({Path(d.root).name for d in record.datasets})
     data = f"{record.episodes} episodes of {', '.join(origins)}"
@@ -161,13 +176,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workspace", type=Path, default=Path("workspace"))
     p.add_argument("--runner", choices=["threads", "processes", "dask"], help="task runner of the steered shards")
     p.add_argument("--dask-address", help="scheduler of an existing Dask cluster (with --runner dask)")
+    p.add_argument("--policy", metavar="CHECKPOINT_OR_SPEC",
+                   help="start from this checkpoint instead of training one, e.g. "
+                   "'lerobot:/path/pretrained_model?device=cuda' (docs/lerobot_vla.md)")
     p.add_argument("--verbose", "-v", action="store_true",
                    help="Prefect's run logs and library output on the console too; they always go to "
                    "<workspace>/logs/pipeline.log")
     args = p.parse_args(argv)
     runner = {"kind": args.runner or ("dask" if args.dask_address else None), "address": args.dask_address}
     runner = {k: v for k, v in runner.items() if v is not None}  # the rest comes from the preset
-    config = PipelineConfig(preset=args.preset, workspace=args.workspace, **({"runner": runner} if runner else {}))
+    start = {"policy": args.policy, "train": None} if args.policy else {}
+    config = PipelineConfig(preset=args.preset, workspace=args.workspace, **({"runner": runner} if runner else {}),
+                            **start)
     with console(args.workspace, "pipeline", verbose=args.verbose):  # Prefect's run logs: the log file
         with ephemeral_settings():
             report = act_pipeline(config)

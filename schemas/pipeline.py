@@ -142,6 +142,12 @@ class PipelineConfig(BaseModel):
     )
     compose: ComposeConfig = Field(default_factory=ComposeConfig)
     train: TrainConfig | None = Field(default=None, description="behaviour cloning on the originals; null = skip")
+    policy: str | None = Field(
+        default=None,
+        description="the checkpoint the later stages start from instead of one train makes: a checkpoint directory "
+        "or a policy spec such as 'lerobot:/path/pretrained_model?device=cuda' (docs/lerobot_vla.md); needs "
+        "train null, and retrain retrains it with its own recipe (a LeRobot checkpoint: lerobot-train)",
+    )
     evaluate: EvaluateConfig | None = Field(
         default=None,
         description="evaluation of the trained checkpoint, and with the same protocol of the retrained one; "
@@ -173,8 +179,16 @@ class PipelineConfig(BaseModel):
     @model_validator(mode="before")
     @classmethod
     def _layer_preset(cls, data: Any) -> Any:
-        """Fill what the caller left out from the named preset (nested sections merge key by key)."""
-        return layered(data, PRESETS, "default", cls.model_fields["workspace"].default)
+        """Fill what the caller left out from the named preset (nested sections merge key by key). A run from a
+        LeRobot `policy` records its synthetic episodes in that checkpoint's format (actvla synthesize derives
+        it), so the preset's recording is left out unless the caller set one."""
+        out = layered(data, PRESETS, "default", cls.model_fields["workspace"].default)
+        if not isinstance(data, dict) or not str(data.get("policy") or "").startswith("lerobot:"):
+            return out
+        stage = out.get("synthesize")
+        if isinstance(stage, dict) and isinstance(stage.get("config"), dict) and not _sets_recording(data.get("synthesize")):
+            out["synthesize"] = {**stage, "config": {k: v for k, v in stage["config"].items() if k != "recording"}}
+        return out
 
     @model_validator(mode="after")
     def _one_workspace_one_run_per_suite(self) -> PipelineConfig:
@@ -191,8 +205,13 @@ class PipelineConfig(BaseModel):
 
     @model_validator(mode="after")
     def _each_stage_has_its_input(self) -> PipelineConfig:
+        if self.policy is not None and self.train is not None:
+            raise ValueError(f"policy is {self.policy!r} and train is set: the stages start from one checkpoint, so "
+                             "set train to null to start from policy, or leave policy out to train one")
         needs = [("evaluate", "train"), ("latents", "train"), ("synthesize", "latents"), ("retrain", "synthesize")]
         for stage, before in needs:
+            if before == "train" and self.policy is not None:
+                continue
             if getattr(self, stage) is not None and getattr(self, before) is None:
                 raise ValueError(f"{stage} needs {before}: set {before}, or set {stage} to null")
         if self.iterations > 1 and self.retrain is None:
@@ -243,6 +262,15 @@ def _wall(seconds: float | None) -> str:
     if seconds is None:
         return ""
     return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.1f} min"
+
+
+def _sets_recording(stage: Any) -> bool:
+    """Whether a caller's synthesize section (a model or a dict) names a recording itself."""
+    config = stage.config if isinstance(stage, BaseModel) and "config" in stage.model_fields_set else (
+        stage.get("config") if isinstance(stage, dict) else None)
+    if isinstance(config, BaseModel):
+        return "recording" in config.model_fields_set
+    return isinstance(config, dict) and "recording" in config
 
 
 def layered(data: Any, presets: dict[str, dict[str, Any]], default: str, workspace: Path, what: str = "") -> Any:

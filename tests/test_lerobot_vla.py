@@ -575,6 +575,35 @@ def test_the_synthesis_flow_derives_a_lerobot_checkpoints_recording_before_it_pl
     assert outcome.attempts >= 1
 
 
+def test_the_pipeline_starts_from_a_lerobot_spec_instead_of_training(factory, prefect_harness):
+    """act-pipeline with `policy` (and train null): evaluation, latents and a steered synthesis of the composed task
+    all run on the spec's checkpoint, which the manifest names by its hash; train and policy together are refused."""
+    from flows.pipeline import act_pipeline
+    from actvla.manifest.db import open_manifest
+    from schemas.config import EvaluateConfig
+    from schemas.pipeline import PipelineConfig
+    from schemas.steering import TliParams
+    from schemas.synthesis import SynthesisConfig, SynthesizeStage
+
+    ws, spec = factory
+    with pytest.raises(ValueError, match="set train to null"):
+        PipelineConfig(preset="default", workspace=ws, policy=spec)
+    config = PipelineConfig(  # the default preset's synthesis records state-only: the spec's format replaces it
+        preset="default", workspace=ws, policy=spec, train=None, retrain=None, originals=(),
+        evaluate=EvaluateConfig(suites=("libero_goal",), tasks=(TASK_A,), workers=1, preset={
+            "name": "lerobot-pipeline", "seeds": 1, "episodes": 1, "videos_per_suite": 0, "step_budget": 5}),
+        synthesize=SynthesizeStage(ood_suites=("lerobot_ood",), config=SynthesisConfig(
+            strategies=(TliParams(lam=4),), max_attempts=1, step_budget=4, target_per_composition=1, workers=1,
+            envs_per_worker=1)))
+    report = act_pipeline(config)
+    sha = read_record(spec).sha256
+    assert "train" not in report.stages and sha[:12] in report.stages["policy"]
+    assert {"evaluate", "latents", "synthesize"} <= set(report.stages)
+    with open_manifest(ws, read_only=True) as m:
+        assert m.fetchall("SELECT DISTINCT checkpoint_sha256 FROM evaluations") == [(sha,)]
+        assert (sha,) in m.fetchall("SELECT DISTINCT checkpoint_sha256 FROM synthetic_episodes")
+
+
 def test_iterate_records_in_the_checkpoints_format_and_retrains_it_with_lerobot_train_on_its_data_and_the_rollouts(
         factory, checkpoints, tmp_path):
     """One pass of `synthesize_iterations` from the π0.5 spec. A random tiny policy composes nothing, so the accept
