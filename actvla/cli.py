@@ -163,13 +163,6 @@ def _strategies(args: argparse.Namespace, default: str) -> tuple:
     return (strategy_named(args.strategy or default, settings),)
 
 
-def _key_value(text: str, option: str) -> tuple[str, str]:
-    key, sep, value = text.partition("=")
-    if not sep or not key:
-        raise ValueError(f"{option} {text!r}: give KEY=VALUE, e.g. {option} steps=2000")
-    return key.strip(), value.strip()
-
-
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     had_workspace, had_manifest = args.workspace.exists(), (args.workspace / MANIFEST_FILE).exists()
@@ -315,7 +308,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         if args.command == "synthesize":
             report = synthesize(args.workspace, checkpoint, suites, cfg, tasks=args.task)
         else:
-            lerobot = LeRobotRetrainConfig(overrides=tuple(_key_value(s, "--lerobot-train") for s in args.lerobot_train))
+            lerobot = LeRobotRetrainConfig.from_arguments(args.lerobot_train)
             report = synthesize_iterations(args.workspace, checkpoint, suites, cfg, args.iterations, tasks=args.task,
                                            train_threads=args.threads, allow_imbalance=args.allow_imbalance,
                                            lerobot=lerobot)

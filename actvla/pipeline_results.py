@@ -17,12 +17,12 @@ import numpy as np
 from actvla.evaluation.run import evaluations_dir, resolve_suite
 from actvla.evaluation.videos import replay_frames, write_mp4
 from actvla.files import save_figure, write_atomic
-from actvla.headline.results import CAMERA_POLICY_READS, POLICY_READS
+from actvla.headline.results import policy_reads
 from actvla.steering import strategy_of
 from actvla.trajectories import load_trajectory
 from schemas.evaluation import EvaluationReport, get_eval_preset
 from schemas.pipeline import PipelineConfig
-from schemas.policy import CameraModelConfig
+from schemas.policy import CheckpointRecord
 from schemas.steering import parse_key
 from schemas.synthesis import RELABEL_PARTS, SynthesisReport
 
@@ -37,26 +37,29 @@ def results_dir(workspace: Path) -> Path:
 
 
 def pipeline_results(
-    cfg: PipelineConfig, original: EvaluationReport, retrained: EvaluationReport, passes: list[SynthesisReport],
-    seconds: dict[str, float],
+    cfg: PipelineConfig, start: CheckpointRecord, original: EvaluationReport, retrained: EvaluationReport,
+    passes: list[SynthesisReport], seconds: dict[str, float],
 ) -> dict:
-    """results.json's content from both arms' evaluations, every synthesis pass and the stages' wall times."""
+    """results.json's content from both arms' evaluations, every synthesis pass and the stages' wall times.
+
+    `start` is arm (a)'s checkpoint, trained by the run or given to it (`policy`): its seed and recipe are the
+    training's; what the policy reads comes from the evaluation (the policy's own inputs)."""
     preset = get_eval_preset(cfg.evaluate.preset)
     ood = set(cfg.synthesize.ood_suites)
     arms = {"original": task_scores(original), "synthetic": task_scores(retrained)}
     synthesis = cfg.synthesize.config
-    camera = isinstance(cfg.train.recipe.model, CameraModelConfig)
     labels = {strategy_label(s.key(synthesis.driver)): strategy_of(s) for s in synthesis.strategies}
     by_reads: dict[str, list[str]] = {}  # the strategies that read the same, named once
     for label, strategy in labels.items():
         by_reads.setdefault(strategy.reads, []).append(label)
-    reads = {"policy": CAMERA_POLICY_READS if camera else POLICY_READS, "policy_privileged": not camera,
+    reads = {"policy": policy_reads(original.policy_reads), "policy_privileged": original.policy_reads.privileged,
              "synthesis": SCRIPTED if synthesis.driver == "scripted" else "; ".join(
                  f"{', '.join(names)}: {text}" for text, names in by_reads.items()),
              "privileged_strategies": [label for label, strategy in labels.items() if strategy.privileged]}
     return {
         "preset": cfg.preset, "workspace": str(cfg.workspace),
-        "training_seed": cfg.train.seed, "recipe": cfg.train.recipe.model_dump(mode="json"),
+        "start": {"checkpoint": start.checkpoint_id, "preset": start.preset, "given": cfg.policy},
+        "training_seed": start.seed, "recipe": None if start.recipe is None else start.recipe.model_dump(mode="json"),
         "evaluation": {"preset": preset.key(), "seeds": list(range(preset.seeds)),
                        "episodes_per_seed": preset.episodes},
         "arms": arms,
@@ -115,9 +118,12 @@ def results_markdown(results: dict) -> str:
     """Arm × task, accepted/attempts per composition and pass, what reads privileged state, the files."""
     ev = results["evaluation"]
     seeds = f"seed{'s' * (len(ev['seeds']) > 1)} {', '.join(map(str, ev['seeds']))}"
+    start = results["start"]
+    arms = (f"Arm (a): the given policy {start['checkpoint']}; arm (c): it retrained with its own recipe on its data + "
+            if start["given"] else "Arm (a): the recipe on the originals; arm (c): the same recipe retrained on the "
+            "originals + ")
     lines = [
-        f"Arm (a): the recipe on the originals; arm (c): the same recipe retrained on the originals + the policy's "
-        f"accepted steered rollouts. Training seed {results['training_seed']}; evaluation {seeds}, "
+        f"{arms}the policy's accepted steered rollouts. Training seed {results['training_seed']}; evaluation {seeds}, "
         f"{ev['episodes_per_seed']} episodes per task, seed and arm; training episodes that start from an "
         f"evaluated scene: {results['scene_overlap']}.", "",
         f"| task | suite | {ARMS['original']} | {ARMS['synthetic']} |", "|---|---|---:|---:|",

@@ -43,6 +43,7 @@ from flows.originals import originals
 from flows.synthesize import synthesis_summary, synthesize_flow
 from flows.train import evaluate_flow, retrain_flow, train_flow
 from schemas.evaluation import EvaluationReport
+from schemas.lerobot import LEROBOT_PREFIX, LeRobotRetrainConfig
 from schemas.pipeline import PRESETS, PipelineConfig, PipelineReport
 from schemas.policy import CheckpointRecord
 from schemas.synthesis import LatentsStage, SynthesizeStage, TargetScope
@@ -110,7 +111,7 @@ def act_pipeline(config: PipelineConfig = PipelineConfig()) -> PipelineReport:
             evaluated = evaluate_flow(workspace, config.evaluate, location(retrained, config))
         stages["evaluate retrained"] = evaluation_summary(evaluated)
         with timed(seconds, "results"):
-            results = compared_arms(workspace, config, original, evaluated, passes, dict(seconds))
+            results = compared_arms(workspace, config, checkpoint, original, evaluated, passes, dict(seconds))
         stages["results"] = results_summary(results)
         return _report(config, workspace, stages, seconds, results_markdown(results))
     return _report(config, workspace, stages, seconds)
@@ -179,13 +180,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--policy", metavar="CHECKPOINT_OR_SPEC",
                    help="start from this checkpoint instead of training one, e.g. "
                    "'lerobot:/path/pretrained_model?device=cuda' (docs/lerobot_vla.md)")
+    p.add_argument("--lerobot-train", action="append", default=[], metavar="KEY=VALUE",
+                   help="with a 'lerobot:' --policy: depart from its own recipe in the retraining (lerobot-train "
+                   "--KEY=VALUE), e.g. --lerobot-train steps=2000; repeatable")
     p.add_argument("--verbose", "-v", action="store_true",
                    help="Prefect's run logs and library output on the console too; they always go to "
                    "<workspace>/logs/pipeline.log")
     args = p.parse_args(argv)
     runner = {"kind": args.runner or ("dask" if args.dask_address else None), "address": args.dask_address}
     runner = {k: v for k, v in runner.items() if v is not None}  # the rest comes from the preset
+    if args.lerobot_train and not str(args.policy or "").startswith(LEROBOT_PREFIX):
+        p.error("--lerobot-train retrains a LeRobot checkpoint: give it with --policy 'lerobot:/path/pretrained_model'")
     start = {"policy": args.policy, "train": None} if args.policy else {}
+    if args.lerobot_train:
+        start["retrain"] = LeRobotRetrainConfig.from_arguments(args.lerobot_train)
     config = PipelineConfig(preset=args.preset, workspace=args.workspace, **({"runner": runner} if runner else {}),
                             **start)
     with console(args.workspace, "pipeline", verbose=args.verbose):  # Prefect's run logs: the log file

@@ -9,6 +9,7 @@ from prefect import flow
 from actvla.manifest.checkpoints import newest_checkpoint
 from schemas.config import EvaluateConfig, TrainConfig
 from schemas.evaluation import EvaluationReport
+from schemas.lerobot import LeRobotRetrainConfig
 from schemas.policy import CheckpointRecord
 from schemas.synthesis import ChainRetraining, SynthesisReport
 from tasks.evaluate import evaluation
@@ -24,12 +25,12 @@ def train_flow(workspace: Path = Path("workspace"), cfg: TrainConfig = TrainConf
 @flow(name="retrain")
 def retrain_flow(
     workspace: Path, start: CheckpointRecord, synthesis: SynthesisReport, ood_suites: list[str], steered: list[str],
-    cfg: TrainConfig, steerings: list[str] | None = None, start_spec: str | None = None,
+    cfg: TrainConfig | LeRobotRetrainConfig, steerings: list[str] | None = None, start_spec: str | None = None,
 ) -> ChainRetraining:
     """`start`'s recipe and seed on its datasets plus the rollouts accepted from the `steered` checkpoints
     (sha256s of this run's passes so far) under the run's `steerings` (None: any); `synthesis` is the pass
     just run, whose targets decide parity. A LeRobot start (`start_spec`: its `lerobot:` spec) is retrained by
-    lerobot-train with its own recipe."""
+    lerobot-train with its own recipe and `cfg`'s overrides."""
     return retrained_checkpoint(workspace, start, synthesis, ood_suites, steered, cfg, steerings or [],
                                 start_spec=start_spec)
 

@@ -6,6 +6,7 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from schemas.policy import PolicyInputs
 from schemas.steering import Strategy
 from schemas.synthesis import RelabelNames
 
@@ -143,6 +144,10 @@ class EvaluationReport(BaseModel):
     run_dir: Path
     checkpoint_id: str
     checkpoint_sha256: str
+    policy_reads: PolicyInputs = Field(
+        description="what the evaluated policy reads (Policy.inputs): results say from it whether it reads privileged "
+        "simulator state"
+    )
     preset: str
     steering: str | None
     evaluations: tuple[TaskEvaluation, ...]

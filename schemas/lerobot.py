@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+LEROBOT_PREFIX = "lerobot:"  # how a policy spec names a LeRobot checkpoint (actvla.policy.lerobot_vla.spec)
 # what the retraining sets itself: the merged dataset, where lerobot-train writes, the checkpoint it starts from
 SET_BY_RETRAINING = ("dataset.repo_id", "dataset.root", "dataset.episodes", "dataset.revision", "dataset.streaming",
                      "output_dir", "resume", "policy.path", "policy.device", "policy.push_to_hub")
@@ -16,6 +17,17 @@ class LeRobotRetrainConfig(BaseModel):
     overrides: tuple[tuple[str, str], ...] = Field(
         (), description="(dotted TrainPipelineConfig field, value as lerobot-train's --KEY=VALUE takes it), e.g. "
         "('steps', '2000'), ('batch_size', '4'), ('policy.optimizer_lr', '1e-5'); none = the checkpoint's recipe")
+
+    @classmethod
+    def from_arguments(cls, texts: list[str], option: str = "--lerobot-train") -> LeRobotRetrainConfig:
+        """From command-line KEY=VALUE texts, as `option` takes them."""
+        pairs = []
+        for text in texts:
+            key, sep, value = text.partition("=")
+            if not sep or not key.strip():
+                raise ValueError(f"{option} {text!r}: give KEY=VALUE, e.g. {option} steps=2000")
+            pairs.append((key.strip(), value.strip()))
+        return cls(overrides=tuple(pairs))
 
     @field_validator("overrides")
     @classmethod

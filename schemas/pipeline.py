@@ -10,9 +10,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from schemas.config import EvaluateConfig, OriginalsConfig, TrainConfig
+from schemas.lerobot import LEROBOT_PREFIX, LeRobotRetrainConfig
 from schemas.recording import STATE_ONLY
 from schemas.runner import RunnerConfig
 from schemas.synthesis import LatentConfig, SynthesizeStage
@@ -161,10 +162,12 @@ class PipelineConfig(BaseModel):
     synthesize: SynthesizeStage | None = Field(
         default=None, description="steered rollouts of composed tasks up to parity; null = skip (needs latents)"
     )
-    retrain: TrainConfig | None = Field(
+    retrain: TrainConfig | LeRobotRetrainConfig | None = Field(
         default=None,
         description="the same recipe on originals + synthetic: train's preset, seed and origins plus 'synthetic' "
-        "(it trains on train's datasets plus the rollouts this run's passes accepted); null = skip (needs synthesize)",
+        "(it trains on train's datasets plus the rollouts this run's passes accepted); from a LeRobot `policy`, "
+        "lerobot-train with the checkpoint's own train config and these overrides ({'overrides': [['steps', "
+        "'2000']]}); null = skip (needs synthesize)",
     )
     iterations: int = Field(
         default=1, ge=1,
@@ -181,13 +184,21 @@ class PipelineConfig(BaseModel):
     def _layer_preset(cls, data: Any) -> Any:
         """Fill what the caller left out from the named preset (nested sections merge key by key). A run from a
         LeRobot `policy` records its synthetic episodes in that checkpoint's format (actvla synthesize derives
-        it), so the preset's recording is left out unless the caller set one."""
+        it) and retrains it with lerobot-train, so the preset's recording and retrain (our trainer's recipe) are
+        left out unless the caller set them; the caller's retrain is then lerobot-train's overrides."""
         out = layered(data, PRESETS, "default", cls.model_fields["workspace"].default)
-        if not isinstance(data, dict) or not str(data.get("policy") or "").startswith("lerobot:"):
+        if isinstance(data, dict) and isinstance(data.get("retrain"), LeRobotRetrainConfig):
+            out["retrain"] = data["retrain"]  # as given: not merged into the preset's recipe
+        if not isinstance(data, dict) or not str(data.get("policy") or "").startswith(LEROBOT_PREFIX):
             return out
         stage = out.get("synthesize")
         if isinstance(stage, dict) and isinstance(stage.get("config"), dict) and not _sets_recording(data.get("synthesize")):
             out["synthesize"] = {**stage, "config": {k: v for k, v in stage["config"].items() if k != "recording"}}
+        if "retrain" not in data:  # the preset's retraining, with the checkpoint's own recipe
+            out["retrain"] = LeRobotRetrainConfig() if out.get("retrain") is not None else None
+        else:  # the caller's alone, not merged into the preset's recipe
+            given = data["retrain"]
+            out["retrain"] = _lerobot_retrain(given) if isinstance(given, dict) else given
         return out
 
     @model_validator(mode="after")
@@ -217,7 +228,15 @@ class PipelineConfig(BaseModel):
         if self.iterations > 1 and self.retrain is None:
             raise ValueError(f"iterations is {self.iterations}: a pass after the first steers the retrained checkpoint, "
                              "so set retrain (or iterations=1)")
-        if self.retrain is not None and "synthetic" not in self.retrain.origins:
+        lerobot = str(self.policy or "").startswith(LEROBOT_PREFIX)
+        if lerobot and isinstance(self.retrain, TrainConfig):
+            raise ValueError(f"retrain is our trainer's recipe, but policy {self.policy!r} is a LeRobot checkpoint, "
+                             "which retrains with lerobot-train and its own train config: give retrain as "
+                             "lerobot-train overrides, e.g. {'overrides': [['steps', '2000']]}, or leave it out")
+        if not lerobot and isinstance(self.retrain, LeRobotRetrainConfig):
+            raise ValueError("retrain holds lerobot-train overrides, which retrain a LeRobot `policy` only: give "
+                             "retrain our trainer's recipe (preset, seed, origins) or start from a 'lerobot:' policy")
+        if isinstance(self.retrain, TrainConfig) and "synthetic" not in self.retrain.origins:
             raise ValueError(
                 f"retrain.origins is {list(self.retrain.origins)}: it must name 'synthetic' (else it is train again)"
             )
@@ -226,7 +245,7 @@ class PipelineConfig(BaseModel):
     @model_validator(mode="after")
     def _retrain_repeats_train(self) -> PipelineConfig:
         """The method's unchanged recipe: retrain is train's preset and seed on train's origins + 'synthetic'."""
-        if self.retrain is None or self.train is None:
+        if not isinstance(self.retrain, TrainConfig) or self.train is None:
             return self
         r, t = self.retrain, self.train
         if (r.recipe, r.seed) != (t.recipe, t.seed) or set(r.origins) != {*t.origins, "synthetic"}:
@@ -262,6 +281,15 @@ def _wall(seconds: float | None) -> str:
     if seconds is None:
         return ""
     return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.1f} min"
+
+
+def _lerobot_retrain(given: dict) -> LeRobotRetrainConfig:
+    try:
+        return LeRobotRetrainConfig.model_validate(given)
+    except ValidationError as exc:
+        problems = "; ".join(f"{'.'.join(map(str, e['loc'])) or 'retrain'}: {e['msg']}" for e in exc.errors())
+        raise ValueError(f"retrain from a LeRobot policy is lerobot-train's overrides of the checkpoint's own recipe, "
+                         f"e.g. {{'overrides': [['steps', '2000']]}}; this one is not ({problems})") from None
 
 
 def _sets_recording(stage: Any) -> bool:

@@ -245,7 +245,7 @@ class PolicyInputs(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    keys: tuple[str, ...] = Field(min_length=1, description="the frame features the policy reads")
+    features: tuple[str, ...] = Field(min_length=1, description="the frame features the policy reads")
     privileged: bool = Field(
         description="reads simulator state a camera-only policy is not given (object poses, identities)"
     )

@@ -22,9 +22,8 @@ from prefect.futures import as_completed
 from actvla.console import from_environment, progress_bars
 from actvla.manifest.db import open_manifest
 from actvla.manifest.synthesis import accepted_in_dataset
-from actvla.policy.checkpoint import load_policy, read_record
+from actvla.policy.checkpoint import read_record
 from actvla.policy.lerobot_vla.recording import recording_for
-from actvla.policy.lerobot_vla.spec import parse_spec
 from actvla.synthesis import record_synthetic, run_shard, synthesize
 from actvla.synthesis.plan import plan_compositions
 from actvla.synthesis.worker import ShardResult
@@ -118,9 +117,7 @@ class ShardFanOut:
 def synthesize_with_shards(workspace: Path, checkpoint_dir: Path, stage: SynthesizeStage) -> SynthesisReport:
     """synthesize() with its shards mapped as Prefect tasks; call it from a flow (it maps on that flow's runner)."""
     sha = read_record(checkpoint_dir).sha256
-    config = stage.config
-    if parse_spec(checkpoint_dir) is not None:  # a LeRobot checkpoint's episodes record in its training data's format
-        config = recording_for(load_policy(checkpoint_dir), config)
+    config = recording_for(checkpoint_dir, stage.config)  # a LeRobot checkpoint's: its training data's format
     plans = plan_compositions(workspace, sha, stage.ood_suites, config, None, stage.tasks)
     progress = SynthesisProgress(workspace, plans, config.target_scope)
     report = synthesize(workspace, checkpoint_dir, stage.ood_suites, config, tasks=stage.tasks, progress=progress_bars(),

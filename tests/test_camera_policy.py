@@ -41,7 +41,7 @@ def test_the_policy_reads_the_cameras_state_and_instruction_only():
                                 "task")
     policy = untrained()
     # the contract the stages render, record and choose strategies by
-    assert policy.inputs == PolicyInputs(keys=OBSERVATION_KEYS, privileged=False, image_size=SIZE)
+    assert policy.inputs == PolicyInputs(features=OBSERVATION_KEYS, privileged=False, image_size=SIZE)
     assert env_options(policy) == {"render": True, "image_size": SIZE, "render_profile": "fast"}
     batch = frame_batch()
     plain = policy.predict_chunk(batch)
@@ -51,7 +51,7 @@ def test_the_policy_reads_the_cameras_state_and_instruction_only():
     np.testing.assert_array_equal(policy.predict_chunk(privileged), plain)
     assert set(policy.featurizer(privileged)) == {"images", "proprio", "text", "text_mask"}
     # ... while every key it does read moves the actions
-    for key in policy.inputs.keys:
+    for key in policy.inputs.features:
         moved = dict(batch)
         moved[key] = TASKS[1] if key == "task" else np.asarray(batch[key]) * 0.5 + 0.25
         assert not np.allclose(policy.predict_chunk(moved), plain), key

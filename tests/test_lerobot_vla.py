@@ -421,7 +421,9 @@ def test_the_recording_of_a_lerobot_checkpoint_is_the_format_of_its_training_dat
     from schemas.recording import RecordingConfig
     from schemas.synthesis import SynthesisConfig
 
-    plain = lerobot_recording(policies["pi05"])  # no train config: the checkpoint's own input names
+    plain = lerobot_recording(parse_spec(checkpoints["pi05"]))  # no train config: the checkpoint's own input names
+    inputs = policies["pi05"].inputs  # derived from the files alone, it agrees with the loaded adapter
+    assert (plain.image_size, plain.render_profile) == (inputs.image_size, inputs.render_profile)
     assert plain == RecordingConfig(image_size=64, render_profile="stock", storage="video", fps=20,
                                     camera_keys=("observation.images.image", "observation.images.image2"))
     assert [k for k, v in dataset_features((), plain).items() if v["dtype"] == "video"] == [
@@ -437,16 +439,18 @@ def test_the_recording_of_a_lerobot_checkpoint_is_the_format_of_its_training_dat
     front = write_tiny_checkpoint(tmp_path / "front-ck", "pi05", texts=TEXTS, image_size=96,
                                   cameras=("observation.images.image",))
     write_train_config(front, tmp_path / "front", rename_map={"observation.images.front": "observation.images.image"})
-    derived = lerobot_recording(load_policy(f"lerobot:{front}"))
+    derived = lerobot_recording(parse_spec(f"lerobot:{front}"))
     assert (derived.cameras, derived.camera_keys, derived.image_size, derived.fps) == (
         ("agentview",), ("observation.images.front",), 96, 10)
 
-    policy = policies["pi05"]
-    assert recording_for(policy, SynthesisConfig()).recording == plain  # unset: derived
-    assert recording_for(policy, SynthesisConfig(recording=plain)).recording == plain  # set to the same: kept
+    spec = f"lerobot:{checkpoints['pi05']}?device=cpu"
+    assert recording_for(spec, SynthesisConfig()).recording == plain  # unset: derived
+    assert recording_for(spec, SynthesisConfig(recording=plain)).recording == plain  # set to the same: kept
     with pytest.raises(ValueError, match=r"render_profile='fast' \(needs 'stock'\).*camera_keys=\(\) \(needs .*image2.*"
                                          r"Leave SynthesisConfig.recording unset"):
-        recording_for(policy, SynthesisConfig(recording=RecordingConfig(image_size=64)))
+        recording_for(spec, SynthesisConfig(recording=RecordingConfig(image_size=64)))
+    no_cameras = SynthesisConfig(recording=RecordingConfig(image_size=64))
+    assert recording_for(tmp_path, no_cameras) is no_cameras  # not a LeRobot checkpoint: unchanged
 
 
 def test_a_dataset_reopens_only_at_its_fps_and_retraining_overrides_are_checked_on_the_command_line(tmp_path, capsys):
@@ -602,6 +606,52 @@ def test_the_pipeline_starts_from_a_lerobot_spec_instead_of_training(factory, pr
     with open_manifest(ws, read_only=True) as m:
         assert m.fetchall("SELECT DISTINCT checkpoint_sha256 FROM evaluations") == [(sha,)]
         assert (sha,) in m.fetchall("SELECT DISTINCT checkpoint_sha256 FROM synthetic_episodes")
+
+
+def test_the_pipeline_from_a_lerobot_spec_retrains_it_with_lerobot_train_and_compares_the_arms(
+        factory, prefect_harness, tmp_path):
+    """policy + evaluate + synthesize + retrain: the retraining is lerobot-train with the checkpoint's recipe and the
+    pipeline's overrides, the retrained spec is evaluated with the same protocol, and `results` takes the given
+    checkpoint's seed and the policy's own inputs (camera-only) instead of a train config. On a copy of the
+    factory's workspace: the iterate test below retrains the same chain. A random tiny policy composes nothing, so
+    the accepted rollout is the scripted driver's (plumbing, as the results say)."""
+    from flows.pipeline import act_pipeline
+    from schemas.config import EvaluateConfig, TrainConfig
+    from schemas.pipeline import PipelineConfig
+    from schemas.steering import TliParams
+    from schemas.synthesis import SynthesisConfig, SynthesizeStage
+
+    source, spec = factory
+    ws = tmp_path / "ws"
+    shutil.copytree(source, ws)
+    base = dict(preset="default", workspace=ws, policy=spec, train=None, originals=())
+    with pytest.raises(ValueError, match="retrain is our trainer's recipe, but policy .* is a LeRobot checkpoint"):
+        PipelineConfig(**base, retrain=TrainConfig(origins=("scripted", "synthetic")))
+    with pytest.raises(ValueError, match=r"lerobot-train's overrides .*\(preset: Extra inputs are not permitted\)"):
+        PipelineConfig(**base, retrain={"preset": "default"})
+    assert PipelineConfig(**base).retrain.overrides == ()  # the preset's retraining: the checkpoint's own recipe
+    config = PipelineConfig(
+        **base, retrain={"overrides": [["steps", "2"], ["batch_size", "2"], ["num_workers", "0"]]},
+        evaluate=EvaluateConfig(suites=("libero_goal", "lerobot_ood"), tasks=(TASK_A, OOD_TASK), workers=1, preset={
+            "name": "lerobot-pipeline", "seeds": 1, "episodes": 1, "videos_per_suite": 0, "step_budget": 5}),
+        synthesize=SynthesizeStage(ood_suites=("lerobot_ood",), config=SynthesisConfig(
+            driver="scripted", strategies=(TliParams(lam=4),), max_attempts=1, target_per_composition=1, workers=1,
+            envs_per_worker=1)))
+    report = act_pipeline(config)
+
+    start = read_record(spec)
+    results = json.loads((ws / "pipeline" / "results.json").read_text())
+    assert results["checkpoints"]["original"] == start.checkpoint_id
+    retrained = results["checkpoints"]["synthetic"]
+    assert retrained != start.checkpoint_id and retrained in report.stages["retrain"]
+    assert (results["training_seed"], results["recipe"], results["start"]["given"]) == (7, None, spec)
+    assert not results["privileged"]["policy_privileged"] and "no privileged state" in results["privileged"]["policy"]
+    assert "scripted demonstrator" in results["privileged"]["synthesis"]
+    assert set(results["arms"]["synthetic"]) == {f"libero_goal: {TASK_A}", f"lerobot_ood: {OOD_TASK}"}
+    assert "Arm (a): the given policy" in report.comparison
+    trained = {p.resolve() for p in ws.rglob("train_config.json") if p.parent.name == "pretrained_model"}
+    (recipe,) = [json.loads(p.read_text()) for p in trained]  # lerobot-train's, in the workspace
+    assert (recipe["steps"], recipe["batch_size"], recipe["seed"]) == (2, 2, 7)
 
 
 def test_iterate_records_in_the_checkpoints_format_and_retrains_it_with_lerobot_train_on_its_data_and_the_rollouts(

@@ -22,10 +22,16 @@ from actvla.trajectories import save_trajectory
 from schemas.episode import Trajectory
 from schemas.evaluation import EpisodeResult, EvaluationReport, TaskEvaluation
 from schemas.pipeline import SHOWN_COMPOSITION, PipelineConfig
+from schemas.policy import CheckpointRecord, PolicyInputs
 from schemas.synthesis import CompositionOutcome, LambdaProbe, SynthesisReport
 
 OOD = "libero_goal_ood"
 COMPOSED = f"{OOD}: {SHOWN_COMPOSITION}"
+START = CheckpointRecord(checkpoint_id="ckA", path="ckA", sha256="ckA", preset="demo", seed=0, steps=1500,
+                         final_loss=0.0, train_wall_s=1.0, samples_per_s=1.0, datasets=(), code_version="test")
+STATE_READER = PolicyInputs(features=("observation.state", "observation.objects", "instances", "task"), privileged=True)
+CAMERA_ONLY = PolicyInputs(features=("observation.images.image", "observation.images.image2", "observation.state", "task"),
+                           privileged=False, image_size=64, render_profile="stock")
 
 
 class Still:
@@ -49,7 +55,8 @@ def rollouts() -> dict[str, Trajectory]:
     return {"solved": solved, "still": still}
 
 
-def arm(workspace: Path, checkpoint: str, episodes: list[Trajectory]) -> EvaluationReport:
+def arm(workspace: Path, checkpoint: str, episodes: list[Trajectory], reads: PolicyInputs = STATE_READER,
+        ) -> EvaluationReport:
     """One arm's evaluation of the composed task (evaluation seed 0) as `evaluate` writes it."""
     run, eid = f"run-{checkpoint}", f"eval-{checkpoint}"
     for i, traj in enumerate(episodes):
@@ -62,7 +69,8 @@ def arm(workspace: Path, checkpoint: str, episodes: list[Trajectory]) -> Evaluat
                          success_rate=wins / len(episodes), step_budget=300, preset="demo", run_id=run,
                          code_version="test", episode_results=results)
     return EvaluationReport(run_id=run, run_dir=evaluations_dir(workspace) / run, checkpoint_id=checkpoint,
-                            checkpoint_sha256=checkpoint, preset="demo", steering=None, evaluations=(row,), suites=(),
+                            checkpoint_sha256=checkpoint, policy_reads=reads, preset="demo", steering=None,
+                            evaluations=(row,), suites=(),
                             average_success_rate=wins / len(episodes))
 
 
@@ -102,7 +110,7 @@ def test_the_table_names_seeds_episodes_yields_and_what_reads_privileged_state(t
                            lam_source="relabel", steering="policy:relabel:lift=0.05:grasp=ab", probes=probes,
                            target=20, accepted=21, in_dataset=21, attempts=36, stopped="target"),))
     original, retrained = arm(tmp_path, "ckA", [still, still]), arm(tmp_path, "ckC", [solved, still])
-    results = pipeline_results(cfg, original, retrained, [synthesis], {"train": 200.0})
+    results = pipeline_results(cfg, START, original, retrained, [synthesis], {"train": 200.0})
     assert results["composed"] == [COMPOSED] and results["training_seed"] == 0
     assert results["evaluation"] == {"preset": "demo", "seeds": [0], "episodes_per_seed": 2}
     assert results["arms"]["synthetic"][COMPOSED] == {"suite": OOD, "task": SHOWN_COMPOSITION, "successes": 1,
@@ -115,7 +123,28 @@ def test_the_table_names_seeds_episodes_yields_and_what_reads_privileged_state(t
     assert f"| **{SHOWN_COMPOSITION}** (composed) | {OOD} | 0% (0/2) | 50% (1/2) |" in text
     assert (f"| {SHOWN_COMPOSITION} | 1 | 21/36 | probes relabel 1/8; relabel + grasp map ab 8/8; unsteered 0/8; "
             "rolled out: relabel + grasp map ab 12/12 |") in text
-    assert "the policy reads every object's simulator pose and identity (observation.objects): privileged state" in text
+    assert ("the policy reads every object's simulator pose and identity (observation.state, observation.objects, "
+            "instances, task): privileged state") in text
     assert "relabel + grasp map ab: rewrites the policy's object names and (backdrop, grasp map, hide) poses: " \
            "privileged state" in text
     assert "Before/after video: none" in text
+
+
+def test_a_run_from_a_given_camera_only_policy_reports_its_own_seed_and_what_it_reads(tmp_path, rollouts):
+    """Started from a LeRobot spec (train null): the seed is the given checkpoint's, and the policy's inputs, not a
+    train config, say that it reads no privileged state."""
+    solved, still = rollouts["solved"], rollouts["still"]
+    given = START.model_copy(update={"checkpoint_id": "lerobot-pi05-abc", "preset": "lerobot:pi05", "seed": 3})
+    cfg = PipelineConfig(workspace=tmp_path, train=None, policy="lerobot:/somewhere/pretrained_model",
+                         evaluate={"preset": {"episodes": 2}}, synthesize={"config": {"strategies": [{"name": "tli"}]}})
+    original = arm(tmp_path, "ckA", [still, still], CAMERA_ONLY)
+    results = pipeline_results(cfg, given, original, arm(tmp_path, "ckC", [solved, still], CAMERA_ONLY), [], {})
+    assert (results["training_seed"], results["recipe"]) == (3, None)
+    assert results["start"] == {"checkpoint": "lerobot-pi05-abc", "preset": "lerobot:pi05",
+                                "given": "lerobot:/somewhere/pretrained_model"}
+    assert not results["privileged"]["policy_privileged"] and results["privileged"]["privileged_strategies"] == []
+    text = results_markdown({**results, "video": None})
+    assert "Arm (a): the given policy lerobot-pi05-abc; arm (c): it retrained with its own recipe" in text
+    assert "Training seed 3" in text
+    assert ("the policy reads the cameras, the robot's own state and the instruction only (observation.images.image, "
+            "observation.images.image2, observation.state, task): no privileged state") in text

@@ -131,7 +131,7 @@ def test_finger_motion_is_the_fingers_change_since_the_previous_step_and_a_batch
     np.testing.assert_array_equal(proprio[0, :-2], proprio_array(batch, ModelConfig())[0])
     policy = untrained("text", finger_motion=True)
     assert policy.predict_chunk(batch).shape == (1, 4, 7)
-    assert policy.inputs.previous_state and PREVIOUS_STATE in policy.inputs.keys
+    assert policy.inputs.previous_state and PREVIOUS_STATE in policy.inputs.features
     del batch[PREVIOUS_STATE]
     with pytest.raises(ValueError, match=r"lacks \['previous.observation.state'\]"):
         policy.predict_chunk(batch)
@@ -398,7 +398,7 @@ def test_learned_identity_and_image_options_run_and_a_bad_batch_is_named():
     assert learned.inputs.privileged and learned.inputs.image_size is None
     assert images.inputs.image_size == 32 and env_options(images)["image_size"] == 32 and env_options(learned) == {}
     full = {**batch, **cams}
-    for key in images.inputs.keys:
+    for key in images.inputs.features:
         with pytest.raises((ValueError, KeyError)):
             images.predict_chunk({k: v for k, v in full.items() if k != key})
 

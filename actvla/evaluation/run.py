@@ -133,6 +133,7 @@ def evaluate(
     needed |= {x for s in task_steering.values() for x in (s.base_a, s.base_b)}
     _check_instructions(policy, needed)
     checked_n_execute(policy, preset.n_execute, None)
+    reads = policy.inputs
     del policy
     with open_manifest(workspace) as manifest:
         overlap = check_held_out(manifest, workspace, record, selection, preset, allow_overlap=allow_scene_overlap)
@@ -146,7 +147,7 @@ def evaluate(
     rows = [*reused, *(row for row, _ in done.values())]
     videos, mismatches = _videos(selection, done, preset, run_dir)
     description = steering.describe() if steering else None
-    report = _report(run_id, run_dir, record, preset, description, rows, videos, mismatches, overlap)
+    report = _report(run_id, run_dir, record, reads, preset, description, rows, videos, mismatches, overlap)
     write_text(run_dir / "results.json", report.model_dump_json(indent=2) + "\n")
     write_text(run_dir / "results.md", markdown(report))
     bar_plot(report, run_dir / "success.png")
@@ -264,12 +265,12 @@ def _videos(selection, done, preset: EvalPreset, run_dir: Path) -> tuple[list[Pa
     return videos, mismatches
 
 
-def _report(run_id, run_dir, record, preset, description, rows, videos, mismatches, overlap) -> EvaluationReport:
+def _report(run_id, run_dir, record, reads, preset, description, rows, videos, mismatches, overlap) -> EvaluationReport:
     rows = sorted(rows, key=lambda r: (r.suite, r.task, r.seed))
     suites = suite_results(rows)
     return EvaluationReport(
         run_id=run_id, run_dir=run_dir, checkpoint_id=record.checkpoint_id, checkpoint_sha256=record.sha256,
-        preset=preset.key(), steering=description, evaluations=tuple(rows), suites=tuple(suites),
+        policy_reads=reads, preset=preset.key(), steering=description, evaluations=tuple(rows), suites=tuple(suites),
         average_success_rate=average(suites), videos=tuple(videos), replay_mismatches=tuple(mismatches),
         scene_overlap=overlap,
     )

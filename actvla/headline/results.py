@@ -16,16 +16,12 @@ from actvla.headline.plot import plot
 from actvla.steering import strategy_of
 from schemas.evaluation import EvaluationReport
 from schemas.headline import HeadlineConfig
-from schemas.policy import CameraModelConfig
+from schemas.policy import PolicyInputs
 from schemas.steering import TliParams
 from schemas.synthesis import IterationsReport
 
 INFERENCE_ARMS = ("inference_tli", "inference_strategy")
-# what each arm's policy reads (this policy reads object poses and identities, observation.objects); a
-# strategy's own line is `reads` of its class (actvla.steering)
-POLICY_READS = "reads every object's simulator pose and identity (observation.objects): privileged state"
-CAMERA_POLICY_READS = ("reads the two cameras, observation.state and the instruction only "
-                       "(actvla.policy.camera_vla OBSERVATION_KEYS): no privileged state")
+# a strategy's own line is `reads` of its class (actvla.steering); a policy's comes from its inputs (policy_reads)
 TEACHER_READS = ("a teacher, not self-steering: the state-reading policy's accepted rollouts (privileged inputs, any "
                  "strategy) replayed with both cameras; the trained policy reads none of that state")
 
@@ -106,8 +102,7 @@ def headline_results(
         "spread": spread,
         "episodes_per_task": {a: p.seeds * p.episodes for a, p in episodes.items()},
         "scene_overlap": scene_overlap,
-        "privileged": {"policy": CAMERA_POLICY_READS if isinstance(cfg.train_preset.model, CameraModelConfig)
-                       else POLICY_READS, "synthetic": strategy, "synthetic_tli": tli, "inference_tli": tli,
+        "privileged": {"policy": policy_reads(_original(arms).policy_reads), "synthetic": strategy, "synthetic_tli": tli, "inference_tli": tli,
                        "inference_strategy": strategy, "synthetic_teacher": TEACHER_READS},
         "per_task": {a: per_task(*(r for by_arm in arms.values() for r in by_arm.get(a, []))) for a in names},
         "chains": {str(seed): {arm: chain_summary(c) for arm, c in by_arm.items()} for seed, by_arm in chains.items()},
@@ -115,6 +110,19 @@ def headline_results(
         "yield_counts": yield_counts(first) if first else {},
         "iterations": chain_summary(first)["passes"] if first else [],
     }
+
+
+def policy_reads(inputs: PolicyInputs) -> str:
+    """What a policy reads, in the results' words, from its observation contract (Policy.inputs)."""
+    keys = ", ".join(dict.fromkeys(inputs.features))
+    if inputs.privileged:
+        return f"reads every object's simulator pose and identity ({keys}): privileged state"
+    return f"reads the cameras, the robot's own state and the instruction only ({keys}): no privileged state"
+
+
+def _original(arms: dict[int, dict[str, list[EvaluationReport]]]) -> EvaluationReport:
+    """The first seed's arm (a) evaluation: its policy is the one every arm starts from."""
+    return next(r for by_arm in arms.values() for r in by_arm.get("original", []))
 
 
 def _mean(runs: list[dict[str, float]]) -> dict[str, float]:

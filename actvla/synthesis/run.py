@@ -71,7 +71,7 @@ def synthesize(
     checkpoint_dir = Path(checkpoint_dir).resolve()
     record = read_record(checkpoint_dir)
     policy = load_policy(checkpoint_dir)  # refuses altered weights or a config the code does not know
-    cfg = recording_for(policy, cfg)  # a LeRobot checkpoint's episodes record in its training data's format
+    cfg = recording_for(checkpoint_dir, cfg)  # a LeRobot checkpoint's episodes record in its training data's format
     plans = plan_compositions(workspace, record.sha256, ood_suites, cfg, _shape(policy), tasks)
     _check_policy_fits(policy, plans, cfg)
     candidates = {p.composition_id: probe_candidates(p, cfg) for p in plans}

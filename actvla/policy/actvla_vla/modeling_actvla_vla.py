@@ -237,5 +237,5 @@ class ActVlaPolicy(PrefixPolicy):
         keys = ["observation.state", "observation.objects", "instances", "task"]
         keys += ["observation.joint_pos"] * m.use_joint_pos + list(CAMERA_KEYS) * (m.observation == "image")
         keys += [PREVIOUS_STATE] * m.finger_motion
-        return PolicyInputs(keys=tuple(keys), privileged=True, previous_state=m.finger_motion,
+        return PolicyInputs(features=tuple(keys), privileged=True, previous_state=m.finger_motion,
                             image_size=m.image_size if m.observation == "image" else None)

@@ -131,4 +131,4 @@ class CameraVlaPolicy(PrefixPolicy):
 
     @property
     def inputs(self) -> PolicyInputs:
-        return PolicyInputs(keys=OBSERVATION_KEYS, privileged=False, image_size=self.config.model.image_size)
+        return PolicyInputs(features=OBSERVATION_KEYS, privileged=False, image_size=self.config.model.image_size)

@@ -27,6 +27,8 @@ OUR_AGENTVIEW, OUR_WRIST = "observation.images.image", "observation.images.wrist
 # our frame key -> the key LeRobot's LIBERO env (default camera_name_mapping) gives it after preprocessing
 ENV_KEYS = {OUR_AGENTVIEW: "observation.images.image", OUR_WRIST: "observation.images.image2"}
 EMPTY_CAMERA = "observation.images.empty_camera_"
+# robosuite's stock renderer: the checkpoints learnt from LIBERO's own renders, which the fast profile does not match
+RENDER_PROFILE = "stock"
 STATE_LAYOUT = "eef position (3), eef axis-angle (3), the two finger joints (2)"
 
 

@@ -33,7 +33,7 @@ import torch
 
 from actvla.policy.hooks import pre_hooks, steering_hooks
 from actvla.policy.lerobot_vla.backbones import FAMILIES
-from actvla.policy.lerobot_vla.observations import ENV_KEYS, OBS_STATE, check_features, env_observation
+from actvla.policy.lerobot_vla.observations import ENV_KEYS, OBS_STATE, RENDER_PROFILE, check_features, env_observation
 from schemas.policy import CameraModelConfig, PolicyInputs
 
 SUPPORTED = tuple(FAMILIES)
@@ -185,10 +185,10 @@ class LeRobotVlaPolicy:
 
     @property
     def inputs(self) -> PolicyInputs:
-        """Both cameras at the checkpoint's size, the 8-d state, the instruction. Stock renderer: the checkpoint
-        learnt from LIBERO's own renders, which the fast profile does not match (MAE 4.8/255)."""
-        return PolicyInputs(keys=(*ENV_KEYS, OBS_STATE, "task"), privileged=False, image_size=self.image_size,
-                            render_profile="stock")
+        """Both cameras at the checkpoint's size, the 8-d state, the instruction, from the stock renderer
+        (RENDER_PROFILE: the fast profile's images differ from LIBERO's own renders, MAE 4.8/255)."""
+        return PolicyInputs(features=(*ENV_KEYS, OBS_STATE, "task"), privileged=False, image_size=self.image_size,
+                            render_profile=RENDER_PROFILE)
 
     @torch.no_grad()
     def predict_chunk(self, batch: Mapping) -> np.ndarray:

@@ -31,9 +31,9 @@ from functools import lru_cache
 from pathlib import Path
 from urllib.parse import parse_qsl
 
+from schemas.lerobot import LEROBOT_PREFIX
 from schemas.policy import CheckpointRecord
 
-PREFIX = "lerobot:"
 ACTVLA_RECORD = "checkpoint.json"
 LEROBOT_TYPES = ("pi05", "pi0", "smolvla", "pi0_fast")
 OPTIONS = ("device", "dtype", "rename", "tokenizer", "text_len", "vlm")
@@ -54,8 +54,8 @@ class LeRobotSpec:
 def parse_spec(spec: str | Path) -> LeRobotSpec | None:
     """The LeRobot spec in `spec`, or None when it names no LeRobot checkpoint (an actvla checkpoint dir)."""
     text = str(spec)
-    if PREFIX in text:
-        rest = text[text.rindex(PREFIX) + len(PREFIX):]
+    if LEROBOT_PREFIX in text:
+        rest = text[text.rindex(LEROBOT_PREFIX) + len(LEROBOT_PREFIX):]
         path, _, query = rest.partition("?")
         options = dict(parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query)))
         unknown = sorted(set(options) - set(OPTIONS))
