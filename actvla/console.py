@@ -10,7 +10,9 @@ command, verbose)`. Until it ends:
   the stages' tqdm bars and what the command prints. Library chatter stays in the file: Prefect's engine
   lines ("Beginning flow run", "Finished in state Completed()"), FFmpeg's encoder statistics (libx264, routed
   through PyAV's logging by `actvla.evaluation.videos`), LIBERO's "[info] Applying task order" prints
-  (`route_prints`), Python warnings of libraries (py.warnings), Hugging Face datasets' "Map" bars;
+  (`route_prints`), LeRobot's model-loading prints and the warnings it logs on the root logger ("Vision
+  embedding key might need handling"), transformers' deprecation notices, Python warnings of libraries
+  (py.warnings), Hugging Face datasets' "Map" bars;
 - `verbose` shows all of it on the console too.
 
 Worker processes (`actvla.process_pool`) read the log file and verbosity from the environment
@@ -38,7 +40,11 @@ LOGS_DIR = "logs"
 SUMMARY = re.compile(r"^(originals|compose|train|retrain|evaluate|latents|synthesize|iterate|audit)\b[^:\n]{0,60}: ")
 PREFECT_RUN_LOGGERS = ("prefect.flow_runs", "prefect.task_runs")
 # loggers that are noise below this level whatever their level (FFmpeg's warnings are mostly about formats)
-NOISY_BELOW = {"py.warnings": logging.CRITICAL + 1, "libav": logging.ERROR, "ffmpeg": logging.ERROR}
+NOISY_BELOW = {"py.warnings": logging.CRITICAL + 1, "libav": logging.ERROR, "ffmpeg": logging.ERROR,
+               "transformers": logging.ERROR}  # transformers: deprecation notices of the code LeRobot calls
+# source directories whose records on the root logger are noise below this level (LeRobot's modeling code calls
+# logging.warning about every checkpoint it loads)
+NOISY_SOURCES_BELOW = {f"{os.sep}lerobot{os.sep}": logging.ERROR}
 # loggers whose INFO floods even the log file (Prefect's HTTP client: a line per API call)
 FILE_LEVELS = {"httpx": logging.WARNING, "httpcore": logging.WARNING}
 
@@ -77,6 +83,10 @@ def _shown(record: logging.LogRecord) -> bool:
     for name, level in NOISY_BELOW.items():
         if record.name == name or record.name.startswith(name + "."):
             return record.levelno >= level
+    if record.name == "root":
+        for source, level in NOISY_SOURCES_BELOW.items():
+            if source in (record.pathname or ""):
+                return record.levelno >= level
     if record.levelno >= logging.WARNING:
         return True
     if record.name.startswith(PREFECT_RUN_LOGGERS) and record.levelno >= logging.INFO:

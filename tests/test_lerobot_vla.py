@@ -82,6 +82,21 @@ def test_a_lerobot_spec_loads_through_load_policy_and_its_record_hashes_its_file
     assert checkpoint_sha256(other) != record.sha256
 
 
+
+def test_loading_a_checkpoint_in_a_command_keeps_lerobots_loading_chatter_off_the_console(checkpoints, tmp_path,
+                                                                                           capfd):
+    """LeRobot's π0.5 prints its loading steps and logs warnings about every checkpoint on the root logger: inside
+    an entry point's console they go to the log file, the console stays clean."""
+    from actvla.console import console
+
+    with console(tmp_path, "evaluate"):
+        policy = load_policy(f"lerobot:{checkpoints['pi05']}")
+        policy.predict_chunk(frames(1))
+    out, err = capfd.readouterr()
+    assert "Loading model from" not in out + err and "Vision embedding key" not in out + err, out + err
+    logged = (tmp_path / "logs" / "evaluate.log").read_text()
+    assert "Loading model from" in logged and "Vision embedding key might need handling" in logged
+
 @pytest.mark.parametrize("kind", KINDS)
 def test_predict_chunk_returns_a_chunk_of_seven_d_actions_per_frame_in_one_forward(policies, kind):
     policy = policies[kind]

@@ -23,6 +23,7 @@ N (for π0.5, e.g. to stay before the state tokens). Latents are float32 on the 
 """
 from __future__ import annotations
 
+import sys
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +32,7 @@ from typing import Literal, Mapping
 import numpy as np
 import torch
 
+from actvla.console import route_prints
 from actvla.policy.hooks import pre_hooks, steering_hooks
 from actvla.policy.lerobot_vla.backbones import FAMILIES
 from actvla.policy.lerobot_vla.observations import ENV_KEYS, OBS_STATE, RENDER_PROFILE, check_features, env_observation
@@ -119,9 +121,10 @@ class LeRobotVlaPolicy:
         if not tokenizers:
             raise ValueError(f"{self.directory}: the saved preprocessor has no tokenizer step")
 
+        policy_class = get_policy_class(cfg.type)
+        route_prints(sys.modules[policy_class.__module__], "lerobot")  # its loading prints: to the log file
         with family.building(cfg, self.directory):
-            self.lerobot = get_policy_class(cfg.type).from_pretrained(str(self.directory), config=cfg,
-                                                                       local_files_only=True)
+            self.lerobot = policy_class.from_pretrained(str(self.directory), config=cfg, local_files_only=True)
         self._check_weights()
         self.lerobot.eval()
 

@@ -55,6 +55,17 @@ class TinyDims:
     vocab_size: int = 1024
     vision_width: int = 32
     vision_patch: int = 8
+    vision_layers: int = 1
+    vision_mlp_dim: int = 64
+    vision_heads: int = 2
+    image_resolution: int = 32  # what the model resizes its cameras to (π0.5: 224)
+
+
+# LeRobot's own π0.5 sizes (gemma_2b VLM, gemma_300m expert, SigLIP so400m/14 at 224²) with a small vocabulary:
+# as heavy per forward as the real model, for benchmarks (bench/bench_lerobot_vla.py), randomly initialised
+PI05_SIZED = TinyDims(width=2048, depth=18, mlp_dim=16_384, num_heads=8, head_dim=256, expert_width=1024,
+                      expert_mlp_dim=4096, vision_width=1152, vision_patch=14, vision_layers=27, vision_mlp_dim=4304,
+                      vision_heads=16, image_resolution=224)
 
 
 def _modeling(policy_type: str):
@@ -80,8 +91,8 @@ def tiny_architecture(policy_type: str, dims: TinyDims = TinyDims()) -> Iterator
 
     def vlm(config):
         v = config.vision_config
-        v.hidden_size, v.intermediate_size, v.num_hidden_layers = dims.vision_width, 2 * dims.vision_width, 1
-        v.num_attention_heads, v.patch_size, v.projection_dim = 2, dims.vision_patch, dims.width
+        v.hidden_size, v.intermediate_size, v.num_hidden_layers = dims.vision_width, dims.vision_mlp_dim, dims.vision_layers
+        v.num_attention_heads, v.patch_size, v.projection_dim = dims.vision_heads, dims.vision_patch, dims.width
         config.text_config.vocab_size = dims.vocab_size
         config._vocab_size = dims.vocab_size  # noqa: SLF001
         config.image_token_index = dims.vocab_size - 1
@@ -176,10 +187,12 @@ def write_tiny_checkpoint(
     cameras: Sequence[str] = ("observation.images.image", "observation.images.image2"), chunk_size: int = 4,
     n_action_steps: int = 2, tokenizer_max_length: int = 48, dims: TinyDims = TinyDims(), seed: int = 0,
     extra_input_features: dict[str, tuple[str, tuple[int, ...]]] | None = None, vlm_weights: bool = False,
+    denoising_steps: int = 2,
 ) -> Path:
     """A randomly initialised LeRobot `policy_type` checkpoint (config.json, model.safetensors and the saved
     pre/post-processors, as `lerobot-train` writes them) whose inputs are `cameras` at `image_size`² and the 8-d
-    state; `extra_input_features` {key: ('STATE' | 'VISUAL', shape)} adds inputs (e.g. one the env cannot give).
+    state; `extra_input_features` {key: ('STATE' | 'VISUAL', shape)} adds inputs (e.g. one the env cannot give);
+    `denoising_steps`: the flow-matching steps per chunk (the real checkpoints: 10).
     SmolVLA only: `vlm_weights` saves the VLM's weights in `VLM_DIR` too and sets `load_vlm_weights=true`, as in a
     checkpoint fine-tuned from smolvla_base, so that LeRobot's own loading reads them."""
     from lerobot.configs import FeatureType, PolicyFeature
@@ -192,10 +205,10 @@ def write_tiny_checkpoint(
     if smolvla:
         vlm_dir = write_tiny_vlm(directory / VLM_DIR, texts, dims).resolve()
         sizes = dict(vlm_model_name=str(vlm_dir), load_vlm_weights=False, num_vlm_layers=dims.depth,
-                     resize_imgs_with_padding=(SMOLVLM_IMAGE, SMOLVLM_IMAGE), num_steps=2)
+                     resize_imgs_with_padding=(SMOLVLM_IMAGE, SMOLVLM_IMAGE), num_steps=denoising_steps)
     else:
         tokenizer_dir = write_tokenizer(directory / TOKENIZER_DIR, texts, dims.vocab_size)
-        sizes = dict(image_resolution=(32, 32), num_inference_steps=2)
+        sizes = dict(image_resolution=(dims.image_resolution,) * 2, num_inference_steps=denoising_steps)
     inputs = {key: PolicyFeature(type=FeatureType.VISUAL, shape=(3, image_size, image_size)) for key in cameras}
     inputs["observation.state"] = PolicyFeature(type=FeatureType.STATE, shape=(8,))
     for key, (kind, shape) in (extra_input_features or {}).items():
