@@ -628,17 +628,21 @@ def test_the_pipeline_from_a_lerobot_spec_retrains_it_with_lerobot_train_and_com
     """policy + evaluate + synthesize + retrain: the retraining is lerobot-train with the checkpoint's recipe and the
     pipeline's overrides, the retrained spec is evaluated with the same protocol, and `results` takes the given
     checkpoint's seed and the policy's own inputs (camera-only) instead of a train config. On a copy of the
-    factory's workspace: the iterate test below retrains the same chain. A random tiny policy composes nothing, so
-    the accepted rollout is the scripted driver's (plumbing, as the results say)."""
+    factory's workspace and checkpoint: the iterate test below retrains the same chain. A random tiny policy
+    composes nothing, so the accepted rollout is the scripted driver's (plumbing, as the results say)."""
     from flows.pipeline import act_pipeline
     from schemas.config import EvaluateConfig, TrainConfig
     from schemas.pipeline import PipelineConfig
     from schemas.steering import TliParams
     from schemas.synthesis import SynthesisConfig, SynthesizeStage
 
-    source, spec = factory
+    source, factory_spec = factory
     ws = tmp_path / "ws"
     shutil.copytree(source, ws)
+    checkpoint = shutil.copytree(parse_spec(factory_spec).directory, tmp_path / "pi05")  # the same sha256
+    write_train_config(checkpoint, ws / "datasets" / "libero_goal" / "scripted", steps=30_000, batch_size=32, seed=7,
+                       num_workers=4, rename_map={"observation.images.wrist_image": "observation.images.image2"})
+    spec = f"lerobot:{checkpoint}?text_len=16"
     base = dict(preset="default", workspace=ws, policy=spec, train=None, originals=())
     with pytest.raises(ValueError, match="retrain is our trainer's recipe, but policy .* is a LeRobot checkpoint"):
         PipelineConfig(**base, retrain=TrainConfig(origins=("scripted", "synthetic")))
@@ -667,6 +671,48 @@ def test_the_pipeline_from_a_lerobot_spec_retrains_it_with_lerobot_train_and_com
     trained = {p.resolve() for p in ws.rglob("train_config.json") if p.parent.name == "pretrained_model"}
     (recipe,) = [json.loads(p.read_text()) for p in trained]  # lerobot-train's, in the workspace
     assert (recipe["steps"], recipe["batch_size"], recipe["seed"]) == (2, 2, 7)
+
+    # the retrained checkpoint is the workspace's, and its record names what it was trained on (not the merged copy):
+    # the start's 2 originals and the accepted rollout, whose start scenes the held-out rule reads in the manifest
+    from actvla.manifest.checkpoints import get_checkpoint
+    from actvla.manifest.db import open_manifest
+    from actvla.manifest.scenes import training_rows
+
+    (directory,) = {p.parent for p in trained}
+    record = read_record(directory)
+    assert {(Path(d.root).relative_to(ws).as_posix(), d.episodes) for d in record.datasets} == {
+        ("datasets/libero_goal/scripted", (0, 1)), ("datasets/lerobot_ood/synthetic", (0,))}
+    (trained_on,) = read_record(spec).datasets  # the start's: its train config's dataset
+    assert (Path(trained_on.root), trained_on.episodes) == ((ws / "datasets/libero_goal/scripted").resolve(), (0, 1))
+    with open_manifest(ws, read_only=True) as m:
+        assert get_checkpoint(m, retrained).sha256 == record.sha256
+        assert sorted(r[3] for r in training_rows(m, ws, record)) == ["scripted", "scripted", "synthetic"]
+
+
+def test_evaluate_refuses_a_lerobot_checkpoint_whose_training_data_starts_from_an_evaluated_scene(tmp_path):
+    """A planted overlap: the train config of a tiny π0.5 names a dataset recorded from LIBERO's shipped init
+    states, the very scenes the evaluation uses; its record lists that data, and evaluate refuses before any
+    rollout (allowed, the report counts the episode)."""
+    from actvla.evaluation import evaluate
+    from actvla.evaluation.scenes import SceneOverlapError
+    from actvla.originals import run_originals
+    from schemas.config import OriginalsConfig
+    from schemas.evaluation import EvalPreset
+    from schemas.recording import RecordingConfig
+
+    ws = tmp_path / "ws"
+    run_originals(OriginalsConfig(workspace=ws, suite="libero_goal", tasks=(TASK_A,), episodes=1, placements="shipped",
+                                  recording=RecordingConfig(image_size=64, render_profile="stock")), progress=False)
+    checkpoint = write_tiny_checkpoint(tmp_path / "pi05", "pi05", texts=TEXTS)
+    write_train_config(checkpoint, ws / "datasets" / "libero_goal" / "scripted", steps=10)
+    assert [d.episodes for d in read_record(checkpoint).datasets] == [(0,)]
+    preset = {"name": "planted", "seeds": 1, "episodes": 1, "videos_per_suite": 0, "step_budget": 2}
+    with pytest.raises(SceneOverlapError, match="trained on 1 episodes that start from scenes this evaluation"):
+        evaluate(ws, Path(f"lerobot:{checkpoint}"), ["libero_goal"], [TASK_A], EvalPreset(**preset), workers=1,
+                 progress=False)
+    report = evaluate(ws, Path(f"lerobot:{checkpoint}"), ["libero_goal"], [TASK_A], EvalPreset(**preset), workers=1,
+                      progress=False, allow_scene_overlap=True)
+    assert report.scene_overlap == 1
 
 
 def test_iterate_records_in_the_checkpoints_format_and_retrains_it_with_lerobot_train_on_its_data_and_the_rollouts(

@@ -126,6 +126,8 @@ def lerobot_record(spec: LeRobotSpec) -> CheckpointRecord:
     """The CheckpointRecord the stages' provenance reads, built from a LeRobot checkpoint's files."""
     import lerobot
 
+    from actvla.policy.lerobot_vla.training_data import training_data
+
     directory = spec.directory
     sha = checkpoint_sha256(directory)
     kind = json.loads((directory / "config.json").read_text()).get("type", "lerobot")
@@ -134,7 +136,8 @@ def lerobot_record(spec: LeRobotSpec) -> CheckpointRecord:
     return CheckpointRecord(
         checkpoint_id=f"lerobot-{kind}-{sha[:12]}", path=str(directory), sha256=sha, preset=f"lerobot:{kind}",
         seed=int(trained.get("seed") or 0), steps=int(trained.get("steps") or 0), final_loss=0.0, train_wall_s=0.0,
-        samples_per_s=0.0, datasets=(), code_version=f"lerobot {getattr(lerobot, '__version__', '?')}",
+        samples_per_s=0.0, datasets=training_data(directory),
+        code_version=f"lerobot {getattr(lerobot, '__version__', '?')}",
     )
 
 

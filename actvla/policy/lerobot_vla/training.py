@@ -20,7 +20,9 @@ trained on plus a chain's accepted synthetic episodes.
   exits 0, so a run directory that exists holds a finished training; the run's name hashes the start,
   its sources and the overrides, so a rerun finds it instead of training again.
 - The result is `lerobot:<run>/train/checkpoints/<step>/pretrained_model` with the start spec's options;
-  its record is `read_record`'s (the hash of its files).
+  its record is `read_record`'s (the hash of its files), whose datasets are the merge's sources (the start's
+  dataset and the synthetic episodes: training_data.py, written beside the weights, since lerobot-train saw
+  only the merged copy). It is entered in the workspace's `checkpoints` table like a checkpoint `train` made.
 """
 from __future__ import annotations
 
@@ -228,8 +230,11 @@ def retrain(workspace: Path, spec, synthetic: dict[Path, Sequence[int]], cfg: Le
     start's LeRobotSpec; `num_threads`: the trainer process's torch threads (default: torch's)."""
     import lerobot
 
+    from actvla.manifest.checkpoints import record_checkpoint
+    from actvla.manifest.db import open_manifest
     from actvla.policy.checkpoint import read_record
     from actvla.policy.lerobot_vla.spec import checkpoint_sha256
+    from actvla.policy.lerobot_vla.training_data import TRAINING_DATA_FILE, dataset_slice, write_training_data
 
     start = Path(spec.directory)
     train = recipe_of(start, cfg)
@@ -247,8 +252,13 @@ def retrain(workspace: Path, spec, synthetic: dict[Path, Sequence[int]], cfg: Le
             dataset = merge_datasets(sources, training_features(start, train), run / "dataset", f"actvla/{run.name}")
             _train(start, spec.device, train, cfg, dataset, run, progress, num_threads)
         pretrained = _last_pretrained(run / "train")
+        if not (pretrained / TRAINING_DATA_FILE).is_file():  # its record's datasets: the held-out rule reads them
+            write_training_data(pretrained, [dataset_slice(s.root, s.episodes) for s in sources])
     new_spec = spec_like(pretrained, spec)
-    return LeRobotRetraining(spec=new_spec, record=read_record(new_spec), recorded=recorded)
+    record = read_record(new_spec)
+    with open_manifest(workspace) as manifest:  # a checkpoint of the workspace: newest_checkpoint, audit
+        record_checkpoint(manifest, record)
+    return LeRobotRetraining(spec=new_spec, record=record, recorded=recorded)
 
 
 def spec_like(directory: Path, spec) -> str:
