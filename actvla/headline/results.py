@@ -102,8 +102,9 @@ def headline_results(
         "spread": spread,
         "episodes_per_task": {a: p.seeds * p.episodes for a, p in episodes.items()},
         "scene_overlap": scene_overlap,
-        "privileged": {"policy": policy_reads(_original(arms).policy_reads), "synthetic": strategy, "synthetic_tli": tli, "inference_tli": tli,
-                       "inference_strategy": strategy, "synthetic_teacher": TEACHER_READS},
+        "privileged": {"policy": policy_reads(_original(arms).policy_reads), "synthetic": strategy,
+                       "synthetic_tli": tli, "inference_tli": tli, "inference_strategy": strategy,
+                       "synthetic_teacher": TEACHER_READS},
         "per_task": {a: per_task(*(r for by_arm in arms.values() for r in by_arm.get(a, []))) for a in names},
         "chains": {str(seed): {arm: chain_summary(c) for arm, c in by_arm.items()} for seed, by_arm in chains.items()},
         # the first seed's arm (c) chain, as the plot reads it
