@@ -3,7 +3,8 @@
 - camera_frame_cache_frames_per_s: building the decoded-frame cache of a dataset (both cameras), against
   LeRobotDataset's per-item decoding (what reading video every epoch would cost);
 - camera_train_samples_per_s: the camera preset's optimisation steps, against the state model's default
-  preset on the same frames (1 torch thread each);
+  preset on the same frames (1 torch thread each), and against its own full-sequence forward (text slots per
+  row instead of once per distinct instruction);
 - camera_record_episodes_per_min: originals recorded with both cameras at the camera model's size, against
   state-only recording of the same attempts;
 - camera_rollout_steps_per_s: closed-loop steps of a (steered) camera policy, against bare stepping of the
@@ -69,6 +70,32 @@ def train_rates(ws: Path, root: Path, steps: int) -> tuple[float, float]:
     return rates[0], rates[1]
 
 
+def packed_vs_full(root: Path, tmp: Path, steps: int) -> tuple[float, float]:
+    """samples/s of the camera preset's fit with packed text slots and with the full sequence, same frames."""
+    import functools
+
+    from actvla.policy.camera_vla.modeling_camera_vla import CameraVlaModel
+    from actvla.policy.camera_vla.processing_camera_vla import CameraFeaturizer
+    from actvla.policy.camera_vla.training_camera_vla import CameraTrainingTensors, camera_config
+    from actvla.policy.data import load_camera_frames
+    from actvla.policy.train import fit
+    from schemas.policy import get_preset
+
+    preset = get_preset("camera")
+    datasets = [load_camera_frames(root, preset.model, tmp / "cache")]
+    config = camera_config(preset, datasets)
+    data = CameraTrainingTensors(CameraFeaturizer(config), datasets, preset.model.chunk_len, seed=0)
+    best = {False: 0.0, True: 0.0}
+    for full in (False, True, False, True):  # alternated, the best of two each: shared cores drift
+        model = CameraVlaModel(config.model, len(config.vocab))
+        model.forward = functools.partial(model.forward, full_sequence=full)
+        fit(model, data, preset.model_copy(update={"steps": 3, "warmup_steps": 1}), 0, progress=False)  # warm-up
+        start = time.perf_counter()
+        fit(model, data, preset.model_copy(update={"steps": steps, "warmup_steps": 1}), 0, progress=False)
+        best[full] = max(best[full], steps * preset.batch_size / (time.perf_counter() - start))
+    return best[False], best[True]
+
+
 def rollout_rates(ws: Path, steps: int) -> tuple[float, float]:
     from actvla.policy.checkpoint import load_policy
     from actvla.policy.controller import PolicyController, env_options
@@ -115,6 +142,7 @@ def main() -> None:
         root = ws / "datasets" / "libero_goal" / "scripted"
         cache, lerobot, frames = cache_vs_lerobot(root, Path(tmp), 64)
         camera_train, state_train = train_rates(ws, root, args.steps)
+        packed, full = packed_vs_full(root, Path(tmp), args.steps)
         steered, bare = rollout_rates(ws, args.rollout_steps)
     metrics = {
         "camera_record_episodes_per_min": (round(cameras, 2), "episodes/min, originals with both cameras at 64²"),
@@ -124,6 +152,8 @@ def main() -> None:
         "camera_train_samples_per_s": (round(camera_train, 1), "samples/s, camera preset at 64², 1 thread"),
         "camera_train_vs_state_default": (round(camera_train / state_train, 3),
                                           "ratio to the state model's default preset on the same frames"),
+        "camera_train_packed_speedup": (round(packed / full, 3), "x, fit with the text slots once per distinct "
+                                        "instruction over the full sequence per row (1 thread, same run)"),
         "camera_rollout_steps_per_s": (round(steered, 1), "env steps/s, steered camera policy, both cameras"),
         "camera_rollout_vs_bare_rendered": (round(steered / bare, 2), "ratio to bare stepping with both cameras"),
     }

@@ -93,6 +93,35 @@ def test_capture_and_steering_follow_the_formula():
     torch.testing.assert_close(moved[:, 1], latents[:, 1] + deltas[1])
 
 
+def test_packed_text_slots_give_every_row_its_full_sequence_outputs_latents_and_gradients():
+    """Text reads only text, so its slots are computed once per distinct instruction of a batch (the training
+    speed-up): each row of a mixed batch must get what its whole sequence gives it, steered or not."""
+    policy = untrained()
+    model = policy.model
+    batch = frame_batch(b=5, seed=3, task=[TASKS[0], TASKS[1], TASKS[0], TASKS[0], TASKS[1]])
+    inputs = policy.featurizer(batch)
+    first, rows = model.text_rows(inputs)
+    assert model.packs_text and len(first) == 2
+    assert rows.tolist() in ([0, 1, 0, 0, 1], [1, 0, 1, 1, 0])
+    full = model(inputs, full_sequence=True)
+    torch.testing.assert_close(model(inputs), full, atol=1e-6, rtol=0)
+    m = policy.config.model
+    with policy.steer({1: torch.randn(m.max_text_len, m.d_model)}):
+        torch.testing.assert_close(model(inputs), model(inputs, full_sequence=True), atol=1e-6, rtol=0)
+    for i in range(5):  # latents per row, as the row alone gives them
+        alone = {k: (v[i:i + 1] if k != "task" else v[i]) for k, v in batch.items()}
+        torch.testing.assert_close(policy.capture_text_latents(batch)[i:i + 1], policy.capture_text_latents(alone),
+                                   atol=1e-6, rtol=0)
+    grads = []
+    for whole in (False, True):
+        model.zero_grad()
+        model(inputs, full_sequence=whole).square().sum().backward()
+        grads.append([torch.zeros_like(p) if p.grad is None else p.grad.clone() for p in model.parameters()])
+    for packed, reference in zip(*grads):
+        torch.testing.assert_close(packed, reference, atol=1e-5, rtol=1e-4)
+    assert not untrained(text_attends_to="all").model.packs_text
+
+
 @pytest.mark.parametrize("attends, depends", [("text", False), ("all", True)])
 def test_text_latents_read_the_images_only_when_text_attends_to_all(attends, depends):
     policy = untrained(text_attends_to=attends)

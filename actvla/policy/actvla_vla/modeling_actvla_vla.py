@@ -98,10 +98,14 @@ class ImageEncoder(nn.Module):
         return (feats.view(b, c, -1, feats.shape[-1]) + self.camera).flatten(1, 2)
 
 
-class TextInputs(nn.Module):
-    """The text slots' input embeddings: learned word embeddings, or a linear map of frozen MiniLM states
-    (actvla.policy.text), plus a position per slot. Mixed into a model rather than held by it, so the
-    parameters keep their names (word, text_in, text_pos) in the checkpoints."""
+class TextFirstModel(nn.Module):
+    """A block stack over [text slots] [the model's other tokens, readout last], and its action head.
+
+    Both of our models are one: the text slots' input embeddings (learned word embeddings, or a linear
+    map of frozen MiniLM states, actvla.policy.text, plus a position per slot; the parameters keep their
+    names word, text_in, text_pos in the checkpoints), the attention pattern, and the packed forward
+    (text computed once per distinct instruction when it attends only to text) live here once. A
+    subclass sets m, kind (TEXT = 0), blocks, norm and head, and gives its other tokens (`rest`)."""
 
     def add_text_inputs(self, m, vocab_size: int) -> None:
         d = m.d_model
@@ -113,8 +117,61 @@ class TextInputs(nn.Module):
         text = self.word(inputs["text"]) if self.word is not None else self.text_in(inputs["text_emb"])
         return text + self.text_pos
 
+    def text_tokens(self, inputs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        return self.text_embeddings(inputs) + self.kind.weight[TEXT]
 
-class ActVlaModel(TextInputs):
+    def rest(self, inputs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """The tokens after the text slots (B, r, d), the readout last, and which of them hold a token (B, r)."""
+        raise NotImplementedError
+
+    @property
+    def packs_text(self) -> bool:
+        """Whether the text slots are computed once per distinct instruction (text attends only to text)."""
+        return self.m.text_attends_to == "text"
+
+    def text_rows(self, inputs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(first row of each distinct instruction (U,), each row's distinct instruction (B,))."""
+        key = inputs["text"] if "text" in inputs else inputs["text_emb"].flatten(1)
+        _, rows = torch.unique(key, dim=0, return_inverse=True)
+        first = torch.full((int(rows.max()) + 1,), len(rows), dtype=torch.long)
+        return first.scatter_reduce(0, rows, torch.arange(len(rows), device=rows.device), "amin"), rows
+
+    def embed(self, inputs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(tokens (B, S, d), allowed-attention mask (B, S, S)): the whole sequence of every row."""
+        text_mask = inputs["text_mask"]
+        b, t = text_mask.shape
+        rest, rest_valid = self.rest(inputs)
+        x = torch.cat([self.text_tokens(inputs), rest], 1)
+        key_ok = torch.cat([text_mask, rest_valid], 1)  # (B, S)
+        s = x.shape[1]
+        allowed = key_ok[:, None, :].expand(b, s, s).clone()
+        allowed[:, : s - 1, s - 1] = False  # the prefix never reads the readout token
+        if self.m.text_attends_to == "text":
+            allowed[:, :t, t:] = False
+        return x, allowed
+
+    def forward(self, inputs: Mapping[str, torch.Tensor], full_sequence: bool = False) -> torch.Tensor:
+        """Normalised action chunks (B, chunk_len, action_dim). `full_sequence`: the reference path, the text
+        slots of every row: the same outputs, more tokens."""
+        if full_sequence or not self.packs_text:
+            x, allowed = self.embed(inputs)
+            for block in self.blocks:
+                x = block(x, allowed)
+            return self.head(self.norm(x[:, -1])).view(-1, self.m.chunk_len, self.m.action_dim)
+        first, rows = self.text_rows(inputs)
+        text_mask = inputs["text_mask"]
+        text = self.text_tokens({k: inputs[k][first] for k in ("text", "text_emb") if k in inputs})
+        text_allowed = text_mask[first][:, None, :].expand(-1, text.shape[1], -1)
+        rest, rest_valid = self.rest(inputs)
+        b, r = rest_valid.shape
+        allowed = torch.cat([text_mask[:, None, :].expand(b, r, -1), rest_valid[:, None, :].expand(b, r, r)], 2)
+        allowed[:, : r - 1, -1] = False  # the prefix never reads the readout token
+        for block in self.blocks:
+            text, rest = block(text, text_allowed, Rest(x=rest, rows=rows, allowed=allowed))
+        return self.head(self.norm(rest[:, -1])).view(-1, self.m.chunk_len, self.m.action_dim)
+
+
+class ActVlaModel(TextFirstModel):
     def __init__(self, m: ModelConfig, vocab_size: int, n_instances: int):
         super().__init__()
         self.m = m
@@ -140,36 +197,7 @@ class ActVlaModel(TextInputs):
         known = (ids != PAD_ID).unsqueeze(-1).float()
         return (self.word(ids) * known).sum(-2) / known.sum(-2).clamp(min=1.0)
 
-    @property
-    def packs_text(self) -> bool:
-        """Whether the text slots are computed once per distinct instruction (text attends only to text)."""
-        return self.m.text_attends_to == "text"
-
-    def text_rows(self, inputs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        """(first row of each distinct instruction (U,), each row's distinct instruction (B,))."""
-        key = inputs["text"] if "text" in inputs else inputs["text_emb"].flatten(1)
-        _, rows = torch.unique(key, dim=0, return_inverse=True)
-        first = torch.full((int(rows.max()) + 1,), len(rows), dtype=torch.long)
-        return first.scatter_reduce(0, rows, torch.arange(len(rows)), "amin"), rows
-
-    def text_tokens(self, inputs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        return self.text_embeddings(inputs) + self.kind.weight[TEXT]
-
-    def embed(self, inputs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        """(tokens (B, S, d), allowed-attention mask (B, S, S))."""
-        text_mask = inputs["text_mask"]
-        b, t = text_mask.shape
-        rest, rest_valid = self._rest(inputs)
-        x = torch.cat([self.text_tokens(inputs), rest], 1)
-        key_ok = torch.cat([text_mask, rest_valid], 1)  # (B, S)
-        s = x.shape[1]
-        allowed = key_ok[:, None, :].expand(b, s, s).clone()
-        allowed[:, : s - 1, s - 1] = False  # the prefix never reads the readout token
-        if self.m.text_attends_to == "text":
-            allowed[:, :t, t:] = False
-        return x, allowed
-
-    def _rest(self, inputs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    def rest(self, inputs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """The proprio, object, image and readout tokens (B, r, d), in sequence order, and which of them
         hold a token (B, r): objects may be padding."""
         b = inputs["text_mask"].shape[0]
@@ -187,26 +215,8 @@ class ActVlaModel(TextInputs):
         return torch.cat(tokens, 1), torch.cat(valid, 1)
 
     def forward(self, inputs: Mapping[str, torch.Tensor], full_sequence: bool = False) -> torch.Tensor:
-        """Normalised action chunks (B, chunk_len, action_dim). `full_sequence`: the reference path, every
-        slot of every row (no packed text, no dropped object slots): the same outputs, more tokens."""
-        if not full_sequence:
-            inputs = present_objects(inputs)
-        if full_sequence or not self.packs_text:
-            x, allowed = self.embed(inputs)
-            for block in self.blocks:
-                x = block(x, allowed)
-            return self.head(self.norm(x[:, -1])).view(-1, self.m.chunk_len, self.m.action_dim)
-        first, rows = self.text_rows(inputs)
-        text_mask = inputs["text_mask"]
-        text = self.text_tokens({k: inputs[k][first] for k in ("text", "text_emb") if k in inputs})
-        text_allowed = text_mask[first][:, None, :].expand(-1, text.shape[1], -1)
-        rest, rest_valid = self._rest(inputs)
-        b, r = rest_valid.shape
-        allowed = torch.cat([text_mask[:, None, :].expand(b, r, -1), rest_valid[:, None, :].expand(b, r, r)], 2)
-        allowed[:, : r - 1, -1] = False  # the prefix never reads the readout token
-        for block in self.blocks:
-            text, rest = block(text, text_allowed, Rest(x=rest, rows=rows, allowed=allowed))
-        return self.head(self.norm(rest[:, -1])).view(-1, self.m.chunk_len, self.m.action_dim)
+        """As TextFirstModel.forward; off the reference path the object slots that hold nothing are dropped too."""
+        return super().forward(inputs if full_sequence else present_objects(inputs), full_sequence)
 
 
 def present_objects(inputs: Mapping[str, torch.Tensor]) -> Mapping[str, torch.Tensor]:

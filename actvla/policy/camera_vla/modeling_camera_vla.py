@@ -6,8 +6,10 @@ look nothing alike), encoded without the instruction, as π0's vision tower is; 
 softmax gives one token of keypoint coordinates, an average pool the patch tokens. The
 prefix attends bidirectionally within itself (text positions only to text unless
 text_attends_to='all'); the readout attends to everything and nothing attends to it; its
-final state is mapped to the whole action chunk. The blocks are the state-reading model's,
-so capture and steering are the same forward pre-hooks (actvla.policy.prefix).
+final state is mapped to the whole action chunk. The blocks, the text slots and the packed
+forward (text once per distinct instruction when it reads only text: 20 of the 32 positions of
+a row) are the state-reading model's, so capture and steering are the same forward pre-hooks
+(actvla.policy.prefix).
 """
 from __future__ import annotations
 
@@ -17,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from actvla.policy.actvla_vla.modeling_actvla_vla import Block, TextInputs
+from actvla.policy.actvla_vla.modeling_actvla_vla import Block, TextFirstModel
 from actvla.policy.camera_vla.configuration_camera_vla import CAMERA_KEYS, OBSERVATION_KEYS
 from actvla.policy.camera_vla.processing_camera_vla import CameraFeaturizer
 from actvla.policy.prefix import PrefixPolicy
@@ -55,9 +57,7 @@ class CameraEncoder(nn.Module):
         return torch.cat([self.keypoint_in(keypoints.flatten(1)).unsqueeze(1), patches], 1)
 
 
-class CameraVlaModel(TextInputs):
-    packs_text = False  # text slots are computed per row; the CNNs, not the text, are the cost
-
+class CameraVlaModel(TextFirstModel):
     def __init__(self, m: CameraModelConfig, vocab_size: int):
         super().__init__()
         self.m = m
@@ -72,34 +72,15 @@ class CameraVlaModel(TextInputs):
         self.norm = nn.LayerNorm(d)
         self.head = nn.Linear(d, m.chunk_len * m.action_dim)
 
-    def text_rows(self, inputs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        rows = torch.arange(inputs["text_mask"].shape[0])
-        return rows, rows
-
-    def embed(self, inputs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        """(tokens (B, S, d), allowed-attention mask (B, S, S))."""
-        text_mask = inputs["text_mask"]
-        b, t = text_mask.shape
+    def rest(self, inputs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """The state token, each camera's tokens and the readout (B, r, d); every one holds a token."""
         images = inputs["images"]
-        tokens = [self.text_embeddings(inputs) + self.kind.weight[TEXT],
-                  (self.state_in(inputs["proprio"]) + self.kind.weight[STATE]).unsqueeze(1)]
+        b = images.shape[0]
+        tokens = [(self.state_in(inputs["proprio"]) + self.kind.weight[STATE]).unsqueeze(1)]
         tokens += [enc(images[:, c]) + self.camera_id[c] + self.kind.weight[IMAGE] for c, enc in enumerate(self.cameras)]
         tokens.append((self.readout + self.kind.weight[READOUT]).expand(b, -1, -1))
         x = torch.cat(tokens, 1)
-        s = x.shape[1]
-        key_ok = torch.cat([text_mask, torch.ones(b, s - t, dtype=torch.bool, device=x.device)], 1)
-        allowed = key_ok[:, None, :].expand(b, s, s).clone()
-        allowed[:, : s - 1, s - 1] = False  # the prefix never reads the readout token
-        if self.m.text_attends_to == "text":
-            allowed[:, :t, t:] = False
-        return x, allowed
-
-    def forward(self, inputs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        """Normalised action chunks (B, chunk_len, action_dim)."""
-        x, allowed = self.embed(inputs)
-        for block in self.blocks:
-            x = block(x, allowed)
-        return self.head(self.norm(x[:, -1])).view(-1, self.m.chunk_len, self.m.action_dim)
+        return x, torch.ones(b, x.shape[1], dtype=torch.bool, device=x.device)
 
 
 def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
