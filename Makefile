@@ -4,6 +4,7 @@ SHELL := /bin/bash
 PYTHON312 ?= $(shell for p in $$(ls -d $(HOME)/.pyenv/versions/3.12*/bin/python3.12 2>/dev/null) python3.12; do \
 	$$p -c 'import sys; assert sys.version_info[:2] == (3, 12)' >/dev/null 2>&1 && { echo $$p; break; }; done)
 VENV := .venv
+SETUP_FREE_GB ?= 10
 BIN := $(VENV)/bin
 WORKSPACE ?= workspace
 # WORKSPACE may be relative (to the checkout) or absolute; the caches below need its absolute path.
@@ -38,6 +39,10 @@ $(VENV)/.apt-stamp: Makefile
 setup: $(VENV)/.installed
 $(VENV)/.installed: pyproject.toml plugins/lerobot_policy_actvla/pyproject.toml | $(VENV)/.apt-stamp
 	@test -n "$(PYTHON312)" || { echo "error: Python 3.12 not found; install it (e.g. pyenv install 3.12) or set PYTHON312=/path/to/python3.12"; exit 1; }
+	@# the environment takes about 8 GB (PyTorch's CUDA wheels, the only Linux build on PyPI, are 3.3 GB of it)
+	@test -x $(BIN)/python || { free=$$(df -Pk . | awk 'NR==2 {print int($$4 / 1048576)}'); \
+	  [ "$$free" -ge $(SETUP_FREE_GB) ] || { echo "error: $$free GB free on the disk holding $(CURDIR); the virtual \
+	environment needs about $(SETUP_FREE_GB) GB: free some space, or set SETUP_FREE_GB=0 to try anyway"; exit 1; }; }
 	@test -x $(BIN)/python || $(PYTHON312) -m venv $(VENV)
 	$(BIN)/pip install -q -U pip
 	$(BIN)/pip install -q -e '.[dev]'
