@@ -30,6 +30,7 @@ from actvla.policy.camera_vla.training_camera_vla import CameraTrainingTensors, 
 from actvla.policy.checkpoint import build_policy, read_record, write_checkpoint
 from actvla.policy.data import CameraFrames, DatasetFrames, chunk_indices, load_camera_frames, load_frames
 from actvla.policy.distractors import DistractorBank
+from actvla.policy.resume import RESUME_EVERY_STEPS, ResumePoint
 from actvla.policy.featurize import Featurizer, compute_stats, object_poses, placed, proprio_array
 from actvla.policy.text import text_inputs_for
 from actvla.policy.tokenizer import WordTokenizer
@@ -49,8 +50,12 @@ def train(
     num_threads: int = 1,
     allow_imbalance: bool = False,
     episodes: Mapping[Path, Iterable[int]] | None = None,
+    save_every: int = RESUME_EVERY_STEPS,
 ) -> CheckpointRecord:
     """Train (or find the already trained) checkpoint of `preset` + `seed` on these datasets.
+
+    A training that was killed goes on from its last saved state (`<checkpoint id>.resume.pt` beside
+    the checkpoints, every `save_every` steps; actvla.policy.resume), to the same weights.
 
     `episodes`: for some of the roots, the only episodes to train on (the others train on all);
     the checkpoint id and record name the episodes taken.
@@ -97,7 +102,7 @@ def train(
         threads = torch.get_num_threads()
         torch.set_num_threads(num_threads)
         try:
-            record = _fit_and_save(target, checkpoint_id, preset, seed, datasets, progress)
+            record = _fit_and_save(target, checkpoint_id, preset, seed, datasets, progress, save_every)
         finally:
             torch.set_num_threads(threads)
     with open_manifest(workspace) as manifest:
@@ -279,14 +284,18 @@ def chunk_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, pr
 
 def fit(
     model: torch.nn.Module, data: TrainingTensors | CameraTrainingTensors, preset: TrainPreset, seed: int, progress: bool = True,
-    distractors: DistractorBank | None = None,
+    distractors: DistractorBank | None = None, resume: ResumePoint | None = None,
 ) -> list[float]:
-    """The optimisation loop; returns the per-step loss. `distractors`: phantoms added to every batch."""
+    """The optimisation loop; returns the per-step loss. `distractors`: phantoms added to every batch.
+    `resume`: go on from its saved state, if any, and save the state there every `resume.every` steps."""
     gen = torch.Generator().manual_seed(seed)
     opt = torch.optim.AdamW(model.parameters(), lr=preset.lr, weight_decay=preset.weight_decay)
+    generators = {"batches": gen, **({"data": data.generator} if hasattr(data, "generator") else {})}
+    first, losses, elapsed = resume.load(model, opt, generators) if resume else (0, [], 0.0)
+    start = time.perf_counter() - elapsed
     model.train()
-    losses = []
-    bar = tqdm(range(preset.steps), desc=f"train {preset.name}", disable=not progress, mininterval=2.0)
+    bar = tqdm(range(first, preset.steps), desc=f"train {preset.name}", disable=not progress, mininterval=2.0,
+               initial=first, total=preset.steps)
     for step in bar:
         idx = torch.randint(len(data), (preset.batch_size,), generator=gen)
         inputs, target, valid = data.batch(idx)
@@ -308,12 +317,15 @@ def fit(
         losses.append(float(loss.detach()))
         if step % 50 == 0:
             bar.set_postfix(loss=f"{losses[-1]:.4f}")
+        if resume and resume.due(step + 1, preset.steps):
+            resume.save(step + 1, model, opt, generators, losses, time.perf_counter() - start)
     model.eval()
     return losses
 
 
 def _fit_and_save(
-    target: Path, checkpoint_id: str, preset: TrainPreset, seed: int, datasets: list[DatasetFrames], progress: bool
+    target: Path, checkpoint_id: str, preset: TrainPreset, seed: int, datasets: list[DatasetFrames], progress: bool,
+    save_every: int,
 ) -> CheckpointRecord:
     torch.manual_seed(seed)
     bank = None
@@ -326,9 +338,10 @@ def _fit_and_save(
         data = TrainingTensors(featurizer, datasets, preset.model.chunk_len)
         bank = DistractorBank(featurizer, datasets, preset.distractors, seed) if preset.distractors else None
     policy = build_policy(config)
+    resume = ResumePoint(target.with_name(f"{checkpoint_id}.resume.pt"), save_every)
     start = time.perf_counter()
-    losses = fit(policy.model, data, preset, seed, progress, distractors=bank)
-    wall = time.perf_counter() - start
+    losses = fit(policy.model, data, preset, seed, progress, distractors=bank, resume=resume)
+    wall = time.perf_counter() - start + resume.elapsed_before_s
     record = CheckpointRecord(
         checkpoint_id=checkpoint_id,
         path="",
@@ -347,9 +360,9 @@ def _fit_and_save(
         curve_csv, curve_png = Path(tmp) / "loss.csv", Path(tmp) / "loss.png"
         write_loss_curve(losses, curve_csv, curve_png, title=checkpoint_id)
         target.parent.mkdir(parents=True, exist_ok=True)
-        return write_checkpoint(
-            target, policy, record, {"loss.csv": curve_csv, "loss.png": curve_png}
-        )
+        record = write_checkpoint(target, policy, record, {"loss.csv": curve_csv, "loss.png": curve_png})
+    resume.clear()
+    return record
 
 
 def write_loss_curve(losses: list[float], csv_path: Path, png_path: Path, title: str) -> None:
