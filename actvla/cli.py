@@ -61,7 +61,8 @@ def _parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("compose", help="compose new tasks by re-pairing base objects and targets")
     c.add_argument("--suite", action="append", default=[], help="base suite (repeatable), e.g. libero_goal")
-    c.add_argument("--from-table", type=Path, help="declared compositions in the format of pairs.csv")
+    c.add_argument("--from-table", help="declared compositions in the format of pairs.csv, or 'reference': the "
+                   "reference OOD tasks (libero_goal_ood, libero_spatial_ood) the package ships")
     c.add_argument("--strict", action="store_true", help=STRICT_HELP)
 
     t = sub.add_parser("train", help="behaviour cloning on the workspace's datasets")

@@ -8,7 +8,6 @@ from prefect.artifacts import create_markdown_artifact
 
 from actvla.compose import compose
 from actvla.console import progress_bars
-from actvla.compose.reference import DEFAULT_PAIRS
 from schemas.compose import ComposeReport
 from schemas.pipeline import ComposeConfig
 
@@ -16,8 +15,7 @@ from schemas.pipeline import ComposeConfig
 @task(name="compose")
 def compose_task(workspace: Path, config: ComposeConfig) -> ComposeReport:
     """Compose, validate and record; reruns are cheap because the manifest caches env verdicts."""
-    table = DEFAULT_PAIRS if config.from_table == "reference" else config.from_table
-    report = compose(workspace, config.suites, table, progress=progress_bars())
+    report = compose(workspace, config.suites, config.from_table, progress=progress_bars())
     get_run_logger().info("compose: %s", report.summary())
     create_markdown_artifact(key="compose", markdown=compositions_markdown(report), description=report.summary())
     return report

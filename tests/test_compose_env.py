@@ -132,3 +132,19 @@ def test_compose_writes_validates_records_and_reruns_idempotently(goal_candidate
     by_id = {r.composition_id: r for r in rows}
     for c in report.compositions:
         assert by_id[c.composition_id] == c
+
+
+def test_the_command_line_composes_the_reference_ood_tasks_by_name(tmp_path, capsys):
+    """`actvla compose --from-table reference` takes the package's table, as the pipeline's from_table does."""
+    from actvla.cli import main
+
+    ws = tmp_path / "ws"
+    assert main(["--workspace", str(ws), "compose", "--from-table", "reference"]) == 0
+    with open_manifest(ws) as m:
+        declared = [c for c in read_compositions(m) if c.source.value == "declared"]
+    suites = {c.ood_suite for c in declared}
+    assert suites == {"libero_goal_ood", "libero_spatial_ood"} and len(declared) == 20
+    assert all(c.verdict.value == "valid" for c in declared), [c.reason for c in declared if c.verdict.value != "valid"]
+    capsys.readouterr()
+    assert main(["--workspace", str(ws), "compose", "--from-table", str(tmp_path / "missing.csv")]) != 0
+    assert "missing.csv (give a pairs.csv file, or 'reference' for the reference OOD tasks" in capsys.readouterr().err

@@ -46,7 +46,8 @@ class DeclaredRow:
 def read_declared_table(table: Path) -> list[DeclaredRow]:
     table = Path(table)
     if not table.is_file():
-        raise FileNotFoundError(f"compositions table not found: {table}")
+        raise FileNotFoundError(f"compositions table not found: {table} (give a pairs.csv file, or 'reference' for "
+                                "the reference OOD tasks the package ships)")
     with table.open(newline="") as fh:
         reader = csv.DictReader(fh)
         missing = [c for c in REQUIRED_COLUMNS if c not in (reader.fieldnames or [])]

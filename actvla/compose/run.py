@@ -18,6 +18,7 @@ from typing import Sequence
 
 from tqdm import tqdm
 
+from actvla.benchmarks import PAIRS_CSV
 from actvla.compose.base_tasks import load_base_tasks
 from actvla.compose.bddl import render_bddl, sha256_text
 from actvla.compose.declared import DeclaredRow, read_declared_table
@@ -41,6 +42,7 @@ from schemas.compose import (
 log = logging.getLogger(__name__)
 REJECTED_DIR = "_rejected"
 STAGING_DIR = "_staging"
+REFERENCE = "reference"  # from_table: the reference OOD tasks' declared pairs (actvla/benchmarks/libero_ood)
 
 
 @dataclass(frozen=True)
@@ -69,13 +71,16 @@ class _Draft:
         return "cmp-" + hashlib.sha256(key.encode()).hexdigest()[:16]
 
 
-def compose(workspace: Path, suites: Sequence[str], from_table: Path | None = None, *,
+def compose(workspace: Path, suites: Sequence[str], from_table: Path | str | None = None, *,
             progress: bool = True) -> ComposeReport:
-    """Enumerate compositions of `suites`, register the declared ones of `from_table`, write and
-    validate their BDDL files and upsert every composition (valid or not) into the manifest; `progress`: a
-    bar over the drafts (validating one in an env takes about a second)."""
+    """Enumerate compositions of `suites`, register the declared ones of `from_table` ('reference': the
+    packaged reference OOD tasks' pairs.csv), write and validate their BDDL files and upsert every
+    composition (valid or not) into the manifest; `progress`: a bar over the drafts (validating one in an
+    env takes about a second)."""
     if not suites and from_table is None:
         raise ValueError("nothing to compose: pass at least one --suite or a --from-table FILE")
+    if str(from_table) == REFERENCE:
+        from_table = PAIRS_CSV
     workspace = Path(workspace)
     tasks = [t for suite in dict.fromkeys(suites) for t in load_base_tasks(suite)]
     drafts = [_declared_draft(r) for r in read_declared_table(from_table)] if from_table else []
