@@ -122,6 +122,11 @@ def _parser() -> argparse.ArgumentParser:
     a = sub.add_parser("audit", help="parity and per-task episode counts from the manifest")
     a.add_argument("--json", action="store_true", help="machine-readable output")
 
+    pu = sub.add_parser("publish", help="a checkpoint for another machine: its files and its training episodes' scenes, "
+                        "so evaluate's held-out check works without this workspace")
+    pu.add_argument("--checkpoint", type=Path, required=True, help="checkpoint directory (trained in this workspace)")
+    pu.add_argument("--out", type=Path, required=True, help="directory to copy it into, as OUT/<checkpoint id>/")
+
     return p
 
 
@@ -328,6 +333,13 @@ def _dispatch(args: argparse.Namespace) -> int:
 
         result = audit(args.workspace)
         print(result.model_dump_json(indent=2) if args.json else result.as_text())
+        return 0
+    if args.command == "publish":
+        from actvla.publish import TRAINING_SCENES_FILE, publish_checkpoint
+
+        target = publish_checkpoint(args.workspace, args.checkpoint, args.out)
+        print(f"published {target} (weights, config, record and {TRAINING_SCENES_FILE}): score it anywhere with "
+              f"`actvla evaluate --checkpoint {target} --suite ...`")
         return 0
     raise AssertionError(args.command)
 

@@ -121,3 +121,32 @@ def test_audit_and_evaluate_catch_a_planted_overlap(planted):
         scenes = m.fetchall("SELECT DISTINCT scene FROM evaluation_episodes")
         published = {s for (s,) in m.fetchall("SELECT scene FROM evaluation_scenes WHERE suite = 'libero_goal'")}
     assert scenes and {s for (s,) in scenes} <= published
+
+
+def test_a_published_checkpoint_keeps_its_held_out_check_in_a_workspace_that_never_saw_its_data(planted, tmp_path,
+                                                                                              capsys):
+    """`actvla publish` writes the training episodes' scenes beside the weights: evaluated in a fresh workspace
+    (no manifest rows of its data), the planted checkpoint is still refused and the clean one still scored."""
+    from actvla.cli import main
+    from actvla.publish import TRAINING_SCENES_FILE
+
+    ws, clean, dirty = planted
+    out = tmp_path / "published"
+    for record in (clean, dirty):
+        assert main(["--workspace", str(ws), "publish", "--checkpoint", record.path, "--out", str(out)]) == 0
+    fresh = tmp_path / "elsewhere"
+    dirty_copy, clean_copy = out / dirty.checkpoint_id, out / clean.checkpoint_id
+    with pytest.raises(SceneOverlapError, match="trained on 1 episodes that start from scenes"):
+        evaluate(fresh, dirty_copy, ["libero_goal"], [TASK], ONE, workers=1, progress=False)
+    assert evaluate(fresh, clean_copy, ["libero_goal"], [TASK], ONE, workers=1, progress=False).scene_overlap == 0
+    # without the list the fresh workspace could not have known: the same copy, its list removed, is scored
+    (dirty_copy / TRAINING_SCENES_FILE).unlink()
+    assert evaluate(fresh, dirty_copy, ["libero_goal"], [TASK], ONE, workers=1, progress=False).scene_overlap == 0
+    # a list that belongs to other weights is refused, and so is publishing a checkpoint from a workspace
+    # that did not record its data
+    (dirty_copy / TRAINING_SCENES_FILE).write_text((clean_copy / TRAINING_SCENES_FILE).read_text())
+    with pytest.raises(ValueError, match="lists the training scenes of other weights"):
+        evaluate(fresh, dirty_copy, ["libero_goal"], [TASK], ONE, workers=1, progress=False)
+    capsys.readouterr()
+    assert main(["--workspace", str(fresh), "publish", "--checkpoint", str(clean_copy), "--out", str(out)]) != 0
+    assert "trained on datasets outside" in capsys.readouterr().err

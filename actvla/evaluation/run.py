@@ -136,7 +136,8 @@ def evaluate(
     reads = policy.inputs
     del policy
     with open_manifest(workspace) as manifest:
-        overlap = check_held_out(manifest, workspace, record, selection, preset, allow_overlap=allow_scene_overlap)
+        overlap = check_held_out(manifest, workspace, record, selection, preset, allow_overlap=allow_scene_overlap,
+                                 checkpoint_dir=Path(checkpoint_dir))
 
     run_id = uuid.uuid4().hex[:12]
     reused, units = _plan(workspace, record, selection, preset, steering, task_steering)

@@ -12,6 +12,7 @@ from pathlib import Path
 from actvla.evaluation.protocol import episode_jobs
 from actvla.manifest.db import Manifest
 from actvla.manifest.scenes import record_evaluation_scenes, training_rows
+from actvla.publish import published_training_rows
 from actvla.sim.env import LiberoEnv
 from actvla.sim.scene_id import layout_of, published_scenes
 from schemas.evaluation import EvalPreset
@@ -37,9 +38,11 @@ def task_scenes(task: TaskSpec, preset: EvalPreset, published: dict[int, str]) -
 
 def check_held_out(
     manifest: Manifest, workspace: Path, record: CheckpointRecord, selection: list[tuple[SuiteSpec, list[TaskSpec]]],
-    preset: EvalPreset, *, allow_overlap: bool = False,
+    preset: EvalPreset, *, allow_overlap: bool = False, checkpoint_dir: Path | None = None,
 ) -> int:
-    """Training episodes of `record` that start from a scene of the evaluated tasks (0 on a clean split).
+    """Training episodes of `record` that start from a scene of the evaluated tasks (0 on a clean split):
+    those this workspace's manifest knows, and those a published checkpoint lists (`checkpoint_dir`,
+    actvla.publish).
 
     Enters the tasks' published scenes in `evaluation_scenes`. Raises SceneOverlapError when the
     count is not 0, unless `allow_overlap` (the report then carries the count)."""
@@ -50,6 +53,9 @@ def check_held_out(
             record_evaluation_scenes(manifest, suite.name, task.instruction, published)
             scenes.update({s: f"{suite.name}: {task.instruction}" for s in task_scenes(task, preset, published)})
     rows = training_rows(manifest, workspace, record)
+    if checkpoint_dir is not None:
+        known = {r[0] for r in rows}
+        rows += [r for r in published_training_rows(checkpoint_dir, record) if r[0] not in known]
     overlap = [r for r in rows if r[4] in scenes]
     if overlap and not allow_overlap:
         named = "\n  ".join(f"{o} episode {uid[:12]} ({suite}: {task}) starts from the scene of {scenes[scene]}"
