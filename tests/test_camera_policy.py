@@ -13,6 +13,7 @@ from actvla.policy.camera_vla.modeling_camera_vla import CameraVlaPolicy, random
 from actvla.policy.controller import env_options
 from actvla.policy.tokenizer import WordTokenizer
 from schemas.policy import CameraModelConfig, FeatureStats, PolicyConfig, PolicyInputs, get_preset
+from test_policy import assert_packed_gradients_are_the_full_sequences
 
 TASKS = ("reach the red square", "reach the blue square")
 SIZE = 32
@@ -112,13 +113,7 @@ def test_packed_text_slots_give_every_row_its_full_sequence_outputs_latents_and_
         alone = {k: (v[i:i + 1] if k != "task" else v[i]) for k, v in batch.items()}
         torch.testing.assert_close(policy.capture_text_latents(batch)[i:i + 1], policy.capture_text_latents(alone),
                                    atol=1e-6, rtol=0)
-    grads = []
-    for whole in (False, True):
-        model.zero_grad()
-        model(inputs, full_sequence=whole).square().sum().backward()
-        grads.append([torch.zeros_like(p) if p.grad is None else p.grad.clone() for p in model.parameters()])
-    for packed, reference in zip(*grads):
-        torch.testing.assert_close(packed, reference, atol=1e-5, rtol=1e-4)
+    assert_packed_gradients_are_the_full_sequences(model, inputs)
     assert not untrained(text_attends_to="all").model.packs_text
 
 

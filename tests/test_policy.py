@@ -314,6 +314,11 @@ def test_packed_text_slots_give_the_full_sequence_outputs_steering_latents_and_g
     per_row = torch.stack(seen, 1)  # (B, n_layers, text_len, d) of the full sequence
     for i, f in enumerate(frames):
         torch.testing.assert_close(policy.capture_text_latents(f), per_row[i:i + 1], atol=1e-6, rtol=0)
+    assert_packed_gradients_are_the_full_sequences(model, inputs)
+
+
+def assert_packed_gradients_are_the_full_sequences(model, inputs) -> None:
+    """Every parameter's gradient of a loss through the packed forward equals the full sequence's."""
     grads = []
     for full in (False, True):
         model.zero_grad()
