@@ -12,6 +12,8 @@
 - `accepted_demos_per_cpu_hour`: the scripted demonstrator through the same workers, dual
   filter and state-only recording (a smoke/briefly trained policy accepts nothing, so this is
   the pipeline's ceiling, not the steered policy's yield); CPU hours = wall × worker processes.
+- `synthetic_record_cameras_demos_per_min`: the same run recording both cameras at 64² (what the
+  camera-only policy's synthetic data is), beside the state-only run.
 
     .venv/bin/python bench/bench_synthesis.py [--envs 4] [--budget 300] [--attempts 24]
 """
@@ -38,8 +40,9 @@ TASK_A, TASK_B = "put the cream cheese in the bowl", "put the bowl on the plate"
 OOD_TASK = "put the cream cheese on the plate"
 
 
-def prepare(ws: Path) -> Path:
-    """Originals of A and B, a briefly trained default-shape policy, its latents, one composition."""
+def prepare(ws: Path, recording=None) -> Path:
+    """Originals of A and B (state-only unless `recording`), a briefly trained default-shape policy, its latents,
+    one composition."""
     from actvla.latents import extract_latents
     from actvla.manifest.compositions import upsert_compositions
     from actvla.manifest.db import open_manifest
@@ -52,7 +55,7 @@ def prepare(ws: Path) -> Path:
 
     os.environ.setdefault("HF_DATASETS_CACHE", str(ws / ".hf-cache"))
     run_originals(OriginalsConfig(workspace=ws, suite="libero_goal", tasks=(TASK_A, TASK_B), episodes=1,
-                                  recording=RecordingConfig(cameras=())), progress=False)
+                                  recording=recording or RecordingConfig(cameras=())), progress=False)
     preset = TrainPreset(name="bench", steps=20, batch_size=32, lr=1e-3, warmup_steps=2)  # default model shape
     checkpoint = Path(train(ws, [ws / "datasets" / "libero_goal" / "scripted"], preset, progress=False).path)
     extract_latents(ws, checkpoint, [TaskRef(suite="libero_goal", instruction=t) for t in (TASK_A, TASK_B)])
@@ -147,18 +150,21 @@ def steps_per_s(ws: Path, checkpoint: Path, n_envs: int, budget: int, repeats: i
     return best
 
 
-def timed_synthesize(ws: Path, checkpoint: Path, **cfg) -> tuple[float, object]:
+def timed_synthesize(ws: Path, checkpoint: Path, recording=None, **cfg) -> tuple[float, object]:
+    """Wall seconds and report of one synthesize call; `recording`: state-only unless given."""
     from actvla.synthesis import synthesize
     from schemas.recording import RecordingConfig
     from schemas.synthesis import SynthesisConfig
 
     start = time.perf_counter()
-    report = synthesize(ws, checkpoint, ["libero_goal_ood"], SynthesisConfig(recording=RecordingConfig(cameras=()), **cfg),
-                        progress=False)
+    report = synthesize(ws, checkpoint, ["libero_goal_ood"],
+                        SynthesisConfig(recording=recording or RecordingConfig(cameras=()), **cfg), progress=False)
     return time.perf_counter() - start, report
 
 
 def main() -> None:
+    from schemas.recording import RecordingConfig
+
     ap = argparse.ArgumentParser()
     ap.add_argument("--envs", type=int, default=4, help="lockstep envs per worker")
     ap.add_argument("--budget", type=int, default=300, help="control steps per policy attempt")
@@ -178,10 +184,19 @@ def main() -> None:
                 ws, ws / "checkpoints" / checkpoint_name, workers=workers, envs_per_worker=args.envs,
                 strategies=[{"name": "tli", "lam": 24}],
                 step_budget=args.budget, max_attempts=args.attempts, target_per_composition=args.attempts)
-        ws = Path(shutil.copytree(base, Path(tmp) / "scripted"))
-        wall, report = timed_synthesize(ws, ws / "checkpoints" / checkpoint_name, driver="scripted", workers=1,
-                                        envs_per_worker=args.envs, target_per_composition=args.demos, max_attempts=4 * args.demos)
-        accepted = report.compositions[0].accepted
+        scripted = {}
+        cameras = RecordingConfig(image_size=64)
+        bases = {"state": (base, checkpoint_name, None)}
+        camera_base = Path(tmp) / "camera-base"  # synthetic data is recorded like its originals: camera ones here
+        bases["cameras"] = (camera_base, prepare(camera_base, cameras).name, cameras)
+        for name, (source, checkpoint, recording) in bases.items():
+            ws = Path(shutil.copytree(source, Path(tmp) / f"scripted-{name}"))
+            wall, report = timed_synthesize(ws, ws / "checkpoints" / checkpoint, recording, driver="scripted",
+                                            workers=1, envs_per_worker=args.envs, target_per_composition=args.demos,
+                                            max_attempts=4 * args.demos)
+            scripted[name] = (report.compositions[0].accepted, wall)
+        accepted, wall = scripted["state"]
+        per_min = {k: n / (w / 60) for k, (n, w) in scripted.items()}
     record_metrics({
         "rollout_vs_bare_ratio": (round(steered / bare, 3),
                                   f"policy-in-the-loop steps/s ({steered:.1f}, {args.envs} lockstep envs, 1 thread) over "
@@ -196,6 +211,12 @@ def main() -> None:
         "accepted_demos_per_cpu_hour": (round(accepted / (wall / 3600), 1),
                                         f"accepted demos per CPU hour: scripted driver through the synthesis workers, "
                                         f"dual filter and state-only recording ({accepted} in {wall:.1f} s, 1 worker)"),
+        "synthetic_record_cameras_demos_per_min": (round(per_min["cameras"], 2),
+                                                   "accepted synthetic demos per minute recorded with both cameras at "
+                                                   f"64² (the camera policy's recording; scripted driver, 1 worker, "
+                                                   f"{scripted['cameras'][0]} in {scripted['cameras'][1]:.1f} s)"),
+        "synthetic_record_cameras_vs_state_only": (round(per_min["cameras"] / per_min["state"], 3),
+                                                   "ratio to the same run recorded state-only, same bench run"),
     })
     print(f"replay {bare:.1f} steps/s, noop {rates['noop']:.1f}, steered {steered:.1f} steps/s, ratio {steered / bare:.3f}; "
           f"1 worker {walls[1]:.1f} s, 2 workers {walls[2]:.1f} s; scripted {accepted} accepted in {wall:.1f} s")
