@@ -2,13 +2,23 @@
 from __future__ import annotations
 
 import json
+from collections import Counter
 from pathlib import Path
+from typing import Sequence
 
 from pydantic import BaseModel, Field, computed_field
+from tqdm import tqdm
 
 from actvla.manifest.db import open_manifest
 from actvla.manifest.teacher import teacher_counts
+from actvla.publish import TRAINING_SCENES_FILE, published_training_rows
 from actvla.recording.journal import STATE_FILE
+from actvla.sim.scene_id import published_scenes
+from actvla.sim.suites import load_suite
+from schemas.headline import HeadlineConfig
+
+# what a published checkpoint is audited against unless told: the suites the headline evaluates
+HEADLINE_SUITES = (*HeadlineConfig.model_fields["base_suites"].default, *HeadlineConfig.model_fields["ood_suites"].default)
 
 
 class ParityRow(BaseModel):
@@ -76,6 +86,25 @@ class AuditReport(BaseModel):
         return render_text(self)
 
 
+class PublishedAudit(BaseModel):
+    """A published checkpoint (actvla publish) held against the packaged suites' evaluation scenes, no workspace
+    needed: its listed training episodes that start from one of those scenes (0 = held out)."""
+
+    checkpoint: str
+    checkpoint_id: str
+    sha256: str
+    training_episodes: int
+    scene_overlap: list[SceneOverlapRow]
+
+    def as_text(self) -> str:
+        return "\n".join([
+            f"published checkpoint {self.checkpoint_id} ({self.checkpoint}, weights sha256 {self.sha256[:12]}…): "
+            f"{self.training_episodes} training episodes listed in {TRAINING_SCENES_FILE}",
+            "held out: listed training episodes that start from a scene the suite's evaluation uses (0 expected)",
+            _overlap_table(self.scene_overlap),
+        ]) + "\n"
+
+
 TASK_COUNTS_SQL = """
 WITH counts AS (
     SELECT suite, task, origin, count(*) AS attempted, count(*) FILTER (WHERE verdict = 'accepted') AS accepted
@@ -133,6 +162,37 @@ def audit(workspace: Path) -> AuditReport:
         )
 
 
+def audit_published(checkpoint_dir: Path, suites: Sequence[str] = HEADLINE_SUITES, *,
+                    progress: bool = True) -> PublishedAudit:
+    """Hold `checkpoint_dir`'s listed training scenes against every published evaluation scene of `suites`.
+
+    The list is tied to the weights: a checkpoint whose weights do not hash to its record, or whose list belongs
+    to other weights, is refused, and so is one without a list (nothing to audit without its workspace)."""
+    from actvla.policy.checkpoint import WEIGHTS_FILE, read_record, sha256_file  # torch: only when auditing one
+
+    checkpoint_dir = Path(checkpoint_dir)
+    record = read_record(checkpoint_dir)
+    digest = sha256_file(checkpoint_dir / WEIGHTS_FILE)
+    if digest != record.sha256:
+        raise ValueError(f"{checkpoint_dir / WEIGHTS_FILE} has sha256 {digest[:12]}…, its record says "
+                         f"{record.sha256[:12]}…: altered weights; the listed scenes say nothing about them")
+    rows = published_training_rows(checkpoint_dir, record)
+    if not rows:
+        raise ValueError(f"{checkpoint_dir} has no {TRAINING_SCENES_FILE}: it was not published with `actvla "
+                         "publish`; audit the workspace that trained it (`actvla --workspace WS audit`), or publish "
+                         "it from there")
+    overlap = []
+    for name in suites:
+        tasks = load_suite(name).tasks
+        scenes = {s for task in tqdm(tasks, desc=f"scenes of {name}", unit="task", leave=False, disable=not progress)
+                  for s in published_scenes(task).values()}
+        hits = Counter(origin for _, _, _, origin, scene in rows if scene in scenes)
+        overlap.append(SceneOverlapRow(suite=name, evaluation_scenes=len(scenes), overlapping_episodes=sum(hits.values()),
+                                       by_origin=dict(sorted(hits.items()))))
+    return PublishedAudit(checkpoint=str(checkpoint_dir.resolve()), checkpoint_id=record.checkpoint_id,
+                          sha256=record.sha256, training_episodes=len(rows), scene_overlap=overlap)
+
+
 def pending_rollbacks(workspace: Path, con) -> list[PendingRollback]:
     """Journals of killed writers (`<dataset>.txn`, see actvla.recording.journal), with what their next writer does:
     a dataset may hold episodes of such a batch that the manifest does not, until then."""
@@ -170,9 +230,7 @@ def render_text(report: AuditReport) -> str:
                [[v.suite, v.origin, v.verdict, v.episodes] for v in report.verdicts]),
         "",
         "held out: training episodes (accepted, any origin) that start from a scene an evaluation uses (0 expected)",
-        _table(["evaluated suite", "scenes", "overlapping", "by origin"],
-               [[o.suite, o.evaluation_scenes, o.overlapping_episodes,
-                 ", ".join(f"{k} {v}" for k, v in o.by_origin.items()) or "-"] for o in report.scene_overlap]),
+        _overlap_table(report.scene_overlap),
     ]
     for p in report.pending_rollbacks:
         parts.append(f"pending rollback: {p.dataset_root}: episodes {', '.join(p.episode_uids)} of a killed writer are "
@@ -181,6 +239,12 @@ def render_text(report: AuditReport) -> str:
         parts.append(f"  {report.unknown_scenes} accepted episodes have no scene fingerprint (ingested, or recorded "
                      "before fingerprints): the check cannot see them")
     return "\n".join(parts) + "\n"
+
+
+def _overlap_table(rows: list[SceneOverlapRow]) -> str:
+    return _table(["evaluated suite", "scenes", "overlapping", "by origin"],
+                  [[o.suite, o.evaluation_scenes, o.overlapping_episodes,
+                    ", ".join(f"{k} {v}" for k, v in o.by_origin.items()) or "-"] for o in rows])
 
 
 def _table(header: list[str], rows: list[list]) -> str:

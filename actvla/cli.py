@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import sys
 from pathlib import Path
@@ -121,6 +122,12 @@ def _parser() -> argparse.ArgumentParser:
 
     a = sub.add_parser("audit", help="parity and per-task episode counts from the manifest")
     a.add_argument("--json", action="store_true", help="machine-readable output")
+    a.add_argument("--checkpoint", type=Path, action="append", default=None,
+                   help="a published checkpoint (actvla publish), repeatable: its listed training scenes against the "
+                   "evaluation scenes of --suite, instead of the workspace's manifest")
+    a.add_argument("--suite", action="append", default=None,
+                   help="with --checkpoint: a packaged suite to hold it against (repeatable; default: the headline's "
+                   "libero_goal, libero_spatial, libero_goal_ood, libero_spatial_ood)")
 
     pu = sub.add_parser("publish", help="a checkpoint for another machine: its files and its training episodes' scenes, "
                         "so evaluate's held-out check works without this workspace")
@@ -128,6 +135,22 @@ def _parser() -> argparse.ArgumentParser:
     pu.add_argument("--out", type=Path, required=True, help="directory to copy it into, as OUT/<checkpoint id>/")
 
     return p
+
+
+def _audit_published(checkpoints: list[Path], suites, as_json: bool, audit_published) -> int:
+    """Each checkpoint on its own: a bad one is reported on stderr, the others are still audited."""
+    reports, failed = [], 0
+    for c in checkpoints:
+        try:
+            reports.append(audit_published(c, suites))
+        except (ValueError, FileNotFoundError) as exc:
+            print(f"actvla audit: error: {c}: {exc}", file=sys.stderr)
+            failed += 1
+    if as_json:
+        print(json.dumps([r.model_dump() for r in reports], indent=2))
+    else:
+        print("\n".join(r.as_text() for r in reports), end="")
+    return 2 if failed else 0
 
 
 def _synthesis_arguments(sy: argparse.ArgumentParser) -> None:
@@ -329,8 +352,13 @@ def _dispatch(args: argparse.Namespace) -> int:
         print(report.as_table())
         return 0
     if args.command == "audit":
-        from actvla.audit import audit
+        from actvla.audit import HEADLINE_SUITES, audit, audit_published
 
+        if args.suite and not args.checkpoint:
+            raise ValueError("--suite chooses what a published --checkpoint is held against; the workspace audit "
+                             "covers every suite its manifest evaluated: add --checkpoint DIR or drop --suite")
+        if args.checkpoint:
+            return _audit_published(args.checkpoint, args.suite or HEADLINE_SUITES, args.json, audit_published)
         result = audit(args.workspace)
         print(result.model_dump_json(indent=2) if args.json else result.as_text())
         return 0

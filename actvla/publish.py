@@ -9,10 +9,10 @@ the weights' sha256), and the check reads them wherever the checkpoint is evalua
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from pathlib import Path
 
+from actvla.files import replaced_directory
 from actvla.manifest.db import open_manifest
 from actvla.manifest.scenes import training_rows
 from actvla.policy.checkpoint import read_record
@@ -41,15 +41,11 @@ def publish_checkpoint(workspace: Path, checkpoint_dir: Path, out: Path) -> Path
                          "a published list would not cover its training data (retrain on data this workspace "
                          "recorded)")
     target = Path(out) / record.checkpoint_id
-    tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(checkpoint_dir, tmp)
-    scenes = {"checkpoint_id": record.checkpoint_id, "sha256": record.sha256, "columns": list(COLUMNS),
-              "episodes": [list(r) for r in sorted(rows)]}
-    (tmp / TRAINING_SCENES_FILE).write_text(json.dumps(scenes, indent=1) + "\n")
-    if target.exists():
-        shutil.rmtree(target)
-    os.replace(tmp, target)
+    with replaced_directory(target) as tmp:
+        shutil.copytree(checkpoint_dir, tmp, dirs_exist_ok=True)
+        scenes = {"checkpoint_id": record.checkpoint_id, "sha256": record.sha256, "columns": list(COLUMNS),
+                  "episodes": [list(r) for r in sorted(rows)]}
+        (tmp / TRAINING_SCENES_FILE).write_text(json.dumps(scenes, indent=1) + "\n")
     return target
 
 

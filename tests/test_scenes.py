@@ -2,12 +2,13 @@
 and the audit and evaluation catching a planted overlap (real LIBERO, real DuckDB, a real smoke checkpoint)."""
 from __future__ import annotations
 
+import json
 import os
 
 import numpy as np
 import pytest
 
-from actvla.audit import audit
+from actvla.audit import audit, audit_published
 from actvla.benchmarks import PACKAGED_SUITES
 from actvla.evaluation import evaluate
 from actvla.evaluation.scenes import SceneOverlapError
@@ -139,6 +140,17 @@ def test_a_published_checkpoint_keeps_its_held_out_check_in_a_workspace_that_nev
     with pytest.raises(SceneOverlapError, match="trained on 1 episodes that start from scenes"):
         evaluate(fresh, dirty_copy, ["libero_goal"], [TASK], ONE, workers=1, progress=False)
     assert evaluate(fresh, clean_copy, ["libero_goal"], [TASK], ONE, workers=1, progress=False).scene_overlap == 0
+    # `actvla audit --checkpoint` reads the same lists, no workspace needed; a bad one among good ones is named
+    capsys.readouterr()
+    assert main(["--workspace", str(tmp_path / "nowhere"), "audit", "--json", "--suite", "libero_goal",
+                 "--checkpoint", str(dirty_copy), "--checkpoint", str(tmp_path), "--checkpoint", str(clean_copy)]) == 2
+    captured = capsys.readouterr()
+    audited = {r["checkpoint_id"]: r for r in json.loads(captured.out)}
+    assert str(tmp_path) in captured.err and "not a complete actvla checkpoint" in captured.err
+    assert [(o["suite"], o["evaluation_scenes"], o["overlapping_episodes"], o["by_origin"])
+            for o in audited[dirty.checkpoint_id]["scene_overlap"]] == [("libero_goal", 500, 1, {"scripted": 1})]
+    assert audited[clean.checkpoint_id]["scene_overlap"][0]["overlapping_episodes"] == 0
+    assert audited[dirty.checkpoint_id]["training_episodes"] == 2 and audited[clean.checkpoint_id]["training_episodes"] == 1
     # without the list the fresh workspace could not have known: the same copy, its list removed, is scored
     (dirty_copy / TRAINING_SCENES_FILE).unlink()
     assert evaluate(fresh, dirty_copy, ["libero_goal"], [TASK], ONE, workers=1, progress=False).scene_overlap == 0
@@ -147,6 +159,11 @@ def test_a_published_checkpoint_keeps_its_held_out_check_in_a_workspace_that_nev
     (dirty_copy / TRAINING_SCENES_FILE).write_text((clean_copy / TRAINING_SCENES_FILE).read_text())
     with pytest.raises(ValueError, match="lists the training scenes of other weights"):
         evaluate(fresh, dirty_copy, ["libero_goal"], [TASK], ONE, workers=1, progress=False)
+    with pytest.raises(ValueError, match="lists the training scenes of other weights"):
+        audit_published(dirty_copy, ["libero_goal"], progress=False)
     capsys.readouterr()
     assert main(["--workspace", str(fresh), "publish", "--checkpoint", str(clean_copy), "--out", str(out)]) != 0
     assert "trained on datasets outside" in capsys.readouterr().err
+    (clean_copy / "model.safetensors").write_bytes(b"not the weights")  # the list vouches for its weights only
+    with pytest.raises(ValueError, match="altered weights"):
+        audit_published(clean_copy, ["libero_goal"], progress=False)

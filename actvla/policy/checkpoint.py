@@ -12,12 +12,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
 from pathlib import Path
 
 from safetensors.torch import load_file, save_file
 
+from actvla.files import replaced_directory
 from actvla.policy.actvla_vla.configuration_actvla_vla import load_config, save_config
 from actvla.policy.actvla_vla.modeling_actvla_vla import ActVlaModel, ActVlaPolicy
 from actvla.policy.camera_vla.modeling_camera_vla import CameraVlaModel, CameraVlaPolicy
@@ -39,19 +39,14 @@ def sha256_file(path: Path) -> str:
 def write_checkpoint(directory: Path, policy: PrefixPolicy, record: CheckpointRecord, extra_files: dict[str, Path]) -> CheckpointRecord:
     """Atomically create `directory`; returns the record with path and sha256 filled in."""
     directory = Path(directory)
-    tmp = directory.with_name(f".{directory.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    weights = tmp / WEIGHTS_FILE
-    save_file({k: v.contiguous() for k, v in policy.model.state_dict().items()}, str(weights))
-    save_config(policy.config, tmp)
-    for name, src in extra_files.items():
-        shutil.copyfile(src, tmp / name)
-    record = record.model_copy(update={"path": str(directory.resolve()), "sha256": sha256_file(weights)})
-    (tmp / RECORD_FILE).write_text(record.model_dump_json(indent=2) + "\n")
-    if directory.exists():
-        shutil.rmtree(directory)
-    os.replace(tmp, directory)
+    with replaced_directory(directory) as tmp:
+        weights = tmp / WEIGHTS_FILE
+        save_file({k: v.contiguous() for k, v in policy.model.state_dict().items()}, str(weights))
+        save_config(policy.config, tmp)
+        for name, src in extra_files.items():
+            shutil.copyfile(src, tmp / name)
+        record = record.model_copy(update={"path": str(directory.resolve()), "sha256": sha256_file(weights)})
+        (tmp / RECORD_FILE).write_text(record.model_dump_json(indent=2) + "\n")
     return record
 
 
