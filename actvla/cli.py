@@ -41,6 +41,9 @@ def _parser() -> argparse.ArgumentParser:
     o.add_argument("--noise-std", type=float, default=None,
                    help="DART: execute the demonstrator's actions with this xyz noise std (action units), record the clean ones")
     o.add_argument("--noise-hold", type=int, default=5, help="steps each noise offset is held (with --noise-std)")
+    o.add_argument("--noise-grasp-miss", type=float, default=0.0,
+                   help="with --noise-std: probability that an episode's first closing is executed as a miss, "
+                   "which the demonstrator recovers from (the recovery becomes labels)")
     o.add_argument("--strict", action="store_true", help=STRICT_HELP)
 
     co = sub.add_parser("copy-originals", help="seed this workspace with another one's original datasets")
@@ -137,6 +140,16 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _noise(args: argparse.Namespace):
+    from schemas.config import ActionNoise
+
+    if args.noise_std is None:
+        if args.noise_grasp_miss:
+            raise ValueError("--noise-grasp-miss perturbs DART-noised demonstrations: add --noise-std (e.g. 0.15)")
+        return None
+    return ActionNoise(translation_std=args.noise_std, hold_steps=args.noise_hold, grasp_miss=args.noise_grasp_miss)
+
+
 def _audit_published(checkpoints: list[Path], suites, as_json: bool, audit_published) -> int:
     """Each checkpoint on its own: a bad one is reported on stderr, the others are still audited."""
     reports, failed = [], 0
@@ -223,7 +236,7 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "originals":
         from actvla.originals import run_originals
         from actvla.sim.suites import report_bddl_files
-        from schemas.config import ActionNoise, OriginalsConfig
+        from schemas.config import OriginalsConfig
         from schemas.recording import RecordingConfig
 
         report_bddl_files([args.suite], strict=args.strict)
@@ -237,7 +250,7 @@ def _dispatch(args: argparse.Namespace) -> int:
                 workspace=args.workspace, suite=args.suite, tasks=args.task, episodes=args.episodes,
                 seed=args.seed, tries_per_init=args.tries_per_init, recording=recording,
                 placements=args.placements,
-                noise=None if args.noise_std is None else ActionNoise(translation_std=args.noise_std, hold_steps=args.noise_hold),
+                noise=_noise(args),
             )
         )
         print(report.as_table())

@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from actvla.demonstrator import ScriptedDemonstrator, UnsupportedTaskError, parse_goal
 from actvla.demonstrator.collect import task_grasp
+from actvla.demonstrator.controller import Motion
 from actvla.manifest import open_manifest
 from actvla.recording.staged import FrameCapture, record_staged, stamp, staged_for
 from actvla.sim.env import LiberoEnv
@@ -32,7 +33,7 @@ from actvla.sim.scene_id import check_training_seed, layout_of
 from actvla.sim.suites import load_init_states, load_suite
 from actvla.trajectories import episode_uid, load_trajectory, save_trajectory, staged
 from actvla.workspace import dataset_root, runs_dir
-from schemas.config import AttemptOutcome, OriginalsConfig
+from schemas.config import ActionNoise, AttemptOutcome, OriginalsConfig
 from schemas.episode import Origin, Verdict
 from schemas.suite import SuiteSpec, TaskSpec
 
@@ -59,6 +60,14 @@ class OriginalsReport(BaseModel):
         lines += [f"| {t.task} | {t.accepted} | {t.attempts} |" for t in self.tasks]
         lines += [f"| {task} | skipped: {why} | |" for task, why in self.skipped.items()]
         return "\n".join(lines)
+
+
+REGRASPS = 2  # missed closings a demonstrator recovers from when its noise draws misses
+
+
+def demonstrator_motion(noise: ActionNoise | None) -> Motion:
+    """The demonstrator's motion under `noise`: one that misses grasps on purpose must also recover from them."""
+    return Motion(regrasps=REGRASPS) if noise is not None and noise.grasp_miss else Motion()
 
 
 def staging_dir(workspace: Path, suite: str) -> Path:
@@ -179,7 +188,7 @@ def stage_demonstrations(
                 if env is None:
                     env = LiberoEnv(task)
                     grasp = task_grasp(env, task)
-                controller = ScriptedDemonstrator(grasp=grasp)
+                controller = ScriptedDemonstrator(demonstrator_motion(cfg.noise), grasp)
                 if not cfg.recording.cameras:  # state-only: keep the frames, so recording need not replay
                     controller = FrameCapture(controller, env)
                 start = None if init is None else init[init_id]

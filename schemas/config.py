@@ -25,11 +25,18 @@ class ActionNoise(BaseModel):
     translation_std: float = Field(gt=0.0, le=1.0, description="std of the xyz offset, in action units (1 = 5 cm per step)")
     rotation_std: float = Field(default=0.0, ge=0.0, le=1.0, description="std of the rotation offset (1 = 0.5 rad per step)")
     hold_steps: int = Field(default=5, ge=1, description="steps each drawn offset is held")
+    grasp_miss: float = Field(
+        default=0.0, ge=0.0, le=1.0,
+        description="probability that an episode's first closing is executed as a miss: the hand is lifted off "
+        "the grasp point as the fingers close, and the demonstrator labels the recovery (it opens, rises and "
+        "grasps again, actvla.demonstrator.controller Motion.regrasps). Cloned policies that miss a grasp hover "
+        "(notebook/results.md §35): no demonstration ever showed them a second try. 0 = off")
 
     @property
     def key(self) -> str:
         """Stable text form: part of the episode uid and of the manifest row."""
-        return f"dart(t={self.translation_std:g},r={self.rotation_std:g},hold={self.hold_steps})"
+        miss = f",miss={self.grasp_miss:g}" if self.grasp_miss else ""
+        return f"dart(t={self.translation_std:g},r={self.rotation_std:g},hold={self.hold_steps}{miss})"
 
 
 Placements = Literal["auto", "shipped", "sampled", "perturbed"]  # where demonstrations start (actvla.sim.placements)

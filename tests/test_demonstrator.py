@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 
 from actvla.demonstrator import ScriptedDemonstrator, UnsupportedTaskError, collect, parse_goal
+from actvla.demonstrator.collect import task_grasp
+from actvla.demonstrator.controller import Motion
 from actvla.demonstrator.grasps import GRASPS, HAND_OPENING, RIM_INSETS, SceneGrasp, grasp_point, grip_approach
 from actvla.sim.scene import Scene
 from actvla.sim.env import LiberoEnv
@@ -211,3 +213,21 @@ def test_under_noise_the_lowering_onto_the_target_only_goes_down():
             lowering = traj.labels[closed[-1] - 4:closed[-1] + 1, 2]
             assert (lowering <= 0.05).all(), (k, lowering.round(2))
     assert placed >= 5
+
+
+def test_a_demonstrator_that_regrasps_recovers_from_a_miss_its_noise_draws_and_labels_the_recovery():
+    """With grasp_miss, the hand is lifted as the fingers first close. A demonstrator without regrasps gives up
+    on that miss; one with them opens, rises, reaches again and places the bowl, and its labels say so: an open
+    command after the first closing, before the closing that carries."""
+    task = load_suite("libero_goal").task("put the bowl on the plate")
+    noise = ActionNoise(translation_std=0.15, hold_steps=5, grasp_miss=1.0)
+    with LiberoEnv(task) as env:
+        grasp = task_grasp(env, task)
+        runs = {n: rollout(env, ScriptedDemonstrator(Motion(regrasps=n), grasp), seed=100, init_state=None,
+                           init_state_id=-1, step_budget=task.step_budget, noise=noise) for n in (0, 2)}
+    assert not runs[0].success and "grasp missed" in runs[0].reason
+    assert runs[2].success
+    closing = runs[2].labels[:, 6] > 0
+    first = int(np.argmax(closing))
+    assert (~closing[first:]).any() and np.sum(np.diff(closing.astype(int)) == 1) >= 1  # opened again, closed again
+    assert runs[2].actions[first:first + 3, 2].min() == 1.0  # the executed miss: straight up as the fingers close

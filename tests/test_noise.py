@@ -39,6 +39,28 @@ def test_execution_noise_is_seeded_held_for_its_steps_and_spares_the_gripper():
     assert np.all(np.abs(np.stack([big.perturb(k, np.ones(7)) for k in range(20)])) <= 1.0)
 
 
+def test_a_drawn_miss_lifts_the_hand_at_the_labels_first_closing_and_leaves_the_rest_alone():
+    """grasp_miss: the episode's first closing is executed with the hand going up for MISS_STEPS steps; every
+    other step, and every step of an episode not drawn to miss, is what the same noise without misses executes."""
+    from actvla.sim.noise import MISS_LIFT, MISS_STEPS
+
+    labels = np.zeros((20, 7))
+    labels[:, 6] = -1.0
+    labels[8:12, 6] = labels[15:, 6] = 1.0  # two closings: only the first is missed
+    missing = NOISE.model_copy(update={"grasp_miss": 1.0})
+    plain_noise, missing_noise = ExecutionNoise(NOISE, 5), ExecutionNoise(missing, 5)
+    plain = np.stack([plain_noise.perturb(k, label) for k, label in enumerate(labels)])
+    missed = np.stack([missing_noise.perturb(k, label) for k, label in enumerate(labels)])
+    lifted = np.zeros(20, dtype=bool)
+    lifted[8:8 + MISS_STEPS] = True
+    np.testing.assert_array_equal(missed[lifted, :3], np.repeat(MISS_LIFT[None], MISS_STEPS, axis=0))
+    np.testing.assert_array_equal(missed[~lifted], plain[~lifted])
+    np.testing.assert_array_equal(missed[:, 3:], plain[:, 3:])  # rotation and gripper as the labels say
+    drawn = [ExecutionNoise(NOISE.model_copy(update={"grasp_miss": 0.3}), s).misses for s in range(400)]
+    assert 0.24 < np.mean(drawn) < 0.36
+    assert NOISE.key == "dart(t=0.1,r=0,hold=4)" and missing.key == "dart(t=0.1,r=0,hold=4,miss=1)"  # old uids stay
+
+
 def test_noise_config_refuses_a_non_positive_std():
     with pytest.raises(ValidationError, match="translation_std"):
         ActionNoise(translation_std=0.0)

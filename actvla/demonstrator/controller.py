@@ -9,6 +9,9 @@ every command is a deterministic function of the current state.
 
 Phases: reach (above the object, then down onto the grasp point) → close → carry (lift
 clear of everything on the way, move over the target, lower into contact) → release → retreat.
+With `Motion.regrasps`, a closing that misses (the fingers shut beside the object, or the hand
+pushed off the grasp point while they close) opens and rises clear (regrasp) and reaches again,
+instead of giving up: the labels of a recovery.
 """
 from __future__ import annotations
 
@@ -26,11 +29,13 @@ from actvla.sim.scene import Scene
 MAX_TRANSLATION = 0.05  # metres per step at action 1.0 (OSC_POSE output_max)
 MAX_ROTATION = 0.5  # radians per step at action 1.0
 OPEN, CLOSE = -1.0, 1.0
+OPEN_GAP = 0.06  # finger gap (m) of an open hand (release and regrasp wait for it)
 
 
 class Phase(StrEnum):
     REACH = "reach"
     CLOSE = "close"
+    REGRASP = "regrasp"
     CARRY = "carry"
     RELEASE = "release"
     RETREAT = "retreat"
@@ -59,6 +64,9 @@ class Motion:
     retreat_height: float = 0.08
     settle_steps: int = 25  # steps to wait after retreating before giving up
     slip_limit: float = 0.05  # object moved this far from where the hand held it = dropped
+    regrasps: int = 0  # missed closings recovered from (open, rise clear, reach again); 0 = give up at the first
+    regrasp_drift: float = 0.015  # (with regrasps) hand this far off the grasp point while closing on nothing: a miss
+    regrasp_steps: int = 30  # most steps of opening and rising clear before reaching again
 
 
 class ScriptedDemonstrator:
@@ -89,6 +97,7 @@ class ScriptedDemonstrator:
         self._enter(Phase.REACH)
         self.gave_up = ""
         self.hold: np.ndarray | None = None
+        self.regrasps_left = self.motion.regrasps
 
     def act(self, obs: dict) -> np.ndarray:
         hand = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
@@ -130,12 +139,26 @@ class ScriptedDemonstrator:
 
     def _close(self, hand, gap, gap_speed):
         lo, hi = self.motion.close_steps
-        if self.phase_steps >= hi or (self.phase_steps >= lo and gap_speed < 0.01):
-            if not self.scene.is_grasped(self.goal.obj):
-                self.gave_up = f"grasp missed {self.goal.obj} (the fingers do not both touch it)"
-            else:
-                self._start_carry(hand)
+        closed = self.phase_steps >= hi or (self.phase_steps >= lo and gap_speed < 0.01)
+        drifted = self.regrasps_left > 0 and float(np.linalg.norm(hand - self.hold)) > self.motion.regrasp_drift
+        if (closed or drifted) and not self.scene.is_grasped(self.goal.obj):
+            if self.regrasps_left:
+                self.regrasps_left -= 1
+                self._enter(Phase.REGRASP)
+                return self._regrasp(hand, gap, gap_speed)
+            self.gave_up = f"grasp missed {self.goal.obj} (the fingers do not both touch it)"
+        elif closed:
+            self._start_carry(hand)
         return self.hold, CLOSE
+
+    def _regrasp(self, hand, gap, gap_speed):
+        """Open and rise straight to the approach height over the grasp point, then reach again."""
+        goal = grasp_point(self.spec, self.scene.frame(self.goal.obj), self.approach)
+        goal[2] = self.scene.box(self.goal.obj).hi[2] + self.motion.approach_clearance
+        risen = abs(hand[2] - goal[2]) < self.motion.grasp_tol_z and gap > OPEN_GAP
+        if risen or self.phase_steps >= self.motion.regrasp_steps:
+            self._enter(Phase.REACH)
+        return goal, OPEN
 
     def _start_carry(self, hand) -> None:
         s, g, m = self.scene, self.goal, self.motion
@@ -195,7 +218,7 @@ class ScriptedDemonstrator:
 
     def _release(self, hand, gap, gap_speed):
         lo, hi = self.motion.release_steps
-        if self.phase_steps >= hi or (self.phase_steps >= lo and gap > 0.06):
+        if self.phase_steps >= hi or (self.phase_steps >= lo and gap > OPEN_GAP):
             self._enter(Phase.RETREAT)
             self.hold = self.hold + np.array([0.0, 0.0, self.motion.retreat_height])
         return self.hold, OPEN
