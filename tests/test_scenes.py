@@ -51,6 +51,24 @@ def test_a_scene_is_its_objects_whatever_the_seed_or_the_task():
     assert layout_of(other).fingerprint(init[7]) == layout.fingerprint(init[7])
 
 
+def test_a_sampled_start_is_a_function_of_its_seed_alone_even_for_an_object_on_a_fixture():
+    """In "put the milk on the plate" a bowl starts on the stove's cook region, which LIBERO reads before the reset
+    moves the stove: one reset at a seed gave a scene that depended on the previous episode's draw, so a teacher
+    replay from the seed found another scene than its source (87 of 197 spatial-OOD replays)."""
+    task = load_suite("libero_spatial_ood").task("put the milk on the plate")
+    layout = layout_of(task)
+    with LiberoEnv(task) as env:
+        first = env.sampled_start(101)
+        env.sampled_start(99)
+        again = env.sampled_start(101)
+        _, reset_start = env.reset(101)
+    with LiberoEnv(task) as fresh:
+        fresh_start = fresh.sampled_start(101)
+    assert layout.fingerprint(first) == layout.fingerprint(again) == layout.fingerprint(fresh_start)
+    np.testing.assert_array_equal(first[1:], again[1:])
+    np.testing.assert_array_equal(first[1:], reset_start[1:])
+
+
 def test_perturbed_starts_move_every_object_and_keep_the_layout():
     task = load_suite("libero_spatial").tasks[0]
     init, layout = load_init_states(task), layout_of(task)

@@ -75,8 +75,7 @@ class LiberoEnv:
         A sampled start is set as an init state too, so that a rollout observes what its replay from
         the stored state observes (robosuite's observables otherwise sample one substep apart; the
         physics is the same). `stock`: settle with robosuite's own steps (see step)."""
-        self._env.seed(seed)
-        self._sample_placements()
+        self._place(seed, sampled=init_state is None)
         start = self.sim_state() if init_state is None else np.asarray(init_state, dtype=np.float64)
         obs = self._env.set_init_state(start)
         self._zero_carryover()
@@ -88,9 +87,20 @@ class LiberoEnv:
 
     def sampled_start(self, seed: int) -> np.ndarray:
         """The pre-settle state `reset(seed)` starts from without an init state: LIBERO's placements at `seed`."""
-        self._env.seed(seed)
-        self._sample_placements()
+        self._place(seed, sampled=True)
         return self.sim_state()
+
+    def _place(self, seed: int, *, sampled: bool) -> None:
+        """LIBERO's placements at `seed`, a function of the seed alone.
+
+        LIBERO puts an object that starts on a fixture's region (a bowl on the stove) where that
+        fixture's site stood before the reset placed the fixture anew: one reset at a seed gives
+        another scene after every history (the previous episode's draw). A second reset at the same
+        seed reads the sites of the fixtures this seed placed. An init state sets every object, so
+        one reset (fixtures only) serves it."""
+        for _ in range(2 if sampled else 1):
+            self._env.seed(seed)
+            self._sample_placements()
 
     def _sample_placements(self) -> dict:
         """The inner env's reset, retried on a failed placement sample as LIBERO's wrapper does.
