@@ -168,14 +168,10 @@ def audit_published(checkpoint_dir: Path, suites: Sequence[str] = HEADLINE_SUITE
 
     The list is tied to the weights: a checkpoint whose weights do not hash to its record, or whose list belongs
     to other weights, is refused, and so is one without a list (nothing to audit without its workspace)."""
-    from actvla.policy.checkpoint import WEIGHTS_FILE, read_record, sha256_file  # torch: only when auditing one
+    from actvla.policy.checkpoint import verified_record  # torch: only when auditing one
 
     checkpoint_dir = Path(checkpoint_dir)
-    record = read_record(checkpoint_dir)
-    digest = sha256_file(checkpoint_dir / WEIGHTS_FILE)
-    if digest != record.sha256:
-        raise ValueError(f"{checkpoint_dir / WEIGHTS_FILE} has sha256 {digest[:12]}…, its record says "
-                         f"{record.sha256[:12]}…: altered weights; the listed scenes say nothing about them")
+    record = verified_record(checkpoint_dir)
     rows = published_training_rows(checkpoint_dir, record)
     if not rows:
         raise ValueError(f"{checkpoint_dir} has no {TRAINING_SCENES_FILE}: it was not published with `actvla "

@@ -150,8 +150,10 @@ def _noise(args: argparse.Namespace):
     return ActionNoise(translation_std=args.noise_std, hold_steps=args.noise_hold, grasp_miss=args.noise_grasp_miss)
 
 
-def _audit_published(checkpoints: list[Path], suites, as_json: bool, audit_published) -> int:
+def _audit_published(checkpoints: list[Path], suites, as_json: bool) -> int:
     """Each checkpoint on its own: a bad one is reported on stderr, the others are still audited."""
+    from actvla.audit import audit_published
+
     reports, failed = [], 0
     for c in checkpoints:
         try:
@@ -365,13 +367,13 @@ def _dispatch(args: argparse.Namespace) -> int:
         print(report.as_table())
         return 0
     if args.command == "audit":
-        from actvla.audit import HEADLINE_SUITES, audit, audit_published
+        from actvla.audit import HEADLINE_SUITES, audit
 
         if args.suite and not args.checkpoint:
             raise ValueError("--suite chooses what a published --checkpoint is held against; the workspace audit "
                              "covers every suite its manifest evaluated: add --checkpoint DIR or drop --suite")
         if args.checkpoint:
-            return _audit_published(args.checkpoint, args.suite or HEADLINE_SUITES, args.json, audit_published)
+            return _audit_published(args.checkpoint, args.suite or HEADLINE_SUITES, args.json)
         result = audit(args.workspace)
         print(result.model_dump_json(indent=2) if args.json else result.as_text())
         return 0

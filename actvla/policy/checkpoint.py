@@ -68,6 +68,16 @@ def read_record(directory: Path) -> CheckpointRecord:
     return CheckpointRecord.model_validate(json.loads(path.read_text()))
 
 
+def verified_record(directory: Path) -> CheckpointRecord:
+    """The record of an actvla checkpoint whose weights hash to what it says; raises on altered weights."""
+    record = read_record(directory)
+    weights = Path(directory) / WEIGHTS_FILE
+    digest = sha256_file(weights)
+    if digest != record.sha256:
+        raise ValueError(f"{weights} has sha256 {digest[:12]}…, the record says {record.sha256[:12]}…: altered weights")
+    return record
+
+
 def build_policy(config: PolicyConfig) -> PrefixPolicy:
     """An untrained policy of the model type the config names."""
     if isinstance(config.model, CameraModelConfig):
@@ -86,11 +96,8 @@ def load_policy(directory: Path, expect: ModelConfig | CameraModelConfig | None 
         return load_lerobot_policy(spec)
     directory = Path(directory)
     config = load_config(directory, expect)
-    record = read_record(directory)
+    record = verified_record(directory)
     weights = directory / WEIGHTS_FILE
-    digest = sha256_file(weights)
-    if digest != record.sha256:
-        raise ValueError(f"{weights} has sha256 {digest[:12]}…, the record says {record.sha256[:12]}…: altered weights")
     policy = build_policy(config)
     state = load_file(str(weights))
     try:
