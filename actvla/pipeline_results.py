@@ -106,7 +106,7 @@ def strategy_label(key: str, lam: int | None = None) -> str:
     elif strategy.name == "relabel":
         label = " + ".join(["relabel", *(RELABEL_PARTS[p] for p in key.split(":") if p in RELABEL_PARTS)])
     else:
-        label = strategy.name + ("" if lam is None else f" λ={lam}")
+        label = strategy.name + ("" if lam is None or not strategy.schedule else f" λ={lam}")
     return label if driver == "policy" else f"{driver} {label}"
 
 

@@ -97,6 +97,20 @@ class RelabelParams(_Params):
                                 ("hide=a", self.hide_a_object)) if on]
 
 
+class GraspSwitchParams(_Params):
+    """A's instruction until the hand has closed on something and risen `lift_m`, then B's: proprioception only."""
+
+    name: Literal["grasp-switch"] = "grasp-switch"
+    lift_m: float = Field(RELABEL_LIFT_M, gt=0, description="rise (m) of the hand, its fingers stopped on something, "
+                          "that hands over to B (relabel's rise, measured on the hand instead of the object)")
+
+    def key(self, driver: str) -> str:
+        return f"{driver}:grasp-switch:lift={self.lift_m:g}"
+
+    def describe(self, latents_file: str = "") -> str:
+        return f"grasp_switch(lift={self.lift_m:g})"
+
+
 class NoneParams(_Params):
     """No steering: the policy on the composed instruction (the ablation of steering)."""
 
@@ -109,10 +123,9 @@ class NoneParams(_Params):
         return "none"
 
 
-Strategy = Annotated[Union[TliParams, ReplaceParams, PromptSwitchParams, RelabelParams, NoneParams],
-                     Field(discriminator="name")]
-PARAMS: dict[str, type[_Params]] = {m.model_fields["name"].default: m for m in
-                                    (TliParams, ReplaceParams, PromptSwitchParams, RelabelParams, NoneParams)}
+_MODELS = (TliParams, ReplaceParams, PromptSwitchParams, RelabelParams, GraspSwitchParams, NoneParams)
+Strategy = Annotated[Union[_MODELS], Field(discriminator="name")]
+PARAMS: dict[str, type[_Params]] = {m.model_fields["name"].default: m for m in _MODELS}
 _ADAPTER: TypeAdapter = TypeAdapter(Strategy)
 
 
@@ -186,6 +199,8 @@ def parse_key(key: str) -> tuple[str, Strategy]:
         return driver, strategy_named("relabel", {
             "lift_m": float(values.get("lift", RELABEL_LIFT_M)), "backdrop": values.get("backdrop") == "b",
             "grasp_map": values.get("grasp", "off"), "hide_a_object": values.get("hide") == "a"})
+    if kind == "grasp-switch":
+        return driver, strategy_named(kind, {"lift_m": float(values.get("lift", RELABEL_LIFT_M))})
     if kind in ("none", "prompt-switch") and not parts:
         return driver, strategy_named(kind)
     raise ValueError(f"steering key {key!r} names no steering strategy ({', '.join(PARAMS)})")

@@ -266,7 +266,7 @@ class CompositionOutcome(BaseModel):
     ood_suite: str
     instruction: str
     lam: int = Field(description="0 for unsteered rollouts")
-    lam_source: Literal["declared", "config", "search", "unsteered", "relabel"]
+    lam_source: Literal["declared", "config", "search", "unsteered", "relabel", "grasp-switch"]
     steering: str = Field(description="steering key the main attempts ran with (…:none: the plain policy won the search)")
     probes: tuple[LambdaProbe, ...] = ()
     target: int
@@ -283,14 +283,16 @@ class CompositionOutcome(BaseModel):
     def lam_label(self) -> str:
         """The strategy that rolled out and its λ, with where the λ came from ('unsteered', 'relabel + backdrop', ...)."""
         _, strategy = parse_key(self.steering)
+        if strategy.schedule:
+            label = f"{self.lam} ({self.lam_source})"
+            return label if strategy.name == "tli" else f"{strategy.name} {label}"
         if strategy.name == "none":
             name = "unsteered"
         elif strategy.name == "relabel":
             name = " + ".join(["relabel"] + [RELABEL_PARTS[p] for p in self.steering.split(":") if p in RELABEL_PARTS])
         else:
-            label = f"{self.lam} ({self.lam_source})"
-            return label if strategy.name == "tli" else f"{strategy.name} {label}"
-        return name if self.lam_source in ("unsteered", "relabel") else f"{name} ({self.lam_source})"
+            name = strategy.name
+        return name if self.lam_source in ("unsteered", strategy.name) else f"{name} ({self.lam_source})"
 
 
 # the optional parts of a relabel steering key (RelabelParams.key) in words (lam_label)

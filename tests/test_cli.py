@@ -29,7 +29,7 @@ from actvla.cli import main
          "steering strategy 'relabel' has no parameter 'scale'; its parameters: lift_m, backdrop, grasp_map, hide_a_object"),
         (["synthesize", "--ood-suite", "libero_goal_ood", "--set", "scale=2"], "setting 'scale=2' is not strategy.KEY=VALUE"),
         (["synthesize", "--ood-suite", "libero_goal_ood", "--probe", "tli,juggle"],
-         "unknown steering strategy 'juggle' in probe 'tli,juggle'; choose one of tli, replace, prompt-switch, relabel, none"),
+         "unknown steering strategy 'juggle' in probe 'tli,juggle'; choose one of tli, replace, prompt-switch, relabel, grasp-switch, none"),
         (["synthesize", "--ood-suite", "libero_goal_ood", "--probe", "relabel,none", "--set", "strategy.scale=2"],
          "no probed strategy has parameter(s) scale"),
         (["iterate", "--ood-suite", "libero_goal_ood", "--probe", "tli,relabel:lift_m=-1"],
@@ -52,7 +52,7 @@ def test_strategies_are_chosen_by_name_and_an_unknown_one_lists_the_choices(comm
     with pytest.raises(SystemExit):
         main([command, "--help"])
     usage = capsys.readouterr().out
-    assert "--strategy {tli,replace,prompt-switch,relabel,none}" in usage and "--set strategy.KEY=VALUE" in usage
+    assert "--strategy {tli,replace,prompt-switch,relabel,grasp-switch,none}" in usage and "--set strategy.KEY=VALUE" in usage
     for research_flag in ("--mode", "--relabel-backdrop", "--probe-backdrop", "--grasp-map", "--hide-a-object",
                           "--probe-grasp", "--probe-unsteered", "--scale", "--layer", "--lam", "--steering", "--steer "):
         assert research_flag not in usage
@@ -61,7 +61,7 @@ def test_strategies_are_chosen_by_name_and_an_unknown_one_lists_the_choices(comm
         main([command, "--strategy", "juggle"])
     err = capsys.readouterr().err
     assert "argument --strategy: invalid choice: 'juggle'" in err
-    assert all(name in err.split("choose from")[1] for name in ("tli", "replace", "prompt-switch", "relabel", "none"))
+    assert all(name in err.split("choose from")[1] for name in ("tli", "replace", "prompt-switch", "relabel", "grasp-switch", "none"))
 
 
 def test_a_failed_command_keeps_the_directory_it_was_given_and_any_manifest_with_rows(tmp_path, capsys):

@@ -10,7 +10,7 @@ from schemas.evaluation import SteeringSpec
 from schemas.headline import HeadlineConfig
 from schemas.pipeline import PipelineConfig
 from schemas.steering import (
-    PARAMS, NoneParams, PromptSwitchParams, RelabelParams, ReplaceParams, TliParams, parse_key, probe_list, strategy_named,
+    PARAMS, GraspSwitchParams, NoneParams, PromptSwitchParams, RelabelParams, ReplaceParams, TliParams, parse_key, probe_list, strategy_named,
 )
 from schemas.synthesis import SynthesisConfig
 
@@ -58,9 +58,10 @@ def test_evaluation_descriptions_are_the_ones_evaluations_rows_hold():
     latents = "/ws/latents/ck"
     assert [SteeringSpec(strategy=s, latents_file=latents if s.uses_latents else None).describe() for s in (
         TliParams(), ReplaceParams(scale=2, layers=(1, 2), lam=8), PromptSwitchParams(), PromptSwitchParams(lam=3),
-        RelabelParams(), RelabelParams(backdrop=True))] == [
+        RelabelParams(), RelabelParams(backdrop=True), GraspSwitchParams(lift_m=0.04))] == [
         "latents(add, scale=1, layers=1.., lam=λ, file=ck)", "latents(replace, scale=2, layers=1,2, lam=8, file=ck)",
-        "prompt_switch(q=λ)", "prompt_switch(q=3)", "relabel(lift=0.05)", "relabel(lift=0.05, backdrop=b)"]
+        "prompt_switch(q=λ)", "prompt_switch(q=3)", "relabel(lift=0.05)", "relabel(lift=0.05, backdrop=b)",
+        "grasp_switch(lift=0.04)"]
     with pytest.raises(pydantic.ValidationError, match="strategy 'none' is the plain policy"):
         SteeringSpec(strategy=NoneParams())
     with pytest.raises(pydantic.ValidationError, match="strategy 'tli' needs latents_file"):
@@ -68,11 +69,11 @@ def test_evaluation_descriptions_are_the_ones_evaluations_rows_hold():
 
 
 def test_one_registry_names_every_strategy_and_refuses_unknown_names_and_parameters():
-    assert list(STRATEGIES) == list(PARAMS) == ["tli", "replace", "prompt-switch", "relabel", "none"]
+    assert list(STRATEGIES) == list(PARAMS) == ["tli", "replace", "prompt-switch", "relabel", "grasp-switch", "none"]
     assert {name: strategy_of(strategy_named(name)).privileged for name in PARAMS} == {
-        "tli": False, "replace": False, "prompt-switch": False, "relabel": True, "none": False}
+        "tli": False, "replace": False, "prompt-switch": False, "relabel": True, "grasp-switch": False, "none": False}
     with pytest.raises(ValueError, match="unknown steering strategy 'juggle'; choose one of tli, replace, prompt-switch, "
-                       "relabel, none"):
+                       "relabel, grasp-switch, none"):
         strategy_named("juggle")
     with pytest.raises(ValueError, match="'prompt-switch' has no parameter 'scale'; its parameters: lam"):
         strategy_named("prompt-switch", {"scale": "2"})
@@ -90,3 +91,9 @@ def test_a_probe_list_names_strategies_with_their_parameters_and_shares_set_ones
     assert probe_list("tli:lam=8,tli:lam=16") == (TliParams(lam=8), TliParams(lam=16))
     with pytest.raises(pydantic.ValidationError, match=r"lists the same strategy twice \(add:scale=1:layers=1..\)"):
         SynthesisConfig(strategies=probe_list("tli:lam=8,tli:lam=8"))
+
+
+def test_every_strategys_steering_key_reads_back_as_that_strategy():
+    """A new strategy's rows resume like the old ones: its key parses back into it, parameters included."""
+    for strategy in [*(strategy_named(name) for name in PARAMS), GraspSwitchParams(lift_m=0.03)]:
+        assert parse_key(strategy.key("policy")) == ("policy", strategy), strategy

@@ -42,7 +42,9 @@ from actvla.synthesis.lockstep import ScriptedBatch, Start, SteeredPolicyBatch, 
 from actvla.synthesis.plan import plan_compositions
 from actvla.synthesis.grasp_map import first_frame_grasp, grasp_offset, held_fingers
 from actvla.synthesis.relabel import RelabeledPolicyBatch, base_scene, hidden, relabel_names, shown_in, swapped
-from actvla.recording.features import object_poses as recorded_poses, scene_instances
+from actvla.demonstrator import ScriptedDemonstrator
+from actvla.recording.features import object_poses as recorded_poses, scene_instances, state_from_obs
+from actvla.synthesis.grasp_switch import EMPTY_GAP, GraspSwitchBatch, HandLift
 from actvla.synthesis.run import next_round_size
 from actvla.synthesis.worker import run_shard, staging_root
 from actvla.trajectories import load_trajectory
@@ -385,6 +387,49 @@ def test_relabeled_batch_prompts_a_until_the_object_is_lifted_then_b_with_the_ob
         other.begin(1)
         with LiberoEnv(task) as env:
             other.reset(0, env, env.reset(0)[0])
+
+
+def test_grasp_switch_prompts_a_until_the_hand_has_lifted_what_it_grasped_then_b(base):
+    """The switch reads only the hand (observation.state); the simulator's object heights check it. The hand here is
+    the scripted demonstrator's (real grasp physics) while the batch plans beside it, so its prompts can be read."""
+    policy = PromptSpy(load_policy(checkpoint_of(base)))
+    task = load_suite(str(base / "compositions" / "libero_goal_ood")).task(OOD_TASK)
+    batch = GraspSwitchBatch(policy, TASK_A, TASK_B, lift_m=0.05)
+    rises = []  # the cheese's height above its start at each query
+    with LiberoEnv(task) as env:
+        obs, _ = env.reset(0)
+        demo = ScriptedDemonstrator()
+        demo.reset(env, obs)
+        batch.begin(1)
+        batch.reset(0, env, obs)
+        start = env.inner.sim.data.get_joint_qpos("cream_cheese_1_joint0")[2]
+        for step in range(300):
+            if step % policy.n_execute == 0:
+                rises.append(env.inner.sim.data.get_joint_qpos("cream_cheese_1_joint0")[2] - start)
+            batch.act([0], lambda i: obs)
+            result = env.step(demo.act(obs))
+            obs = result.obs
+            if result.success:
+                break
+    prompts = [task_list for task_list, _ in policy.calls]
+    first_b = prompts.index([TASK_B])
+    assert result.success and prompts == [[TASK_A]] * first_b + [[TASK_B]] * (len(prompts) - first_b)
+    assert rises[first_b] >= 0.04 and max(rises[:first_b]) < 0.05  # handed over as the cheese rose by the hand's 5 cm
+
+
+def test_an_empty_hand_lifted_never_switches():
+    """Fingers closed on nothing stop below EMPTY_GAP: lifting them is no grasp."""
+    hand, fired = HandLift(0.05), []
+    with LiberoEnv(load_suite("libero_goal").task(TASK_B)) as env:
+        obs, _ = env.reset(0)
+        low = obs["robot0_eef_pos"][2]
+        for step in range(60):
+            obs = env.step(np.array([0, 0, 0.5 if step >= 15 else 0, 0, 0, 0, 1.0])).obs
+            if step % 5 == 0:
+                fired.append(hand.observe(state_from_obs(obs)))
+        gap = obs["robot0_gripper_qpos"][0] - obs["robot0_gripper_qpos"][1]
+        rise = obs["robot0_eef_pos"][2] - low
+    assert not any(fired) and len(fired) == 12 and gap < EMPTY_GAP and rise > 0.1
 
 
 def test_relabel_names_are_the_objects_the_bddl_goals_move():

@@ -48,6 +48,9 @@ def resolve_steering(
             out[t.instruction] = TaskSteering(task=t.instruction, base_a=a.instruction, base_b=b.instruction, lam=0,
                                               relabel=_relabel_names(workspace, t, a, b, suite, strategy))
             continue
+        if not strategy.schedule:  # a strategy that switches on the episode's own events has no λ
+            out[t.instruction] = TaskSteering(task=t.instruction, base_a=a.instruction, base_b=b.instruction, lam=0)
+            continue
         lam = strategy.lam if strategy.lam is not None else lam
         if lam is None:
             raise ValueError(f"the composition {t.instruction!r} of suite {suite.name!r} has no λ; set the "

@@ -4,8 +4,9 @@ from __future__ import annotations
 from actvla.policy.controller import PolicyController
 from actvla.policy.steering import TextSteering
 from actvla.steering import Steered, SteeringStrategy, register
-from actvla.synthesis.lockstep import SteeredPolicyBatch
-from actvla.synthesis.relabel import RelabeledController, RelabeledPolicyBatch
+from actvla.synthesis.grasp_switch import GraspSwitchBatch
+from actvla.synthesis.lockstep import OneEnv, SteeredPolicyBatch
+from actvla.synthesis.relabel import RelabeledPolicyBatch
 
 CAMERA_ONLY = "what a camera-only VLA could be given"
 
@@ -81,9 +82,24 @@ class Relabel(SteeringStrategy):
                                     hide_a_object=p.hide_a_object)
 
     def single(self, policy, task, n_execute=None):
-        p = self.params
-        return RelabeledController(policy, *self._args(task, n_execute), grasp_map=p.grasp_map,
-                                   hide_a_object=p.hide_a_object)
+        return OneEnv(self.batch(policy, task, n_execute))
+
+
+@register
+class GraspSwitch(SteeringStrategy):
+    """Relabel's hand-over without its simulator reads: A's instruction until the hand has lifted what it grasped
+    (its fingers stopped on something, then a rise), then B's (actvla.synthesis.grasp_switch)."""
+
+    name = "grasp-switch"
+    changes = "the instruction: A's until the hand, closed on something, has risen lift_m; then B's"
+    privileged = False
+    reads = f"switches the instruction when proprioception (finger joints, hand height) shows a lifted grasp: {CAMERA_ONLY}"
+
+    def batch(self, policy, task, n_execute=None):
+        return GraspSwitchBatch(policy, task.base_a, task.base_b, self.params.lift_m, n_execute)
+
+    def single(self, policy, task, n_execute=None):
+        return OneEnv(self.batch(policy, task, n_execute))
 
 
 @register

@@ -18,7 +18,7 @@ from typing import Literal, NamedTuple
 from schemas.steering import Strategy
 from schemas.synthesis import CompositionPlan, LambdaProbe, SynthesisConfig
 
-LamSource = Literal["declared", "config", "search", "unsteered", "relabel"]
+LamSource = Literal["declared", "config", "search", "unsteered", "relabel", "grasp-switch"]
 
 
 class Candidate(NamedTuple):
@@ -36,7 +36,7 @@ class Candidate(NamedTuple):
 def fixed_lambda(plan: CompositionPlan, strategy: Strategy) -> tuple[int, LamSource] | None:
     """The λ of `strategy` on `plan` that needs no search, or None."""
     if not strategy.schedule:
-        return 0, "unsteered" if strategy.name == "none" else "relabel"
+        return 0, "unsteered" if strategy.name == "none" else strategy.name  # a strategy that times itself
     if strategy.lam is not None:
         return strategy.lam, "config"
     if plan.declared_lam is not None:

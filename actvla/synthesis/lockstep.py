@@ -109,6 +109,24 @@ class ScriptedBatch:
         return self._controllers[i].gave_up
 
 
+class OneEnv:
+    """A BatchController on a single env, as the rollout Controller protocol (actvla.sim.rollout) has it."""
+
+    def __init__(self, batch: BatchController):
+        self.batch = batch
+
+    @property
+    def gave_up(self) -> str:
+        return self.batch.gave_up(0)
+
+    def reset(self, env: LiberoEnv, obs: dict) -> None:
+        self.batch.begin(1)
+        self.batch.reset(0, env, obs)
+
+    def act(self, obs: dict) -> np.ndarray:
+        return self.batch.act([0], lambda i: obs)[0]
+
+
 def remember_before_replans(
     frames: Sequence[PolicyController], plans: Sequence[list], active: list[int], observe: Observe
 ) -> None:

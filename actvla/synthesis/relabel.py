@@ -180,18 +180,3 @@ class RelabeledPolicyBatch:
     def gave_up(self, i: int) -> str:
         return ""
 
-
-class RelabeledController:
-    """The same on one env (the rollout Controller protocol): relabel steering at inference."""
-
-    def __init__(self, policy, names: RelabelNames, prompt_a: str, prompt_b: str, lift_m: float,
-                 n_execute: int | None = None, grasp_map: GraspMapping = "off", hide_a_object: bool = False):
-        self._batch = RelabeledPolicyBatch(policy, names, prompt_a, prompt_b, lift_m, n_execute, grasp_map, hide_a_object)
-        self.gave_up = ""
-
-    def reset(self, env: LiberoEnv, obs: dict) -> None:
-        self._batch.begin(1)
-        self._batch.reset(0, env, obs)
-
-    def act(self, obs: dict) -> np.ndarray:
-        return self._batch.act([0], lambda i: obs)[0]
