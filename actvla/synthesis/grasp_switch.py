@@ -3,8 +3,8 @@
 Relabel switches from A's instruction to B's once the composed object stands a few cm above its
 lowest height: a simulator pose no camera-only policy has. This strategy switches on the hand
 alone (observation.state, the proprioception every policy reads): once the fingers have stopped
-apart on something (wider than an empty closed hand, narrower than an open one) and the hand has
-risen `lift_m` since, A's skill has grasped and lifted whatever it grasped, and B's instruction
+apart on something (wider than an empty closed hand, narrower than an open one) and the hand stands
+`lift_m` above where they began to close, A's skill has grasped and lifted whatever it grasped, and B's instruction
 takes over to carry it. Nothing of the observation is rewritten: the policy sees what it always sees.
 """
 from __future__ import annotations
@@ -27,20 +27,23 @@ class HandLift:
     def __init__(self, lift_m: float):
         self.lift_m = lift_m
         self._gap: float | None = None
-        self._lowest: float | None = None  # the hand's lowest height since its fingers stopped on something
+        self._lowest: float | None = None  # the hand's lowest height since its fingers began to close
 
     def observe(self, state: np.ndarray) -> bool:
-        """Called once per query with observation.state (hand position first, the finger joints at FINGERS)."""
+        """Called once per query with observation.state (hand position first, the finger joints at FINGERS).
+
+        The rise counts from the lowest height since the fingers left the open hand's gap, not since they
+        stopped: a policy often lifts while its fingers are still settling on the object."""
         state = np.asarray(state, dtype=np.float64).reshape(-1)
         gap = float(state[FINGERS.start] - state[FINGERS.start + 1])
         stopped = self._gap is not None and abs(gap - self._gap) < STOPPED_M
         self._gap = gap
-        if not (stopped and EMPTY_GAP < gap < OPEN_GAP):
+        if not EMPTY_GAP < gap < OPEN_GAP:  # an open hand, or one closed on nothing: no grasp to lift
             self._lowest = None
             return False
         z = float(state[2])
         self._lowest = z if self._lowest is None else min(self._lowest, z)
-        return z - self._lowest >= self.lift_m
+        return stopped and z - self._lowest >= self.lift_m
 
 
 class GraspSwitchBatch:
