@@ -95,7 +95,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         ],
         "recipe": "camera",
         "training_seeds": [0, 1],
-        "synthesis": {"strategies": [{"name": "tli"}, {"name": "prompt-switch"}, {"name": "none"}],
+        # grasp-switch: the one camera-compatible strategy that has yielded on the camera policy (docs/results.md)
+        "synthesis": {"strategies": [{"name": "tli"}, {"name": "prompt-switch"}, {"name": "grasp-switch"},
+                                     {"name": "none"}],
                       "max_attempts": 48, "workers": 2, "recording": CAMERAS_64},
         "tli_synthesis": {"strategies": [{"name": "tli"}], "max_attempts": 48, "workers": 2, "recording": CAMERAS_64},
         "iterations": 3,
