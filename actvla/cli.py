@@ -217,6 +217,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError, PermissionError, ManifestBusy) as exc:
         print(f"actvla {args.command}: error: {exc}", file=sys.stderr)
         status = 2
+    except KeyboardInterrupt:  # Ctrl-C is how a researcher stops a stage: a sentence, not a traceback
+        print(f"actvla {args.command}: interrupted; what it wrote before is consistent and kept, and the same "
+              "command run again continues from it", file=sys.stderr)
+        status = 130
     finally:
         if status != 0 and not had_manifest:
             _undo_empty_workspace(args.workspace, had_workspace)

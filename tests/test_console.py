@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 import subprocess
 import sys
+import time
 import types
 import warnings
 from pathlib import Path
@@ -158,3 +160,25 @@ def test_prefects_console_handler_made_before_stderr_was_redirected_gets_the_con
     _, err = capfd.readouterr()
     assert "Applying task order" not in earlier.getvalue() + err
     assert "compose: 3 valid" in err and LIBERO_INFO in _log(tmp_path, "stage")
+
+
+@pytest.mark.timeout(600)
+def test_ctrl_c_ends_a_stage_with_a_sentence_and_the_rerun_goes_on(tmp_path):
+    ws = tmp_path / "ws"
+    argv = [sys.executable, "-m", "actvla.cli", "--workspace", str(ws), "originals", "--suite", "libero_goal",
+            "--task", "put the bowl on the plate", "--no-cameras"]
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    # a background job may inherit SIGINT ignored; a user's terminal delivers it
+    proc = subprocess.Popen([*argv, "--episodes", "3"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env, cwd=ROOT, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    log = con.log_path(ws, "originals")
+    deadline = time.monotonic() + 300
+    while not log.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+    time.sleep(3)  # inside the stage: building the scene or recording
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, err
+    assert "actvla originals: interrupted" in err and "Traceback" not in err
+    rerun = subprocess.run([*argv, "--episodes", "1"], capture_output=True, text=True, env=env, cwd=ROOT, timeout=500)
+    assert rerun.returncode == 0, rerun.stderr
