@@ -181,7 +181,11 @@ def _synthesis_arguments(sy: argparse.ArgumentParser) -> None:
     sy.add_argument("--seed", type=int, default=0,
                     help="env seed of attempt 0 (attempt k: seed + k); another seed rolls out from other starts")
     sy.add_argument("--workers", type=int, default=2)
-    sy.add_argument("--no-cameras", action="store_true", help="record state-only episodes (for state-only originals)")
+    frames = sy.add_mutually_exclusive_group()
+    frames.add_argument("--no-cameras", action="store_true", help="record state-only episodes (for state-only originals)")
+    frames.add_argument("--image-size", type=int, default=None,
+                        help="record both cameras at this size, the originals' (e.g. 64 for the camera recipe's); "
+                        "default 128")
 
 
 def _strategy_arguments(p: argparse.ArgumentParser, what: str):
@@ -344,11 +348,12 @@ def _dispatch(args: argparse.Namespace) -> int:
         from actvla.synthesis.iterate import synthesize_iterations
         from actvla.workspace import composed_suite_name
         from schemas.lerobot import LeRobotRetrainConfig
-        from schemas.recording import STATE_ONLY
+        from schemas.recording import STATE_ONLY, RecordingConfig
         from schemas.synthesis import SynthesisConfig
 
-        # no --no-cameras: the recording is left unset, so a LeRobot checkpoint's is derived from it
-        recording = {"recording": STATE_ONLY} if args.no_cameras else {}
+        # neither --no-cameras nor --image-size: the recording is left unset, so a LeRobot checkpoint's is derived
+        recording = ({"recording": STATE_ONLY} if args.no_cameras else
+                     {"recording": RecordingConfig(image_size=args.image_size)} if args.image_size else {})
         cfg = SynthesisConfig(strategies=_strategies(args, "tli"), max_attempts=args.max_attempts, seed=args.seed,
                               workers=args.workers, **recording)
         suites = [composed_suite_name(args.workspace, s) for s in args.ood_suite]

@@ -64,6 +64,13 @@ def test_strategies_are_chosen_by_name_and_an_unknown_one_lists_the_choices(comm
     assert all(name in err.split("choose from")[1] for name in ("tli", "replace", "prompt-switch", "relabel", "grasp-switch", "none"))
 
 
+@pytest.mark.parametrize("command", ["synthesize", "iterate"])
+def test_synthesis_records_state_only_or_at_one_image_size_not_both(command, capsys):
+    with pytest.raises(SystemExit):
+        main([command, "--ood-suite", "libero_goal_ood", "--no-cameras", "--image-size", "64"])
+    assert "argument --image-size: not allowed with argument --no-cameras" in capsys.readouterr().err
+
+
 def test_a_failed_command_keeps_the_directory_it_was_given_and_any_manifest_with_rows(tmp_path, capsys):
     from actvla.manifest import open_manifest
     from actvla.manifest.episodes import register_named_suite

@@ -700,7 +700,8 @@ def test_bad_input_is_refused_before_any_rollout(ws, tmp_path):
         synthesize(ws, checkpoint, ["zero_ood"], cfg, progress=False)
     with pytest.raises(ValueError, match="base suite 'zero' of 'zero_ood' has no accepted original episodes"):
         synthesize(ws, checkpoint, ["zero_ood"], SynthesisConfig(**SCRIPTED), progress=False)  # no parity target
-    with pytest.raises(ValueError, match="camera features none .*would record \\['observation.images.image'"):
+    with pytest.raises(ValueError, match="camera features none .*would record \\['observation.images.image'.*"
+                       "record as they were: `actvla synthesize --no-cameras`"):
         synthesize(ws, checkpoint, ["libero_goal_ood"], SynthesisConfig(driver="scripted", workers=1), progress=False)
     add_composition(ws, "stove_ood", lam=24, base_b="put the bowl on the stove")
     with pytest.raises(ValueError, match="original demonstrations of its base task 'put the bowl on the stove'"):
@@ -823,3 +824,17 @@ def test_lambda_choice_and_round_size():
     assert next_round_size(need=3, attempts=4, accepted=2, left=100, per_round=8) == 6  # yield 1/2: 6 attempts for 3 more
     assert next_round_size(need=3, attempts=0, accepted=0, left=100, per_round=8) == 8  # yield unknown: a full round
     assert next_round_size(need=3, attempts=10, accepted=0, left=5, per_round=8) == 5  # nothing accepted yet: the budget caps
+
+
+def test_a_recording_unlike_the_originals_is_refused_naming_the_flag_that_matches_them(tmp_path):
+    from actvla.recording.features import dataset_features
+    from actvla.synthesis.plan import check_same_recording
+    from schemas.recording import RecordingConfig
+
+    info = tmp_path / "datasets" / "libero_goal" / "scripted" / "meta" / "info.json"
+    info.parent.mkdir(parents=True)
+    info.write_text(json.dumps({"features": dataset_features((), RecordingConfig(image_size=64))}))
+    check_same_recording(tmp_path, "libero_goal", RecordingConfig(image_size=64))  # the same: accepted
+    with pytest.raises(ValueError, match=r"\(64, 64, 3\).*would record.*\(128, 128, 3\).*"
+                       r"`actvla synthesize --image-size 64`"):
+        check_same_recording(tmp_path, "libero_goal", RecordingConfig())

@@ -126,8 +126,7 @@ def check_same_recording(workspace: Path, suite: str, recording: RecordingConfig
             raise ValueError(
                 f"the originals at {info.parent.parent} have camera features {sorted(have) or 'none'} "
                 f"({_describe(have)}) but this synthesis would record {sorted(want) or 'none'} ({_describe(want)}): "
-                "pass SynthesisConfig(recording=...) equal to the originals' recording config "
-                "(`actvla synthesize --no-cameras` for state-only originals)"
+                f"record as they were: {_fix(have)}"
             )
 
 
@@ -137,6 +136,15 @@ def _images(features: dict) -> dict:
 
 def _cameras(features: dict) -> dict:
     return {k: (v["dtype"], list(v["shape"])) for k, v in features.items()}
+
+
+def _fix(originals: dict) -> str:
+    """How to record like `originals` (their camera features), on the command line and in Python."""
+    sizes = sorted({v["shape"][0] for v in originals.values()})
+    if not sizes:
+        return "`actvla synthesize --no-cameras` (SynthesisConfig(recording=STATE_ONLY))"
+    return (f"`actvla synthesize --image-size {sizes[0]}` (SynthesisConfig(recording=RecordingConfig("
+            f"image_size={sizes[0]})))" if len(sizes) == 1 else "SynthesisConfig(recording=...) with their cameras")
 
 
 def _describe(features: dict) -> str:
